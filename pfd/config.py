@@ -1,0 +1,249 @@
+"""pfd configuration: one TOML file, every parameter with the paper's value as its default.
+
+Loading validates strictly: an unknown key, a wrong type or an out-of-range value raises a
+:class:`~pfd.errors.ConfigError` naming the file, the dotted key and the reason. Angles are given in
+degrees in the file (as people write them) and exposed in radians by properties.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pfd.errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+G = 9.80665  # standard gravity, m/s^2
+
+
+class Section(BaseModel):
+    """A strict, immutable configuration section."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, validate_default=True)
+
+
+def _float(default: float, description: str, **bounds: float) -> Any:
+    return Field(default, description=description, **bounds)
+
+
+class FollowerConfig(Section):
+    """Morin-Samson path follower (equation 1) and distance keeping."""
+
+    u1: float = _float(0.5, "nominal longitudinal speed u1 (m/s)", gt=0, le=2.0)
+    k0: float = _float(20.0, "lateral gain k0 (1/m^2 ... the paper's k0)", gt=0, le=200)
+    l1: float = _float(0.15, "control point P ahead of Pm, l1 (m)", gt=0, le=1.0)
+    l2: float = _float(0.0, "control point P left of Pm, l2 (m)", ge=-0.5, le=0.5)
+    theta_e_max_deg: float = _float(60.0, "heading error that starts the recovery procedure (deg)", gt=0, lt=90)
+    follow_distance: float = _float(1.0, "distance kept behind the person along the path (m)", ge=0.3, le=5.0)
+    decel: float = _float(0.4, "deceleration used to close in on the follow distance (m/s^2)", gt=0, le=3.0)
+    lookback_m: float = _float(0.5, "how far behind its last closest point the follower may search (m)", ge=0, le=5)
+    lookahead_m: float = _float(1.5, "how far ahead of its last closest point the follower may search (m)", gt=0, le=20)
+    recovery_tolerance: float = _float(0.10, "recovery ends within this distance of the target point (m)", gt=0, le=1)
+
+    @property
+    def theta_e_max(self) -> float:
+        return math.radians(self.theta_e_max_deg)
+
+
+class PanConfig(Section):
+    """Pan-axis control (equations 6-9) and the unit's limits."""
+
+    kp: float = _float(4.0, "P gain on the person's bearing in Fk, Kp,pan (1/s)", gt=0, le=50)
+    max_rate_deg: float = _float(170.0, "maximum pan rate (deg/s)", gt=0, le=1000)
+    max_accel_deg: float = _float(3000.0, "maximum pan acceleration (deg/s^2)", gt=0, le=20000)
+    limit_deg: float = _float(180.0, "pan range is +/- this angle (deg)", gt=0, le=180)
+    loss_hold_s: float = _float(0.5, "after losing the person, keep the last rate for this long (s)", ge=0, le=5)
+    return_gain: float = _float(2.0, "P gain used to return to 0 deg after a loss (1/s)", gt=0, le=50)
+
+    @property
+    def max_rate(self) -> float:
+        return math.radians(self.max_rate_deg)
+
+    @property
+    def max_accel(self) -> float:
+        return math.radians(self.max_accel_deg)
+
+    @property
+    def limit(self) -> float:
+        return math.radians(self.limit_deg)
+
+
+class PathConfig(Section):
+    """Path generation from person positions (section III-D)."""
+
+    max_accel_g: float = _float(1.0, "points implying a larger acceleration are ignored (g)", gt=0, le=10)
+    max_speed: float = _float(1.5, "points implying a larger speed are ignored (m/s)", gt=0, le=10)
+    jitter_radius: float = _float(0.15, "points closer than this to the previous one are ignored (m)", ge=0, le=2)
+    smoothing_span: int = Field(5, description="moving-average span (odd number of points)", ge=1, le=51)
+    spacing: float = _float(0.02, "interval of the points sent to the follower (m)", gt=0.001, le=0.5)
+
+    @property
+    def max_accel(self) -> float:
+        return self.max_accel_g * G
+
+
+class SafetyConfig(Section):
+    """Obstacle speed scaling from the laser (section III-A)."""
+
+    stop_distance: float = _float(0.3, "stop at this distance from an obstacle (m)", gt=0, le=3)
+    slow_distance: float = _float(1.0, "start slowing at this distance (m)", gt=0, le=10)
+    corridor_margin: float = _float(0.05, "lateral margin added to the footprint when looking ahead (m)", ge=0, le=1)
+
+
+class TrackingConfig(Section):
+    """Person detection and tracking."""
+
+    loss_timeout_s: float = _float(0.5, "no estimate for this long is a loss-of-track event (s)", gt=0, le=10)
+    gate_m: float = _float(0.6, "association gate around the predicted position (m)", gt=0, le=5)
+    acquire_max_range: float = _float(3.5, "at start, lock on a person at most this far ahead (m)", gt=0, le=10)
+    acquire_max_bearing_deg: float = _float(35.0, "... and at most this far off the camera axis (deg)", gt=0, le=180)
+    process_noise: float = _float(2.0, "white-acceleration noise of the motion model (m/s^2)", gt=0, le=50)
+    measurement_noise: float = _float(0.08, "standard deviation of a detection (m)", gt=0, le=2)
+    reacquire_after_s: float = _float(3.0, "after this long lost, lock on the nearest person in front (s)", gt=0, le=60)
+
+
+class DetectorConfig(Section):
+    """Depth-only person detector."""
+
+    stride: int = Field(2, description="use every stride-th pixel in each direction", ge=1, le=16)
+    cell: float = _float(0.06, "ground-plane grid cell (m)", gt=0.01, le=0.5)
+    min_point_height: float = _float(0.15, "ignore points lower than this (floor) (m)", ge=0, le=1)
+    max_point_height: float = _float(2.4, "ignore points higher than this (m)", gt=0.5, le=4)
+    min_person_height: float = _float(1.0, "a person is at least this tall (m)", gt=0, le=2.5)
+    max_person_height: float = _float(2.3, "a person is at most this tall (m)", gt=0.5, le=3)
+    max_person_width: float = _float(0.9, "a person's footprint is at most this wide (m)", gt=0.1, le=3)
+    min_points: int = Field(40, description="a person has at least this many points (at stride 1)", ge=1)
+    head_fraction: float = _float(0.125, "head centroid from the top fraction of the height", gt=0, le=1)
+    max_range: float = _float(4.5, "ignore points farther than this (m)", gt=0.5, le=10)
+
+
+class RobotConfig(Section):
+    """Geometry and limits of the robot (robuLAB10 with the Biclops and Kinect on its mast)."""
+
+    width: float = _float(0.4, "footprint width (m)", gt=0, le=3)
+    front: float = _float(0.25, "footprint extends this far ahead of Pm (m)", gt=0, le=3)
+    rear: float = _float(0.25, "footprint extends this far behind Pm (m)", gt=0, le=3)
+    max_v: float = _float(1.0, "base linear speed limit (m/s)", gt=0, le=5)
+    max_omega: float = _float(2.0, "base angular speed limit (rad/s)", gt=0, le=10)
+    max_accel: float = _float(1.0, "base linear acceleration limit (m/s^2)", gt=0, le=10)
+    max_alpha: float = _float(4.0, "base angular acceleration limit (rad/s^2)", gt=0, le=50)
+    kinect_x: float = _float(-0.08, "Pk(Fm) x: pan axis / Kinect position (m)", ge=-2, le=2)
+    kinect_y: float = _float(0.0, "Pk(Fm) y (m)", ge=-2, le=2)
+    camera_height: float = _float(1.3, "Kinect optical centre above the floor (m)", gt=0.2, le=3)
+    laser_x: float = _float(0.2, "S300 position in Fm, x (m)", ge=-2, le=2)
+    laser_y: float = _float(0.0, "S300 position in Fm, y (m)", ge=-2, le=2)
+    laser_height: float = _float(0.24, "S300 scan plane above the floor (m)", gt=0, le=2)
+
+    @property
+    def kinect_fm(self) -> tuple[float, float]:
+        return (float(self.kinect_x), float(self.kinect_y))
+
+
+class LoopConfig(Section):
+    """The daemon's control loop."""
+
+    rate_hz: float = _float(30.0, "fixed loop rate (Hz)", gt=1, le=200)
+    scan_stale_s: float = _float(0.2, "a scan older than this stops the base (s)", gt=0, le=5)
+    odom_stale_s: float = _float(0.2, "odometry older than this stops the base (s)", gt=0, le=5)
+    depth_stale_s: float = _float(0.5, "a depth frame older than this is not used (s)", gt=0, le=5)
+
+
+class SimConfig(Section):
+    """The world simulation used by `pfd sim` and `pfd trial`."""
+
+    seed: int = Field(0, description="seed of the first run", ge=0)
+    odom_noise_v: float = _float(0.02, "odometry speed noise, fraction of v", ge=0, le=1)
+    odom_noise_omega: float = _float(0.02, "odometry turn-rate noise, fraction of omega", ge=0, le=1)
+    laser_noise_m: float = _float(0.01, "laser range noise, standard deviation (m)", ge=0, le=1)
+    depth_noise_m: float = _float(0.0015, "depth noise at 1 m; grows with range squared (m)", ge=0, le=0.5)
+    depth_dropout: float = _float(0.02, "fraction of depth pixels missing", ge=0, le=0.9)
+    render_stride: int = Field(2, description="render every stride-th pixel of the 512x424 image in trials", ge=1, le=8)
+    camera_rate_hz: float = _float(30.0, "depth frame rate (Hz)", gt=0, le=120)
+    laser_rate_hz: float = _float(25.0, "scan rate (Hz)", gt=0, le=100)
+    physics_hz: float = _float(120.0, "world integration rate (Hz)", ge=30, le=2000)
+    max_time_s: float = _float(180.0, "a trial gives up after this much simulated time (s)", gt=1, le=3600)
+    settle_s: float = _float(3.0, "a trial ends this long after the robot stops past the person's end (s)", ge=0, le=60)
+
+
+class PfdConfig(Section):
+    """The whole configuration."""
+
+    algorithm: Literal["path-following", "adaptive"] = "path-following"
+    follower: FollowerConfig = FollowerConfig()
+    pan: PanConfig = PanConfig()
+    path: PathConfig = PathConfig()
+    safety: SafetyConfig = SafetyConfig()
+    tracking: TrackingConfig = TrackingConfig()
+    detector: DetectorConfig = DetectorConfig()
+    robot: RobotConfig = RobotConfig()
+    loop: LoopConfig = LoopConfig()
+    sim: SimConfig = SimConfig()
+
+
+def _first_error(source: str, exc: ValidationError) -> ConfigError:
+    err = exc.errors()[0]
+    loc = [str(p) for p in err["loc"] if not str(p).startswith(("float", "int", "function"))]
+    key = ".".join(loc)
+    kind = err["type"]
+    if kind == "extra_forbidden":
+        reason = "unknown key"
+    elif kind == "missing":
+        reason = "required key is missing"
+    else:
+        reason = err["msg"]
+        if "input" in err and not isinstance(err["input"], dict):
+            reason += f" (got {err['input']!r})"
+    return ConfigError(source, key, reason)
+
+
+def parse_toml(path: Path) -> dict[str, Any]:
+    """Read a TOML file into a dict, turning read and syntax errors into ConfigError."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(str(path), "", "file not found") from None
+    except OSError as exc:
+        raise ConfigError(str(path), "", f"cannot read: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), "", f"invalid TOML: {exc}") from None
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<config>") -> PfdConfig:
+    """Validate a dict (as read from TOML) into a PfdConfig."""
+    try:
+        return PfdConfig.model_validate(data)
+    except ValidationError as exc:
+        raise _first_error(source, exc) from None
+
+
+def load_config(path: str | Path | None) -> PfdConfig:
+    """Load and validate a configuration file; ``None`` gives the defaults."""
+    if path is None:
+        return PfdConfig()
+    p = Path(path)
+    return config_from_dict(parse_toml(p), str(p))
+
+
+def config_to_dict(cfg: PfdConfig) -> dict[str, Any]:
+    """The effective configuration as plain data, ready for TOML."""
+    return cfg.model_dump(mode="json")
+
+
+def with_overrides(cfg: PfdConfig, **sections: dict[str, Any]) -> PfdConfig:
+    """A copy of ``cfg`` with some section keys replaced, validated again."""
+    data = config_to_dict(cfg)
+    for name, values in sections.items():
+        if isinstance(data.get(name), dict):
+            data[name].update(values)
+        else:
+            data[name] = values
+    return config_from_dict(data, "<overrides>")

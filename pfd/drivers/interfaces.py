@@ -1,0 +1,185 @@
+"""Device interfaces of pfd and the typed readings they produce.
+
+Each device kind has one abstract interface; real drivers and simulated twins implement it. Readings are
+immutable and carry the monotonic time ``t`` (seconds) at which they were taken, so the pipeline can pair
+a depth frame with the robot pose and pan angle *at the frame's time*. Interfaces are latest-value: the
+control loop never blocks on a device, it asks for the newest reading and judges its age.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pfd.geometry import Pose2D
+
+
+@dataclass(frozen=True)
+class PanState:
+    """Pan axis reading: angle theta_k(Fm) and rate, radians and rad/s."""
+
+    t: float
+    angle: float
+    rate: float
+    homed: bool = True
+
+
+@dataclass(frozen=True)
+class LaserScan:
+    """One planar scan in the scanner's own frame (REP-103 angles). Invalid beams are ``inf``."""
+
+    t: float
+    angles: NDArray[np.float64]
+    ranges: NDArray[np.float64]
+    range_max: float
+    sequence: int = 0
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics; pixel (row v, column u) maps to x = (u + pixel_offset - cx) * z / fx.
+
+    ``pixel_offset`` is 0.5 for libfreenect2 and 0 for the OpenNI/PCL convention.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    pixel_offset: float = 0.0
+
+    def scaled(self, stride: int) -> CameraIntrinsics:
+        """Intrinsics of the image subsampled by taking every ``stride``-th pixel, starting at 0."""
+        if stride == 1:
+            return self
+        o = self.pixel_offset
+        return CameraIntrinsics(
+            width=(self.width + stride - 1) // stride,
+            height=(self.height + stride - 1) // stride,
+            fx=self.fx / stride,
+            fy=self.fy / stride,
+            cx=(self.cx - o) / stride,
+            cy=(self.cy - o) / stride,
+            pixel_offset=0.0,
+        )
+
+
+KINECT_V2_DEPTH = CameraIntrinsics(512, 424, 365.456, 365.456, 254.878, 205.395, pixel_offset=0.5)
+"""Offline default intrinsics of the Kinect v2 depth camera (a device reports its own after start)."""
+
+KINECT_V1_REGISTERED = CameraIntrinsics(640, 480, 525.0, 525.0, 319.5, 239.5, pixel_offset=0.0)
+"""OpenNI defaults for Kinect v1 depth registered to RGB (also PCL's and the person.pcd capture's)."""
+
+
+@dataclass(frozen=True)
+class DepthFrame:
+    """A depth image in metres (float32, H x W, NaN where invalid) with its intrinsics and time."""
+
+    t: float
+    depth_m: NDArray[np.float32]
+    intrinsics: CameraIntrinsics
+    sequence: int = 0
+    source: str = ""
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """Odometry of the base: pose of Fm in the odometry frame (F0) and body twist."""
+
+    t: float
+    pose: Pose2D
+    v: float
+    omega: float
+
+
+@dataclass(frozen=True)
+class BaseStatus:
+    """Health of the mobile base."""
+
+    t: float
+    enabled: bool
+    estop: bool
+    battery_v: float = float("nan")
+    error: str = ""
+
+
+@dataclass(frozen=True)
+class BaseLimits:
+    """Kinematic limits of the base (from the device where it can tell them)."""
+
+    max_v: float
+    max_omega: float
+    max_accel: float
+    max_alpha: float
+    track_width: float = field(default=0.4)
+
+
+class Device(abc.ABC):
+    """Lifecycle shared by every device: start and stop are idempotent."""
+
+    async def start(self) -> None:  # noqa: B027 - optional hook
+        """Connect and begin producing readings."""
+
+    async def stop(self) -> None:  # noqa: B027 - optional hook
+        """Leave the device safe and release it."""
+
+
+class PanUnit(Device):
+    """A pan axis carrying the depth camera (tilt, where present, is held at 0)."""
+
+    @abc.abstractmethod
+    def state(self) -> PanState | None:
+        """The newest pan reading, or None before the first."""
+
+    @abc.abstractmethod
+    def command_rate(self, rate: float) -> None:
+        """Command a pan rate (rad/s); the unit clamps it to its limits."""
+
+    @abc.abstractmethod
+    def home(self) -> None:
+        """Find the axis' zero (may take seconds on real hardware)."""
+
+    @abc.abstractmethod
+    def park(self) -> None:
+        """Move to 0 rad and hold."""
+
+
+class LaserScanner(Device):
+    """A planar laser scanner."""
+
+    @abc.abstractmethod
+    def latest(self) -> LaserScan | None:
+        """The newest scan, or None before the first."""
+
+
+class DepthCamera(Device):
+    """A depth camera."""
+
+    @abc.abstractmethod
+    def latest(self) -> DepthFrame | None:
+        """The newest depth frame, or None before the first."""
+
+
+class MobileBase(Device):
+    """A differential-drive base commanded in (v, omega)."""
+
+    @abc.abstractmethod
+    def command(self, v: float, omega: float) -> None:
+        """Command a body twist (m/s, rad/s); the base clamps to its limits."""
+
+    @abc.abstractmethod
+    def odometry(self) -> Odometry | None:
+        """The newest odometry, or None before the first."""
+
+    @abc.abstractmethod
+    def status(self) -> BaseStatus:
+        """Current base health."""
+
+    @abc.abstractmethod
+    def limits(self) -> BaseLimits:
+        """Kinematic limits of the base."""
