@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any, Literal
 
+import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pfd.errors import ConfigError
@@ -38,7 +39,7 @@ class FollowerConfig(Section):
     """Morin-Samson path follower (equation 1) and distance keeping."""
 
     u1: float = _float(0.5, "nominal longitudinal speed u1 (m/s)", gt=0, le=2.0)
-    k0: float = _float(20.0, "lateral gain k0 (1/m^2 ... the paper's k0)", gt=0, le=200)
+    k0: float = _float(20.0, "lateral gain k0 of equation 1 (1/m^2)", gt=0, le=200)
     l1: float = _float(0.15, "control point P ahead of Pm, l1 (m)", gt=0, le=1.0)
     l2: float = _float(0.0, "control point P left of Pm, l2 (m)", ge=-0.5, le=0.5)
     theta_e_max_deg: float = _float(60.0, "heading error that starts the recovery procedure (deg)", gt=0, lt=90)
@@ -84,6 +85,9 @@ class PathConfig(Section):
     jitter_radius: float = _float(0.15, "points closer than this to the previous one are ignored (m)", ge=0, le=2)
     smoothing_span: int = Field(5, description="moving-average span (odd number of points)", ge=1, le=51)
     spacing: float = _float(0.02, "interval of the points sent to the follower (m)", gt=0.001, le=0.5)
+    reseed_after: int = Field(
+        5, description="this many successive rejected points that agree with each other restart the filters", ge=2, le=100
+    )
 
     @property
     def max_accel(self) -> float:
@@ -176,7 +180,7 @@ class SimConfig(Section):
 class PfdConfig(Section):
     """The whole configuration."""
 
-    algorithm: Literal["path-following", "adaptive"] = "path-following"
+    algorithm: Literal["path-following"] = Field("path-following", description="person-following strategy")
     follower: FollowerConfig = FollowerConfig()
     pan: PanConfig = PanConfig()
     path: PathConfig = PathConfig()
@@ -247,3 +251,28 @@ def with_overrides(cfg: PfdConfig, **sections: dict[str, Any]) -> PfdConfig:
         else:
             data[name] = values
     return config_from_dict(data, "<overrides>")
+
+
+def render_toml(cfg: PfdConfig, annotate: bool = True) -> str:
+    """The configuration as TOML, each key preceded by its description when ``annotate`` is set."""
+    lines: list[str] = []
+    for name, field in type(cfg).model_fields.items():
+        value = getattr(cfg, name)
+        if isinstance(value, Section):
+            continue
+        if annotate and field.description:
+            lines.append(f"# {field.description}")
+        lines.append(tomli_w.dumps({name: value}).strip())
+    for name in type(cfg).model_fields:
+        section = getattr(cfg, name)
+        if not isinstance(section, Section):
+            continue
+        lines.append("")
+        if annotate and type(section).__doc__:
+            lines.append(f"# {type(section).__doc__.strip().splitlines()[0]}")
+        lines.append(f"[{name}]")
+        for key, field in type(section).model_fields.items():
+            entry = tomli_w.dumps({key: getattr(section, key)}).strip()
+            comment = f"  # {field.description}" if annotate and field.description else ""
+            lines.append(f"{entry}{comment}")
+    return "\n".join(lines) + "\n"

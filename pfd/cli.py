@@ -1,0 +1,220 @@
+"""The `pfd` command: thin parsing and wiring; the work is done by the modules it calls.
+
+Exit status: 0 on success, 1 when a job ran but failed (a device error, a failed trial), 2 when the
+input is unusable (bad configuration, course or data file), 130 on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from pfd import __version__
+from pfd.config import PfdConfig, load_config, render_toml, with_overrides
+from pfd.errors import ConfigError, DataFormatError, PfdError
+from pfd.log import configure_logging
+
+ALGORITHMS = ("path-following",)
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", "-c", metavar="FILE", help="configuration file (TOML); defaults to the built-in values")
+
+
+def _add_world(p: argparse.ArgumentParser) -> None:
+    from pfd.sim_drivers.course import builtin_courses
+
+    p.add_argument("--course", default="slalom", metavar="NAME|PATH", help=f"built-in course ({', '.join(builtin_courses())}) or a course file")
+    p.add_argument("--algorithm", choices=ALGORITHMS, default=None, help="person-following strategy (default: from the config)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the (first) run (default: from the config)")
+    p.add_argument("--render-stride", type=int, default=None, metavar="S", help="render every S-th depth pixel (default: from the config)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pfd", description="Person-following daemon: tracks a person with a depth camera on a pan unit and drives a differential-drive base after them.")
+    parser.add_argument("--version", action="version", version=f"pfd {__version__}")
+    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    parser.add_argument("--log-json", action="store_true", default=None, help="log JSON lines even on a terminal")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    cfg = sub.add_parser("config", help="show or check a configuration")
+    cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    show = cfg_sub.add_parser("show", help="print the effective configuration as TOML")
+    _add_common(show)
+    show.add_argument("--bare", action="store_true", help="without the explanatory comments")
+    check = cfg_sub.add_parser("check", help="validate a configuration file")
+    check.add_argument("file", metavar="FILE")
+
+    sim = sub.add_parser("sim", help="run the daemon on the simulated bench: a person walks a course, the robot follows")
+    _add_common(sim)
+    _add_world(sim)
+    sim.add_argument("--speed-up", type=float, default=1.0, metavar="X", help="run X times faster than real time")
+    sim.add_argument("--plot", metavar="FILE", help="save a plot of the run (PNG)")
+
+    trial = sub.add_parser("trial", help="run headless trials on the simulated clock and print the paper's table")
+    _add_common(trial)
+    _add_world(trial)
+    trial.add_argument("--trials", type=int, default=10, metavar="N")
+    trial.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    trial.add_argument("--plot-dir", metavar="DIR", help="save one plot per trial")
+    trial.add_argument("--jobs", type=int, default=1, metavar="N", help="run trials in N processes")
+    trial.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    detect = sub.add_parser("detect", help="run the person detector on a recorded depth capture (PCD)")
+    _add_common(detect)
+    detect.add_argument("file", metavar="FILE.pcd")
+    detect.add_argument("--camera-height", type=float, default=None, metavar="M", help="camera height above the floor (default: from the config)")
+    detect.add_argument("--json", action="store_true", help="print one JSON object")
+    return parser
+
+
+def _config(args: argparse.Namespace) -> PfdConfig:
+    cfg = load_config(getattr(args, "config", None))
+    overrides: dict[str, dict] = {}
+    sim: dict[str, object] = {}
+    if getattr(args, "seed", None) is not None:
+        sim["seed"] = args.seed
+    if getattr(args, "render_stride", None) is not None:
+        sim["render_stride"] = args.render_stride
+    if sim:
+        overrides["sim"] = sim
+    if getattr(args, "algorithm", None):
+        overrides["algorithm"] = args.algorithm  # type: ignore[assignment]
+    return with_overrides(cfg, **overrides) if overrides else cfg
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    if args.config_command == "show":
+        sys.stdout.write(render_toml(_config(args), annotate=not args.bare))
+        return 0
+    load_config(args.file)
+    print(f"{args.file}: ok")
+    return 0
+
+
+def _print_result(result: object) -> None:
+    from pfd.evaluation.trials import TrialResult
+
+    assert isinstance(result, TrialResult)
+    print(
+        f"completion {result.completion_ratio * 100:.1f} %  loss-of-track {result.loss_of_track_events}  "
+        f"length ratio {result.length_ratio * 100:.1f} %  path error mean {result.path_error_mean_m * 100:.2f} cm "
+        f"max {result.path_error_max_m * 100:.2f} cm  collisions {result.collisions}  "
+        f"simulated {result.sim_time_s:.1f} s in {result.wall_time_s:.1f} s"
+    )
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from pfd.daemon.loop import ScaledClock
+    from pfd.daemon.service import run_service
+    from pfd.evaluation.trials import TrialRecorder, build_bench
+    from pfd.pipeline import FollowPipeline
+    from pfd.sim_drivers.course import load_course
+
+    if args.speed_up <= 0:
+        raise ConfigError("--speed-up", "", "must be positive")
+    cfg = _config(args)
+    course = load_course(args.course)
+    bench, devices = build_bench(course, cfg, cfg.sim.seed)
+    pipeline = FollowPipeline(cfg)
+    recorder = TrialRecorder(course, cfg, bench, pipeline, cfg.sim.seed)
+    asyncio.run(
+        run_service(devices, pipeline, cfg, ScaledClock(args.speed_up), before_tick=lambda t: bench.advance(t - bench.t), after_tick=recorder.record)
+    )
+    result = recorder.result()
+    _print_result(result)
+    if args.plot:
+        from pfd.evaluation.plots import plot_trial
+
+        print(f"plot: {plot_trial(course, result, args.plot, f'pfd sim: {cfg.algorithm} on {course.name}, seed {cfg.sim.seed}')}")
+    return 0
+
+
+def cmd_trial(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from pfd.evaluation.trials import format_table, report, run_trials
+    from pfd.sim_drivers.course import load_course
+
+    if args.trials < 1:
+        raise ConfigError("--trials", "", "must be at least 1")
+    cfg = _config(args)
+    course = load_course(args.course)
+    bar = tqdm(total=args.trials, unit="trial", desc=f"{cfg.algorithm} on {course.name}", disable=args.no_progress or None, file=sys.stderr)
+
+    def done(result: object) -> None:
+        bar.update(1)
+
+    results = run_trials(course, cfg, args.trials, cfg.sim.seed, jobs=max(1, args.jobs), on_result=done)
+    bar.close()
+    print(format_table(cfg.algorithm, course, results))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report(cfg.algorithm, course, results), indent=2) + "\n")
+        print(f"json: {args.json}")
+    if args.plot_dir:
+        from pfd.evaluation.plots import plot_trial
+
+        for r in results:
+            plot_trial(course, r, Path(args.plot_dir) / f"{course.name}-seed{r.seed}.png", f"{cfg.algorithm} on {course.name}, seed {r.seed}")
+        print(f"plots: {args.plot_dir}")
+    return 0
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    from pfd.perception.detector import detect_people, nearest_blob
+    from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
+
+    cfg = _config(args)
+    height = float(cfg.robot.camera_height if args.camera_height is None else args.camera_height)
+    frame = depth_frame_from_pcd(read_pcd(args.file))
+    people = detect_people(frame, height, cfg.detector)
+    blob = nearest_blob(frame, cfg.detector)
+    valid = int((frame.depth_m == frame.depth_m).sum())
+    doc = {
+        "file": args.file,
+        "size": [frame.intrinsics.width, frame.intrinsics.height],
+        "valid_pixels": valid,
+        "camera_height_m": height,
+        "people": [{"x": round(p.x, 3), "y": round(p.y, 3), "height": round(p.height, 3), "points": p.n_points} for p in people],
+        "nearest_blob": None if blob is None else blob.as_json(),
+    }
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    print(f"{args.file}: {doc['size'][0]}x{doc['size'][1]}, {valid} valid depth pixels")
+    print(f"full-body detector (camera at {height:.2f} m): {len(people)} standing people")
+    for p in people:
+        print(f"  person at x={p.x:.2f} m, y={p.y:.2f} m in Fk, {p.height:.2f} m tall, {p.n_points} points")
+    print("nearest blob: " + ("none" if blob is None else blob.describe()))
+    return 0
+
+
+COMMANDS = {"config": cmd_config, "sim": cmd_sim, "trial": cmd_trial, "detect": cmd_detect}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging(args.log_level, json=args.log_json)
+    try:
+        return COMMANDS[args.command](args)
+    except (ConfigError, DataFormatError) as exc:
+        print(f"pfd: error: {exc}", file=sys.stderr)
+        return 2
+    except PfdError as exc:
+        print(f"pfd: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

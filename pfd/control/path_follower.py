@@ -1,0 +1,240 @@
+"""Path follower: Morin-Samson path following without orientation control (equation 1).
+
+Kinematics and signs. The control point is P = Pm + R(theta_m) (l1, l2). With d the signed distance from P
+to the path, positive to the LEFT of the path direction, and theta_e = wrap(theta_m - theta_s) where
+theta_s is the path's tangent heading at the closest point (REP-103 angles), a unicycle (u1, u2) gives
+
+    d' = u1 sin(theta_e) + u2 (l1 cos(theta_e) - l2 sin(theta_e)).
+
+Choosing u2 so that d' = -k0 l1 u1 cos(theta_e) d gives
+
+    u2 = -u1 (sin(theta_e) + k0 l1 cos(theta_e) d) / (l1 cos(theta_e) - l2 sin(theta_e)),
+
+which for l2 = 0 is u2 = -u1 (tan(theta_e) / l1 + k0 d): d converges exponentially to 0 while u1 > 0
+and theta_e stays in (-pi/2, pi/2). The paper prints equation 1 as u2 = u1 (tan(theta_e) / l1 - k0 d); that
+is the same law with theta_e measured the other way (theta_s - theta_m) and d positive to the left
+(equivalently: d positive to the right and u2 positive clockwise). With l2 != 0 the law is singular where
+l1 cos(theta_e) = l2 sin(theta_e), i.e. at |theta_e + atan2(l2, l1)| = pi/2; the follower refuses control
+points for which that can happen before the recovery threshold theta_e,max.
+
+The law is proportional to u1, so slowing down (to keep the follow distance, to stop at the end of the
+buffer, or because of a saturated turn rate) scales u2 with it and leaves the path geometry unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from pfd.config import FollowerConfig, RobotConfig
+from pfd.errors import ConfigError
+from pfd.geometry import FloatArray, Pose2D, as_points, closest_point, wrap_angle
+
+Mode = Literal["idle", "follow", "recovery", "done"]
+
+_DONE_EPS = 0.01  # the buffer counts as used up when less than this remains ahead of P (m)
+_ALIGNED = math.radians(5.0)  # recovery drives at its target once the heading error to it is below this
+_DUPLICATE = 1e-9  # consecutive buffer points closer than this are dropped (no heading) (m)
+
+
+@dataclass(frozen=True)
+class FollowerCommand:
+    """One control step: the body twist and the state it was computed from."""
+
+    v: float  # m/s
+    omega: float  # rad/s
+    mode: Mode
+    d: float  # signed distance of P to the path, positive to the left (m)
+    theta_e: float  # theta_m - theta_s (rad)
+    remaining: float  # buffer length ahead of P's closest point (m)
+
+
+def morin_samson(u1: float, d: float, theta_e: float, k0: float, l1: float, l2: float = 0.0) -> float:
+    """Angular speed u2 of the path-following law (equation 1 in this module's sign convention)."""
+    c, s = math.cos(theta_e), math.sin(theta_e)
+    return -u1 * (s + k0 * l1 * c * d) / (l1 * c - l2 * s)
+
+
+def clamp_twist(v: float, omega: float, max_v: float, max_omega: float) -> tuple[float, float]:
+    """Scale (v, omega) together into the limits, so the commanded curvature omega / v is preserved."""
+    scale = 1.0
+    if abs(v) > max_v:
+        scale = max_v / abs(v)
+    if abs(omega) * scale > max_omega:
+        scale = max_omega / abs(omega)
+    return v * scale, omega * scale
+
+
+class _Projection(NamedTuple):
+    s: float  # arc length of P's projection (below 0 before the start, above the length past the end)
+    d: float
+    theta_s: float
+
+
+class PathFollower:
+    """Follows the buffered path with the control point P, keeping the follow distance to the person.
+
+    Modes: ``idle`` (fewer than two buffered points), ``follow`` (equation 1), ``recovery`` (|theta_e| went
+    over theta_e,max: stop, turn in place toward the last buffered point, then drive straight at it; normal
+    following resumes once |theta_e| is back under theta_e,max with P within ``recovery_tolerance`` of the
+    path) and ``done`` (the buffer is used up; following resumes when new points arrive).
+
+    Progress along the buffer is tracked: the closest point is searched only from ``lookback_m`` behind to
+    ``lookahead_m`` ahead of the previous one, so a path that crosses itself is followed in order. The path
+    is extended along its end tangents, so a robot behind the start (or past the end) gets a lateral
+    error to the extended line and a negative (or beyond-the-end) arc length rather than a jump.
+    """
+
+    def __init__(self, cfg: FollowerConfig, robot: RobotConfig) -> None:
+        if abs(math.atan2(cfg.l2, cfg.l1)) >= math.pi / 2.0 - cfg.theta_e_max:
+            reason = "atan2(l2, l1) must stay below 90 deg - theta_e_max_deg, where equation 1 is singular"
+            raise ConfigError("<config>", "follower.l2", reason)
+        self._cfg = cfg
+        self._robot = robot
+        self.replace(np.zeros((0, 2)))
+
+    # --- The buffer ------------------------------------------------------------------------
+
+    @property
+    def path(self) -> FloatArray:
+        """The buffered path, (N, 2)."""
+        return self._points.copy()
+
+    @property
+    def length(self) -> float:
+        """Length of the buffered path (m)."""
+        return float(self._cum[-1]) if len(self._cum) else 0.0
+
+    def extend(self, points: ArrayLike) -> None:
+        """Append points (F0) to the end of the buffer."""
+        new = as_points(points)
+        if not np.all(np.isfinite(new)):
+            raise ValueError("path points must be finite")
+        joined = np.vstack([self._points[-1:], new])
+        steps = np.hypot(*np.diff(joined, axis=0).T)
+        keep = steps > _DUPLICATE  # a repeated point has no heading
+        if not len(self._points) and len(new):
+            keep = np.concatenate([[True], keep])
+            steps = np.concatenate([[0.0], steps])
+        if not keep.any():
+            return
+        base = self._cum[-1] if len(self._cum) else 0.0
+        self._points = np.vstack([self._points, new[keep]])
+        self._cum = np.concatenate([self._cum, base + np.cumsum(steps[keep])])
+
+    def replace(self, points: ArrayLike) -> None:
+        """Replace the buffer (a new plan); progress restarts at its beginning."""
+        self._points = np.zeros((0, 2))
+        self._cum = np.zeros(0)
+        self._s = 0.0
+        self._recovering = False
+        self._driving = False
+        self._last_t: float | None = None
+        self.extend(points)
+
+    # --- Geometry ---------------------------------------------------------------------------
+
+    def control_point(self, pose: Pose2D) -> FloatArray:
+        """P = Pm + R(theta_m) (l1, l2) in F0."""
+        return pose.apply([self._cfg.l1, self._cfg.l2])
+
+    def remaining_length(self, pose: Pose2D) -> float:
+        """Buffer length ahead of the closest point of P (the buffer part of the distance to the person)."""
+        if len(self._points) < 2:
+            return 0.0
+        return max(0.0, self.length - self._project(self.control_point(pose), to_end=self._recovering).s)
+
+    def _project(self, p: FloatArray, to_end: bool) -> _Projection:
+        cfg = self._cfg
+        cum, pts = self._cum, self._points
+        n_seg = len(pts) - 1
+        here = min(max(self._s, 0.0), self.length)
+        hi = self.length if to_end else here + cfg.lookahead_m
+        first = int(np.clip(np.searchsorted(cum, here - cfg.lookback_m, side="right") - 1, 0, n_seg - 1))
+        last = int(np.clip(np.searchsorted(cum, hi, side="right"), first, n_seg - 1))
+        cp = closest_point(pts[first : last + 2], p)
+        seg = first + cp.segment
+        a, b = pts[seg], pts[seg + 1]
+        seg_len = float(cum[seg + 1] - cum[seg])
+        tangent = (b - a) / seg_len
+        rel = p - a
+        along = float(rel @ tangent)
+        lateral = float(tangent[0] * rel[1] - tangent[1] * rel[0])
+        theta_s = math.atan2(tangent[1], tangent[0])
+        if seg == 0 and along < 0.0:
+            return _Projection(along, lateral, theta_s)
+        if seg == n_seg - 1 and along > seg_len:
+            return _Projection(self.length + along - seg_len, lateral, theta_s)
+        return _Projection(float(cum[seg]) + min(max(along, 0.0), seg_len), cp.signed_distance, theta_s)
+
+    # --- Control ----------------------------------------------------------------------------
+
+    def step(self, t: float, pose: Pose2D, distance_to_target: float | None) -> FollowerCommand:
+        """The twist for the robot at ``pose`` (F0) at time ``t``.
+
+        ``distance_to_target`` is the path distance from the robot to the person (the remaining buffer, see
+        :meth:`remaining_length`, plus the straight distance from the buffer's end to the person's
+        estimate), or None when unknown, in which case only the end of the buffer limits the speed.
+        """
+        dt = t - self._last_t if self._last_t is not None and t > self._last_t else None
+        self._last_t = t
+        if len(self._points) < 2:
+            return FollowerCommand(0.0, 0.0, "idle", 0.0, 0.0, 0.0)
+        cfg = self._cfg
+        p = self.control_point(pose)
+        proj = self._project(p, to_end=self._recovering)
+        self._s = proj.s
+        theta_e = float(wrap_angle(pose.theta - proj.theta_s))
+        remaining = max(0.0, self.length - proj.s)
+        v_max = cfg.u1
+        if distance_to_target is not None:
+            v_max = min(v_max, self._approach(distance_to_target - cfg.follow_distance, dt))
+
+        if self._recovering and abs(theta_e) < cfg.theta_e_max and abs(proj.d) <= cfg.recovery_tolerance:
+            self._recovering = False
+        if self._recovering:
+            return self._recover(pose, p, v_max, dt, proj.d, theta_e, remaining)
+        if remaining <= _DONE_EPS:
+            return FollowerCommand(0.0, 0.0, "done", proj.d, theta_e, remaining)
+        if abs(theta_e) > cfg.theta_e_max:
+            self._recovering, self._driving = True, False
+            return self._recover(pose, p, v_max, dt, proj.d, theta_e, remaining)
+
+        u1 = min(v_max, self._approach(remaining, dt))
+        u2 = morin_samson(u1, proj.d, theta_e, cfg.k0, cfg.l1, cfg.l2)
+        v, omega = clamp_twist(u1, u2, self._robot.max_v, self._robot.max_omega)
+        return FollowerCommand(v, omega, "follow", proj.d, theta_e, remaining)
+
+    def _recover(
+        self, pose: Pose2D, p: FloatArray, v_max: float, dt: float | None, d: float, theta_e: float, remaining: float
+    ) -> FollowerCommand:
+        """Turn in place toward the last buffered point, then drive straight at it."""
+        cfg = self._cfg
+        target = self._points[-1]
+        heading = np.array([math.cos(pose.theta), math.sin(pose.theta)])
+        to_target = target - pose.position
+        alpha = float(wrap_angle(math.atan2(to_target[1], to_target[0]) - pose.theta))
+        if not self._driving and abs(alpha) <= _ALIGNED:
+            self._driving = True
+        elif self._driving and abs(alpha) > cfg.theta_e_max:
+            self._driving = False
+        to_go = float((target - p) @ heading) if self._driving else float(np.hypot(*(target - p)))
+        if to_go <= cfg.recovery_tolerance:
+            self._recovering = False
+            self._s = self.length
+            return FollowerCommand(0.0, 0.0, "done", d, theta_e, 0.0)
+        # The linearised heading gain of equation 1 (u1 / l1) turns the robot toward the target.
+        omega = cfg.u1 / cfg.l1 * alpha
+        v = min(v_max, self._approach(to_go, dt)) if self._driving else 0.0
+        v, omega = clamp_twist(v, omega, self._robot.max_v, self._robot.max_omega)
+        return FollowerCommand(v, omega, "recovery", d, theta_e, remaining)
+
+    def _approach(self, gap: float, dt: float | None) -> float:
+        """Speed from which the follower can stop within ``gap`` at ``decel`` (and within one step)."""
+        gap = max(0.0, gap)
+        v = math.sqrt(2.0 * self._cfg.decel * gap)
+        return min(v, gap / dt) if dt else v

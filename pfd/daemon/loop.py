@@ -1,0 +1,173 @@
+"""The fixed-rate control loop: read the latest readings, run one pipeline tick, send the commands.
+
+The loop owns timing only. It never blocks on a device (drivers keep their latest reading) and it never
+sleeps inside a tick. Ticks are scheduled on absolute deadlines so that lateness does not accumulate;
+a tick that starts after its deadline is an overrun, counted with its lateness.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from pfd.drivers.interfaces import DepthCamera, LaserScanner, MobileBase, PanUnit
+from pfd.log import get_logger
+from pfd.pipeline import FollowPipeline, TickInputs, TickOutputs
+
+log = get_logger("loop")
+
+
+@dataclass
+class Devices:
+    """The four devices the daemon drives, real or simulated."""
+
+    pan: PanUnit
+    laser: LaserScanner
+    camera: DepthCamera
+    base: MobileBase
+
+    def all(self) -> tuple[PanUnit, LaserScanner, DepthCamera, MobileBase]:
+        return (self.pan, self.laser, self.camera, self.base)
+
+
+def read_inputs(devices: Devices, t: float) -> TickInputs:
+    """The newest reading of each device, as the pipeline sees them at time ``t``."""
+    return TickInputs(
+        t=t,
+        odometry=devices.base.odometry(),
+        pan=devices.pan.state(),
+        scan=devices.laser.latest(),
+        frame=devices.camera.latest(),
+        base=devices.base.status(),
+    )
+
+
+def send_outputs(devices: Devices, out: TickOutputs) -> None:
+    """Send one tick's commands."""
+    devices.base.command(out.v, out.omega)
+    devices.pan.command_rate(out.pan_rate)
+
+
+def stop_motion(devices: Devices) -> None:
+    """Zero the base and the pan rate (used on shutdown and on faults)."""
+    devices.base.command(0.0, 0.0)
+    devices.pan.command_rate(0.0)
+
+
+class Clock(Protocol):
+    """Where the loop gets its time: the host's monotonic clock, or a (scaled) simulated one."""
+
+    def now(self) -> float: ...
+
+    async def sleep_until(self, t: float) -> None: ...
+
+
+class MonotonicClock:
+    """The host's monotonic clock."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    async def sleep_until(self, t: float) -> None:
+        await asyncio.sleep(max(0.0, t - time.monotonic()))
+
+
+class ScaledClock:
+    """Simulated time running ``speed_up`` times faster than the host's monotonic clock, from 0."""
+
+    def __init__(self, speed_up: float = 1.0) -> None:
+        if speed_up <= 0:
+            raise ValueError("speed_up must be positive")
+        self.speed_up = speed_up
+        self._origin = time.monotonic()
+
+    def now(self) -> float:
+        return (time.monotonic() - self._origin) * self.speed_up
+
+    async def sleep_until(self, t: float) -> None:
+        await asyncio.sleep(max(0.0, (t - self.now()) / self.speed_up))
+
+
+OVERRUN_TOLERANCE = 0.25  # a tick starting later than this fraction of a period is an overrun
+
+
+@dataclass
+class LoopStats:
+    """Timing of the loop: lateness in loop-clock seconds, tick durations in host seconds."""
+
+    ticks: int = 0
+    overruns: int = 0
+    max_lateness: float = 0.0
+    total_lateness: float = 0.0
+    tick_durations: list[float] = field(default_factory=list)
+
+    def record(self, lateness: float, duration: float, period: float) -> None:
+        self.ticks += 1
+        self.tick_durations.append(duration)
+        self.max_lateness = max(self.max_lateness, lateness)
+        if lateness > OVERRUN_TOLERANCE * period:
+            self.overruns += 1
+            self.total_lateness += lateness
+
+
+TickHook = Callable[[float], None]
+OutputHook = Callable[[TickOutputs], bool]
+
+
+class ControlLoop:
+    """Runs the pipeline at a fixed rate until stopped.
+
+    ``before_tick(t)`` runs first in each tick (the simulated bench advances its world there);
+    ``after_tick(outputs)`` runs last and returns False to end the loop (a finished trial).
+    """
+
+    def __init__(
+        self,
+        devices: Devices,
+        pipeline: FollowPipeline,
+        rate_hz: float,
+        clock: Clock | None = None,
+        before_tick: TickHook | None = None,
+        after_tick: OutputHook | None = None,
+    ) -> None:
+        self.devices = devices
+        self.pipeline = pipeline
+        self.period = 1.0 / rate_hz
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.before_tick = before_tick
+        self.after_tick = after_tick
+        self.stats = LoopStats()
+        self.last: TickOutputs | None = None
+
+    def tick(self, t: float) -> TickOutputs:
+        """One tick at loop time ``t``: the same code whatever drives the loop."""
+        if self.before_tick is not None:
+            self.before_tick(t)
+        out = self.pipeline.step(read_inputs(self.devices, t))
+        send_outputs(self.devices, out)
+        self.last = out
+        return out
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Tick on absolute deadlines until ``stop`` is set or ``after_tick`` says the job is done."""
+        deadline = self.clock.now()
+        while not stop.is_set():
+            await self.clock.sleep_until(deadline)
+            if stop.is_set():
+                break
+            now = self.clock.now()
+            lateness = max(0.0, now - deadline)
+            started = time.perf_counter()
+            out = self.tick(now)
+            self.stats.record(lateness, time.perf_counter() - started, self.period)
+            if lateness > self.period:
+                log.warning("loop overrun", lateness_s=round(lateness, 4), tick=self.stats.ticks)
+            if self.after_tick is not None and not self.after_tick(out):
+                break
+            deadline += self.period
+            behind = self.clock.now() - deadline
+            if behind > self.period:  # skip missed ticks instead of bursting to catch up
+                deadline += self.period * int(behind / self.period)

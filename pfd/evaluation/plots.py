@@ -1,0 +1,54 @@
+"""Trial plots in the style of the paper's Figure 3: map, obstacles, person path and robot path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: trials run on robots and CI machines without a display
+
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from pfd.sim_drivers.course import Course  # noqa: E402
+
+from pfd.evaluation.trials import TrialResult  # noqa: E402
+
+
+def plot_trial(course: Course, result: TrialResult, path: str | Path, title: str = "") -> Path:
+    """Save one trial's plot as PNG (or any format matplotlib infers from the suffix)."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(9, 6), dpi=110)
+    for wall in course.walls:
+        for fp in wall.footprints():
+            ax.add_patch(Polygon(fp, closed=True, facecolor="0.35", edgecolor="0.2", lw=0.5))
+    for ob in course.obstacles:
+        ax.add_patch(Polygon(ob.polygon, closed=True, facecolor="#e6a23c", edgecolor="#8a5a12", alpha=0.8))
+        cx, cy = ob.polygon.mean(axis=0)
+        ax.text(cx, cy, f"{ob.height:.2f} m", ha="center", va="center", fontsize=6)
+    g = course.person.path
+    ax.plot(g[:, 0], g[:, 1], "--", color="0.5", lw=1.0, label="marked ground path")
+    ax.plot(result.person_path[:, 0], result.person_path[:, 1], color="#2e7d32", lw=1.6, label="person")
+    ax.plot(result.robot_path[:, 0], result.robot_path[:, 1], color="#1565c0", lw=1.6, label="robot (Pm)")
+    ax.plot(*result.robot_path[0], "o", color="#1565c0")
+    ax.plot(*result.robot_path[-1], "s", color="#1565c0")
+    for b in course.bystanders:
+        ax.plot(b.path[:, 0], b.path[:, 1], ":", color="#8e24aa", lw=1.0, label="bystander path")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.grid(True, lw=0.3)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    metrics = (
+        f"completion {result.completion_ratio * 100:.1f} %, length ratio {result.length_ratio * 100:.1f} %, "
+        f"path error mean {result.path_error_mean_m * 100:.1f} cm / max {result.path_error_max_m * 100:.1f} cm, "
+        f"loss-of-track {result.loss_of_track_events}, collisions {result.collisions}"
+    )
+    ax.set_title((title + "\n" if title else "") + metrics, fontsize=8)
+    ax.legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out

@@ -1,0 +1,209 @@
+"""Headless trials on the simulated clock, and the ground-truth record shared with `pfd sim`.
+
+A trial is the daemon's own tick (``ControlLoop.tick``: read the twins, run the pipeline, send the
+commands) driven by a simulated clock as fast as the machine allows, with the world stepped between
+ticks. The same :class:`TrialRecorder` records ground truth for `pfd sim`, which runs the real asyncio
+loop in scaled real time, so both report the same metrics.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from pfd.config import PfdConfig
+from pfd.daemon.loop import ControlLoop, Devices
+from pfd.evaluation.metrics import Summary, completion_ratio, decimate_path, length_ratio, path_errors
+from pfd.geometry import FloatArray
+from pfd.pipeline import FollowPipeline, TickOutputs
+from pfd.sim_drivers.course import Course
+from pfd.sim_drivers.twins import SimBench
+from pfd.sim_drivers.world import World
+
+METRICS = (
+    "completion_ratio",
+    "loss_of_track_events",
+    "length_ratio",
+    "path_error_mean_m",
+    "path_error_max_m",
+    "collisions",
+    "sim_time_s",
+    "wall_time_s",
+)
+
+STANDSTILL_V = 1e-3  # m/s: slower than this the robot counts as stopped
+
+
+@dataclass
+class TrialResult:
+    """One trial's metrics (the JSON fields) and the paths they were computed from."""
+
+    seed: int
+    completion_ratio: float
+    loss_of_track_events: int
+    length_ratio: float
+    path_error_mean_m: float
+    path_error_max_m: float
+    collisions: int
+    sim_time_s: float
+    wall_time_s: float
+    robot_path: FloatArray = field(repr=False)
+    person_path: FloatArray = field(repr=False)
+    errors: FloatArray = field(repr=False)
+
+    def as_json(self) -> dict[str, float | int]:
+        d = asdict(self)
+        return {k: d[k] for k in ("seed", *METRICS)}
+
+
+def build_bench(course: Course, cfg: PfdConfig, seed: int, render_stride: int | None = None) -> tuple[SimBench, Devices]:
+    """A seeded world with its four twins."""
+    bench = SimBench(World(course, cfg, seed), cfg, render_stride)
+    return bench, Devices(pan=bench.pan, laser=bench.laser, camera=bench.camera, base=bench.base)
+
+
+class TrialRecorder:
+    """Ground truth of a run, its end condition and its metrics."""
+
+    def __init__(self, course: Course, cfg: PfdConfig, bench: SimBench, pipeline: FollowPipeline, seed: int) -> None:
+        self.course, self.cfg, self.bench, self.pipeline, self.seed = course, cfg, bench, pipeline, seed
+        self._robot: list[tuple[float, float]] = []
+        self._person: list[tuple[float, float]] = []
+        self._still_since: float | None = None
+        self._wall_start = time.perf_counter()
+
+    def record(self, out: TickOutputs) -> bool:
+        """Record the truth after a tick; False once the run is over."""
+        world = self.bench.world
+        pose = world.robot_pose
+        self._robot.append((pose.x, pose.y))
+        self._person.append(tuple(world.person_position))  # type: ignore[arg-type]
+        if world.t >= self.cfg.sim.max_time_s:
+            return False
+        if world.person_finished and abs(world.robot_twist.v) < STANDSTILL_V and abs(out.v) < STANDSTILL_V:
+            self._still_since = world.t if self._still_since is None else self._still_since
+            return world.t - self._still_since < self.cfg.sim.settle_s
+        self._still_since = None
+        return True
+
+    def result(self) -> TrialResult:
+        world = self.bench.world
+        robot = decimate_path(np.array(self._robot).reshape(-1, 2))
+        person = decimate_path(np.array(self._person).reshape(-1, 2))
+        ground = self.course.person.path
+        errors = path_errors(robot, ground)
+        return TrialResult(
+            seed=self.seed,
+            completion_ratio=completion_ratio(ground, robot[-1], float(self.cfg.follower.follow_distance)),
+            loss_of_track_events=int(self.pipeline.tracker.loss_events),
+            length_ratio=length_ratio(robot, person),
+            path_error_mean_m=float(errors.mean()) if len(errors) else 0.0,
+            path_error_max_m=float(errors.max()) if len(errors) else 0.0,
+            collisions=int(world.collisions),
+            sim_time_s=float(world.t),
+            wall_time_s=time.perf_counter() - self._wall_start,
+            robot_path=robot,
+            person_path=person,
+            errors=errors,
+        )
+
+
+def run_trial(
+    course: Course,
+    cfg: PfdConfig,
+    seed: int,
+    render_stride: int | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> TrialResult:
+    """Run one headless trial on the simulated clock and return its metrics."""
+    bench, devices = build_bench(course, cfg, seed, render_stride)
+    pipeline = FollowPipeline(cfg)
+    recorder = TrialRecorder(course, cfg, bench, pipeline, seed)
+    loop = ControlLoop(devices, pipeline, cfg.loop.rate_hz, before_tick=lambda t: bench.advance(t - bench.t))
+    devices.pan.home()
+    period = 1.0 / cfg.loop.rate_hz
+    k = 0
+    while True:
+        out = loop.tick(k * period)
+        if not recorder.record(out):
+            break
+        k += 1
+        if progress is not None and k % int(cfg.loop.rate_hz) == 0:
+            progress(bench.t)
+    return recorder.result()
+
+
+def _run_one(args: tuple[Course, PfdConfig, int, int | None]) -> TrialResult:
+    return run_trial(*args)
+
+
+def run_trials(
+    course: Course,
+    cfg: PfdConfig,
+    trials: int,
+    seed: int,
+    render_stride: int | None = None,
+    jobs: int = 1,
+    on_result: Callable[[TrialResult], None] | None = None,
+) -> list[TrialResult]:
+    """Run ``trials`` trials with seeds seed, seed+1, ...; in ``jobs`` processes when jobs > 1."""
+    args = [(course, cfg, seed + i, render_stride) for i in range(trials)]
+    results: list[TrialResult] = []
+    if jobs <= 1:
+        for a in args:
+            results.append(_run_one(a))
+            if on_result:
+                on_result(results[-1])
+        return results
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        for r in pool.map(_run_one, args):
+            results.append(r)
+            if on_result:
+                on_result(r)
+    return results
+
+
+def summarize(results: list[TrialResult]) -> dict[str, dict[str, float]]:
+    """The paper's columns (average, max, min, standard deviation) for every metric."""
+    summary = {m: Summary.of([getattr(r, m) for r in results]).as_dict() for m in METRICS}
+    pooled = np.concatenate([r.errors for r in results]) if results else np.zeros(0)
+    summary["path_error_m"] = Summary.of(pooled).as_dict() if len(pooled) else Summary.of([]).as_dict()
+    return summary
+
+
+def report(algorithm: str, course: Course, results: list[TrialResult]) -> dict[str, object]:
+    """The JSON document of a set of trials."""
+    return {
+        "algorithm": algorithm,
+        "course": course.name,
+        "trials": [r.as_json() for r in results],
+        "summary": summarize(results),
+    }
+
+
+def format_table(algorithm: str, course: Course, results: list[TrialResult]) -> str:
+    """The paper's Table I layout: one row per metric, average / max / min / standard deviation."""
+    s = summarize(results)
+    rows = [
+        ("Path-completion success ratio [%]", "completion_ratio", 100.0),
+        ("Number of loss-of-track events per trial", "loss_of_track_events", 1.0),
+        ("Robot path length to person path length ratio [%]", "length_ratio", 100.0),
+        ("Path error, all 1 cm samples [cm]", "path_error_m", 100.0),
+        ("Path error, mean per trial [cm]", "path_error_mean_m", 100.0),
+        ("Path error, max per trial [cm]", "path_error_max_m", 100.0),
+        ("Collisions per trial", "collisions", 1.0),
+    ]
+    width = max(len(r[0]) for r in rows)
+    head = f"{algorithm} on {course.name}, {len(results)} trials"
+    lines = [head, f"{'':<{width}}  {'Average':>9} {'Max':>9} {'Min':>9} {'Std dev':>9}"]
+    for label, key, scale in rows:
+        v = s[key]
+        lines.append(f"{label:<{width}}  " + " ".join(f"{v[c] * scale:>9.2f}" for c in ("mean", "max", "min", "std")))
+    sim = sum(r.sim_time_s for r in results)
+    wall = sum(r.wall_time_s for r in results)
+    lines.append(f"simulated {sim:.0f} s in {wall:.1f} s of trial time ({sim / wall if wall else 0:.1f}x real time)")
+    return "\n".join(lines)

@@ -1,0 +1,417 @@
+"""Depth-only person detection: level the depth image with the known mount, grid it on the floor, keep
+person-sized clusters, and locate each person by the head.
+
+The camera's height and tilt are known from the mount, so the floor needs no fitting: a point's height is
+``up . p + h`` with ``up = (0, -cos(tilt), -sin(tilt))`` in the optical frame (x right, y down, z forward).
+Points between the floor band and the ceiling band are binned on a ground-plane grid, connected cells
+form clusters, and a cluster counts as a person by its height, footprint and point count. A cluster cut by
+the top or a side edge of the view is not judged at all: its true height or width is unknown, and walls
+taller or wider than the view would otherwise pass. The position is taken from the head, because
+obstacles lower than the camera hide the legs while the head stays in view.
+Everything is vectorised over pixels; Python loops only run over the few candidate clusters.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from pfd.config import DetectorConfig
+from pfd.drivers.interfaces import DepthFrame
+
+FloatArray = NDArray[np.float64]
+
+HEAD_SEPARATION = 0.3
+"""Two heads of one merged cluster are at least this far apart on the floor (m), as in PCL's sub-clustering."""
+
+HEAD_DIP = 0.15
+"""Two height-map maxima are separate heads only if every path between them dips this much below the lower (m).
+
+Without the dip a flat-topped wall or a cylinder-like torso would be cut into several "people"."""
+
+MIN_VISIBLE_SPAN = 0.4
+"""A person's points span at least this much height (m): a person stands on the floor, and even behind a
+counter or with the legs out of view more than this shows. Small things on shelves and tables do not."""
+
+SIDE_MARGIN = 0.01
+"""A cluster this close to a side edge of the view (fraction of the width) runs off it: registration leaves
+the edge ragged by a few pixels."""
+
+MAX_BODY_RADIUS = 0.3
+"""Largest radius (m) credited when moving from the seen surface of the head to its axis."""
+
+SCORE_AREA = 0.25
+"""Visible body area (m^2) whose worth of points gives a full point-count score."""
+
+_CLUSTER_STRUCTURE = np.ones((3, 3), dtype=bool)  # 8-connectivity on the ground grid
+_BLOB_STRUCTURE = np.ones((3, 3, 3), dtype=bool)  # 26-connectivity in the voxel grid
+
+
+@dataclass(frozen=True, eq=False)
+class PersonDetection:
+    """A detected person.
+
+    ``(x, y)`` is the ground position in the Kinect frame Fk (REP-103: x forward, y left), ``height`` the
+    top of the person above the floor, ``head`` the head centroid in the camera optical frame, ``bbox``
+    the half-open image box (row0, col0, row1, col1) in full-resolution pixels.
+    """
+
+    x: float
+    y: float
+    height: float
+    head: FloatArray
+    n_points: int
+    score: float
+    bbox: tuple[int, int, int, int]
+
+    @property
+    def range(self) -> float:
+        return math.hypot(self.x, self.y)
+
+    @property
+    def bearing(self) -> float:
+        """Bearing in Fk (positive to the left)."""
+        return math.atan2(self.y, self.x)
+
+
+@dataclass(frozen=True)
+class BlobBox:
+    """The region :func:`nearest_blob` searches, in the camera optical frame (x right, y down, z forward).
+
+    ``min_points`` is counted at full resolution and scaled down with the detector's stride.
+    """
+
+    half_width: float = 0.6
+    y_min: float = -1.0
+    y_max: float = 1.0
+    z_min: float = 0.3
+    z_max: float = 2.0
+    min_points: int = 1000
+
+
+@dataclass(frozen=True, eq=False)
+class Blob:
+    """The nearest blob: centroid ground position ``(x, y)`` and ``bearing`` in Fk, centroid in the optical frame."""
+
+    x: float
+    y: float
+    bearing: float
+    centroid: FloatArray
+    depth: float
+    n_points: int
+    bbox: tuple[int, int, int, int]
+
+    def as_json(self) -> dict[str, object]:
+        """Plain data for reports (metres, degrees)."""
+        return {
+            "x": round(self.x, 3),
+            "y": round(self.y, 3),
+            "bearing_deg": round(math.degrees(self.bearing), 2),
+            "depth": round(self.depth, 3),
+            "centroid": [round(float(v), 3) for v in self.centroid],
+            "points": self.n_points,
+            "bbox": list(self.bbox),
+        }
+
+    def describe(self) -> str:
+        """One line for people: where the blob is and how big."""
+        side = "left" if self.bearing > 0 else "right"
+        return (
+            f"x={self.x:.2f} m, y={self.y:.2f} m in Fk, bearing {math.degrees(self.bearing):+.1f} deg ({side}), "
+            f"median depth {self.depth:.2f} m, {self.n_points} points"
+        )
+
+
+@dataclass(frozen=True)
+class _Levelled:
+    """Per-pixel geometry of the subsampled image (float32, shape of the subsampled image)."""
+
+    valid: NDArray[np.bool_]
+    x: NDArray[np.float32]  # optical x
+    y: NDArray[np.float32]  # optical y
+    z: NDArray[np.float32]  # optical z (depth)
+    height: NDArray[np.float32]  # above the floor
+    forward: NDArray[np.float32]  # Fk x
+    left: NDArray[np.float32]  # Fk y
+    focal_area: float  # fx * fy of the subsampled image: pixels per m^2 at 1 m
+
+
+def _level(frame: DepthFrame, stride: int, camera_height: float, tilt: float, max_range: float) -> _Levelled:
+    """Back-project every stride-th pixel and express it in floor coordinates; invalid pixels get depth 0."""
+    depth = np.asarray(frame.depth_m, dtype=np.float32)[::stride, ::stride]
+    intr = frame.intrinsics.scaled(stride)
+    rows, cols = depth.shape
+    valid = (depth > 0) & (depth <= max_range)
+    z = np.where(valid, depth, np.float32(0))
+    xf = ((np.arange(cols) + intr.pixel_offset - intr.cx) / intr.fx).astype(np.float32)
+    yf = ((np.arange(rows) + intr.pixel_offset - intr.cy) / intr.fy).astype(np.float32)
+    x = xf[None, :] * z
+    y = yf[:, None] * z
+    c, s = math.cos(tilt), math.sin(tilt)
+    height = camera_height - c * y - s * z
+    forward = c * z - s * y
+    return _Levelled(valid, x, y, z, height, forward, -x, intr.fx * intr.fy)
+
+
+def _bbox(flat: NDArray[np.intp], cols: int, stride: int, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
+    """Half-open full-resolution box around flat indices of the subsampled image."""
+    r, c = np.divmod(flat, cols)
+    return (
+        int(r.min()) * stride,
+        int(c.min()) * stride,
+        min(int(r.max()) * stride + stride, shape[0]),
+        min(int(c.max()) * stride + stride, shape[1]),
+    )
+
+
+def _major_extent(forward: NDArray[np.float32], left: NDArray[np.float32]) -> float:
+    """Extent of a footprint along its principal axis (m): orientation-free, unlike a bounding box."""
+    if len(forward) < 2:
+        return 0.0
+    pts = np.column_stack([forward, left]).astype(np.float64)
+    pts -= pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(pts.T @ pts)
+    proj = pts @ vecs[:, -1]
+    return float(proj.max() - proj.min())
+
+
+def _heads(hmap: NDArray[np.float32], cell: float, min_height: float) -> list[tuple[int, int]]:
+    """Grid cells of the separate heads in one cluster's height map (-inf outside the cluster).
+
+    Candidates are local maxima at least HEAD_SEPARATION apart; a lower candidate joins a higher one when
+    both stay connected above (its height - HEAD_DIP), i.e. there is no neck-and-shoulders dip between them.
+    """
+    radius = max(1, int(round(HEAD_SEPARATION / cell)))
+    local_max = ndimage.maximum_filter(hmap, size=2 * radius + 1, mode="constant", cval=-np.inf)
+    ci, cj = np.nonzero((hmap == local_max) & (hmap >= min_height))
+    order = np.argsort(-hmap[ci, cj], kind="stable")
+    ci, cj = ci[order], cj[order]
+    alive = np.ones(len(ci), dtype=bool)
+    peaks: list[tuple[int, int]] = []
+    for k in range(len(ci)):
+        if not alive[k]:
+            continue
+        peaks.append((int(ci[k]), int(cj[k])))
+        alive &= (ci - ci[k]) ** 2 + (cj - cj[k]) ** 2 >= radius * radius
+    heads = peaks[:1]
+    quantum = 0.02  # connectivity labellings are shared between candidates of nearly equal height
+    labellings: dict[int, NDArray[np.int32]] = {}
+    for p in peaks[1:]:
+        key = int(math.floor((float(hmap[p]) - HEAD_DIP) / quantum))
+        if key not in labellings:
+            labellings[key] = ndimage.label(hmap >= key * quantum, structure=_CLUSTER_STRUCTURE)[0]
+        lab = labellings[key]
+        if all(lab[p] != lab[h] for h in heads):
+            heads.append(p)
+    return heads
+
+
+@dataclass(frozen=True)
+class _Kept:
+    """The points kept for clustering: flat pixel indices into the subsampled image and their floor coordinates."""
+
+    pixels: NDArray[np.intp]
+    height: NDArray[np.float32]
+    forward: NDArray[np.float32]
+    left: NDArray[np.float32]
+    sides: tuple[int, int]  # first and last column of the subsampled image that hold any depth
+
+
+def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, tilt: float = 0.0) -> list[PersonDetection]:
+    """People in a depth frame, nearest first.
+
+    ``camera_height`` is the optical centre above the floor (m) and ``tilt`` the camera's pitch, positive
+    looking down (rad). Invalid depth (NaN, 0, negative, inf) is ignored; the result may be empty.
+    """
+    stride = cfg.stride
+    cell = cfg.cell
+    lev = _level(frame, stride, camera_height, tilt, cfg.max_range)
+    n_fwd = int(math.ceil(cfg.max_range / cell))
+    n_left = 2 * n_fwd
+    half = n_fwd * cell
+    keep = (
+        lev.valid
+        & (lev.height >= cfg.min_point_height)
+        & (lev.height <= cfg.max_point_height)
+        & (lev.forward >= 0)
+        & (lev.forward < half)
+        & (np.abs(lev.left) < half)
+    )
+    flat = np.flatnonzero(keep)
+    if len(flat) == 0:
+        return []
+    # The side edges of the view are the outermost columns holding any depth: registered Kinect v1 images
+    # have invalid bands at their sides. (The floor spans every column, so this stays at the true edge
+    # otherwise. The top edge stays row 0: above people there is often nothing in range.)
+    has_depth = lev.valid.any(axis=0)
+    sides = (int(np.argmax(has_depth)), len(has_depth) - 1 - int(np.argmax(has_depth[::-1])))
+    kept = _Kept(flat, lev.height.ravel()[flat], lev.forward.ravel()[flat], lev.left.ravel()[flat], sides)
+    ix = np.minimum((kept.forward / cell).astype(np.intp), n_fwd - 1)
+    iy = np.clip(((kept.left + half) / cell).astype(np.intp), 0, n_left - 1)
+    cells = ix * n_left + iy
+
+    counts = np.bincount(cells, minlength=n_fwd * n_left)
+    hmax = np.full(n_fwd * n_left, -np.inf, dtype=np.float32)
+    np.maximum.at(hmax, cells, kept.height)
+    labels, n = ndimage.label(counts.reshape(n_fwd, n_left) > 0, structure=_CLUSTER_STRUCTURE)
+    lab_flat = labels.ravel()
+    comp_points = np.bincount(lab_flat, weights=counts, minlength=n + 1)
+    comp_top = np.full(n + 1, -np.inf, dtype=np.float32)
+    np.maximum.at(comp_top, lab_flat, hmax)
+    min_points = max(1, int(math.ceil(cfg.min_points / stride**2)))
+    # Label 0 (empty cells) never qualifies: its top is -inf.
+    candidates = np.flatnonzero((comp_top >= cfg.min_person_height) & (comp_points >= min_points))
+    if len(candidates) == 0:
+        return []
+
+    point_label = lab_flat[cells]
+    hmap_grid = hmax.reshape(n_fwd, n_left)
+    slices = ndimage.find_objects(labels)
+    groups: list[NDArray[np.intp]] = []
+    for k in candidates:
+        members = np.flatnonzero(point_label == k)
+        sl = slices[k - 1]
+        inside = labels[sl] == k
+        heads = _heads(np.where(inside, hmap_grid[sl], -np.inf).astype(np.float32), cell, cfg.min_person_height)
+        if len(heads) < 2:
+            groups.append(members)
+            continue
+        # Split between heads: each occupied cell goes to the nearest head on the floor.
+        hi = np.array([h[0] for h in heads])
+        hj = np.array([h[1] for h in heads])
+        ii, jj = np.nonzero(inside)
+        owner_grid = np.full(inside.shape, -1, dtype=np.intp)
+        owner_grid[ii, jj] = np.argmin((ii[:, None] - hi) ** 2 + (jj[:, None] - hj) ** 2, axis=1)
+        owner = owner_grid[ix[members] - sl[0].start, iy[members] - sl[1].start]
+        groups.extend(members[owner == m] for m in range(len(heads)))
+
+    people = [
+        p
+        for g in groups
+        if len(g) >= min_points and (p := _person(kept, g, lev, cfg, stride, np.shape(frame.depth_m))) is not None
+    ]
+    people.sort(key=lambda p: p.range)
+    return people
+
+
+def _person(
+    kept: _Kept, g: NDArray[np.intp], lev: _Levelled, cfg: DetectorConfig, stride: int, shape: tuple[int, ...]
+) -> PersonDetection | None:
+    """Judge one cluster (indices ``g`` into the kept points) and locate it, or None if it is not a person."""
+    h = kept.height[g]
+    top = float(h.max())
+    if not cfg.min_person_height <= top <= cfg.max_person_height or top - float(h.min()) < MIN_VISIBLE_SPAN:
+        return None
+    head_band = h >= top * (1.0 - cfg.head_fraction)
+    pix = kept.pixels[g]
+    cols = lev.z.shape[1]
+    # A top in the first image row is cut off: the true height is unknown, and anything from a person to a
+    # wall taller than the field of view looks like this.
+    if np.any(pix[head_band] < cols):
+        return None
+    # Likewise a cluster running off the side of the view: its width is unknown, and a wall's end or a
+    # door frame at the edge of the view would look person-sized.
+    c = pix % cols
+    margin = int(round(SIDE_MARGIN * cols))
+    if c.min() <= kept.sides[0] + margin or c.max() >= kept.sides[1] - margin:
+        return None
+    fwd, lft = kept.forward[g], kept.left[g]
+    extent = _major_extent(fwd, lft)
+    if extent > cfg.max_person_width:
+        return None
+
+    head_pix = pix[head_band]
+    head = np.array(
+        [lev.x.ravel()[head_pix].mean(), lev.y.ravel()[head_pix].mean(), lev.z.ravel()[head_pix].mean()],
+        dtype=np.float64,
+    )
+    # The camera sees the near surface of the head; move from that surface's centroid to the head's axis.
+    # A round cross-section of radius r sampled evenly across has a lateral std of r / sqrt(3) and its
+    # surface centroid pi/4 * r in front of the axis (for a sphere the same estimate gives 0.68 r, true 2/3 r).
+    gx, gy = float(fwd[head_band].mean()), float(lft[head_band].mean())
+    dist = math.hypot(gx, gy)
+    ux, uy = (gx / dist, gy / dist) if dist > 0 else (1.0, 0.0)
+    lateral = fwd[head_band] * -uy + lft[head_band] * ux
+    radius = min(math.sqrt(3.0) * float(np.std(lateral)), MAX_BODY_RADIUS)
+    gx += math.pi / 4 * radius * ux
+    gy += math.pi / 4 * radius * uy
+
+    rng = max(float(np.linalg.norm(head)), 1e-3)
+    expected = SCORE_AREA * lev.focal_area / rng**2
+    fill = min(1.0, len(g) / max(expected, 1.0))
+    score = fill * (1.0 - 0.5 * extent / cfg.max_person_width)
+    return PersonDetection(
+        x=gx,
+        y=gy,
+        height=top,
+        head=head,
+        n_points=int(len(g)),
+        score=float(score),
+        bbox=_bbox(pix, cols, stride, shape),
+    )
+
+
+def nearest_blob(frame: DepthFrame, cfg: DetectorConfig, box: BlobBox = BlobBox(), tilt: float = 0.0) -> Blob | None:
+    """The nearest connected blob inside ``box``: the fallback for a person too close for :func:`detect_people`.
+
+    At close range the head is cut by the image's top edge and the floor is out of view, so the full-body
+    tests cannot apply; what remains is "the big thing right in front". Points are voxelised at
+    ``cfg.cell``, voxels are joined by 26-connectivity, and among blobs of at least ``box.min_points``
+    (scaled by 1/stride^2) the one with the smallest median depth wins. Its ground position needs only
+    the tilt, not the camera height. Returns None when no blob is big enough.
+    """
+    stride = cfg.stride
+    lev = _level(frame, stride, 0.0, tilt, box.z_max)
+    keep = (
+        lev.valid
+        & (lev.z >= box.z_min)
+        & (np.abs(lev.x) <= box.half_width)
+        & (lev.y >= box.y_min)
+        & (lev.y <= box.y_max)
+    )
+    flat = np.flatnonzero(keep)
+    min_points = max(1, int(math.ceil(box.min_points / stride**2)))
+    if len(flat) < min_points:
+        return None
+    x, y, z = lev.x.ravel()[flat], lev.y.ravel()[flat], lev.z.ravel()[flat]
+    cell = cfg.cell
+    dims = (
+        int(math.ceil(2 * box.half_width / cell)) + 1,
+        int(math.ceil((box.y_max - box.y_min) / cell)) + 1,
+        int(math.ceil(box.z_max / cell)) + 1,
+    )
+    vi = np.clip(((x + box.half_width) / cell).astype(np.intp), 0, dims[0] - 1)
+    vj = np.clip(((y - box.y_min) / cell).astype(np.intp), 0, dims[1] - 1)
+    vk = np.clip((z / cell).astype(np.intp), 0, dims[2] - 1)
+    voxels = np.ravel_multi_index((vi, vj, vk), dims)
+    occupied = np.zeros(math.prod(dims), dtype=bool)
+    occupied[voxels] = True
+    labels, _ = ndimage.label(occupied.reshape(dims), structure=_BLOB_STRUCTURE)
+    point_label = labels.ravel()[voxels]
+    sizes = np.bincount(point_label)
+    best: tuple[float, NDArray[np.intp]] | None = None
+    for k in np.flatnonzero(sizes >= min_points):
+        members = np.flatnonzero(point_label == k)
+        depth = float(np.median(z[members]))
+        if best is None or depth < best[0]:
+            best = (depth, members)
+    if best is None:
+        return None
+    depth, members = best
+    centroid = np.array([x[members].mean(), y[members].mean(), z[members].mean()], dtype=np.float64)
+    c, s = math.cos(tilt), math.sin(tilt)
+    gx = c * centroid[2] - s * centroid[1]
+    gy = -centroid[0]
+    return Blob(
+        x=float(gx),
+        y=float(gy),
+        bearing=math.atan2(gy, gx),
+        centroid=centroid,
+        depth=depth,
+        n_points=int(len(members)),
+        bbox=_bbox(flat[members], lev.z.shape[1], stride, np.shape(frame.depth_m)),
+    )

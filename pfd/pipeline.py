@@ -1,0 +1,161 @@
+"""One control tick: latest device readings in, base and pan commands out.
+
+This is the heart of pfd. ``FollowPipeline.step`` is deterministic: the same sequence of inputs gives
+the same outputs, whether the inputs come from the robot, from the simulated bench at 50x real time or
+from a recording. It never reads a clock; every reading carries its own time.
+
+Path-following strategy (the paper's section III-D): depth frame -> people in Fk -> F0 with the pose
+and pan angle at the frame's time (equations 3 and 5) -> tracked target -> filtered, smoothed 2 cm path
+-> Morin-Samson follower (equation 1) -> laser speed scaling. The pan axis is driven by equations 6-9.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pfd.config import PfdConfig
+from pfd.control.pan import PanController
+from pfd.control.path_follower import FollowerCommand, PathFollower
+from pfd.control.path_generation import PathGenerator
+from pfd.control.safety import SafetyResult, apply, speed_scale
+from pfd.drivers.interfaces import BaseStatus, DepthFrame, LaserScan, Odometry, PanState
+from pfd.geometry import FloatArray, Pose2D, bearing, kinect_to_world, world_to_kinect
+from pfd.perception.detector import detect_people
+from pfd.perception.tracker import PersonTracker, TrackState
+from pfd.timeline import PoseTimeline, Timeline
+
+
+@dataclass(frozen=True)
+class TickInputs:
+    """The newest reading of every device at tick time ``t`` (None: never received)."""
+
+    t: float
+    odometry: Odometry | None
+    pan: PanState | None
+    scan: LaserScan | None
+    frame: DepthFrame | None
+    base: BaseStatus | None = None
+
+
+@dataclass(frozen=True)
+class TickOutputs:
+    """What one tick decided, and why."""
+
+    t: float
+    v: float
+    omega: float
+    pan_rate: float
+    mode: str  # follower mode, or "stopped" when a safety input forbids motion
+    stop_reason: str  # empty unless the base was held at zero for safety
+    track: TrackState | None
+    n_detections: int  # people seen in the frame processed this tick (-1: no new frame)
+    new_path: FloatArray  # points appended to the follower's buffer this tick
+    safety_scale: float
+    gap: float | None  # path distance from the robot to the person
+    frame_processed: bool = False
+    follower: FollowerCommand | None = None
+    person_f0: FloatArray | None = field(default=None)
+
+
+def _laser_pose(cfg: PfdConfig) -> Pose2D:
+    return Pose2D(float(cfg.robot.laser_x), float(cfg.robot.laser_y), 0.0)
+
+
+class FollowPipeline:
+    """The path-following strategy over perception and control, one deterministic tick at a time."""
+
+    def __init__(self, cfg: PfdConfig) -> None:
+        self.cfg = cfg
+        self.tracker = PersonTracker(cfg.tracking)
+        self.pan = PanController(cfg.pan)
+        self.path = PathGenerator(cfg.path)
+        self.follower = PathFollower(cfg.follower, cfg.robot)
+        self._poses = PoseTimeline()
+        self._pans = Timeline((True,))
+        self._last_frame_seq: int | None = None
+        self._track: TrackState | None = None
+        self._laser_pose = _laser_pose(cfg)
+
+    def stop_reason(self, inp: TickInputs) -> str:
+        """Why the base must not move this tick (empty when it may)."""
+        loop = self.cfg.loop
+        if inp.odometry is None:
+            return "no odometry"
+        if inp.t - inp.odometry.t > loop.odom_stale_s:
+            return f"odometry stale ({inp.t - inp.odometry.t:.3f} s)"
+        if inp.scan is None:
+            return "no laser scan"
+        if inp.t - inp.scan.t > loop.scan_stale_s:
+            return f"laser scan stale ({inp.t - inp.scan.t:.3f} s)"
+        if inp.base is not None and (inp.base.estop or not inp.base.enabled or inp.base.error):
+            return "base " + ("e-stop" if inp.base.estop else inp.base.error or "disabled")
+        return ""
+
+    def _process_frame(self, frame: DepthFrame) -> tuple[int, FloatArray]:
+        """Detect, place in F0 at the frame's time, track, extend the path. Returns (#people, new path)."""
+        pose = self._poses.pose_at(frame.t)
+        pan = self._pans.at(frame.t)
+        if pose is None or pan is None:
+            return 0, np.zeros((0, 2))
+        pan_angle = float(pan[0])
+        kinect_fm = self.cfg.robot.kinect_fm
+        people = detect_people(frame, float(self.cfg.robot.camera_height), self.cfg.detector)
+        fk = np.array([[p.x, p.y] for p in people]).reshape(-1, 2)
+        f0 = kinect_to_world(fk, pan_angle, kinect_fm, pose) if len(fk) else np.zeros((0, 2))
+        viewpoint = pose.compose(Pose2D(kinect_fm[0], kinect_fm[1], pan_angle))
+        self._track = self.tracker.update(frame.t, f0, viewpoint)
+        new = np.zeros((0, 2))
+        if self._track.measured and self._track.position is not None:
+            new = self.path.add(frame.t, self._track.position)
+            if len(new):
+                self.follower.extend(new)
+        return len(people), new
+
+    def _gap(self, pose: Pose2D, person: FloatArray | None) -> float | None:
+        """Path distance to the person: buffer left ahead of the robot plus buffer end to the person."""
+        buffer = self.path.path
+        if person is None or len(buffer) == 0:
+            return None
+        # remaining_length is measured from the control point P, l1 ahead of Pm; the follow distance is from Pm.
+        ahead = self.follower.remaining_length(pose) + float(self.cfg.follower.l1)
+        return float(ahead + np.hypot(*(person - buffer[-1])))
+
+    def step(self, inp: TickInputs) -> TickOutputs:
+        """Run one tick."""
+        if inp.odometry is not None:
+            self._poses.add_pose(inp.odometry.t, inp.odometry.pose)
+        if inp.pan is not None:
+            self._pans.add(inp.pan.t, (inp.pan.angle,))
+
+        n_det, new = -1, np.zeros((0, 2))
+        frame = inp.frame
+        processed = False
+        if frame is not None and frame.sequence != self._last_frame_seq:
+            self._last_frame_seq = frame.sequence
+            if inp.t - frame.t <= self.cfg.loop.depth_stale_s:
+                n_det, new = self._process_frame(frame)
+                processed = True
+
+        person = self.tracker.predict(inp.t) if self._track is not None else None
+        tracking = self._track is not None and not self._track.lost and person is not None
+
+        pan_rate = 0.0
+        if inp.pan is not None and inp.odometry is not None:
+            b: float | None = None
+            if tracking:
+                fk = world_to_kinect(person, inp.pan.angle, self.cfg.robot.kinect_fm, inp.odometry.pose)
+                b = float(bearing(fk))
+            pan_rate = self.pan.step(inp.t, b, inp.odometry.pose.theta, inp.pan.angle)
+
+        reason = self.stop_reason(inp)
+        gap = self._gap(inp.odometry.pose, person) if inp.odometry is not None else None
+        if reason:
+            return TickOutputs(inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, gap, processed, None, person)
+
+        assert inp.odometry is not None and inp.scan is not None  # guaranteed by stop_reason
+        cmd = self.follower.step(inp.t, inp.odometry.pose, gap)
+        safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
+        v, omega = apply(cmd.v, cmd.omega, safety.scale)
+        return TickOutputs(inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, gap, processed, cmd, person)

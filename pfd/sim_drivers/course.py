@@ -1,0 +1,373 @@
+"""Courses for the simulated world: obstacles, walls, the person's marked path, bystanders, robot start.
+
+A course is read from a TOML file (see docs/courses.md) and validated strictly, because a course that is
+physically impossible (a path through a box, a robot starting inside a wall, a concave obstacle the
+renderer cannot draw) would make every trial on it meaningless. Every problem raises a
+:class:`~pfd.errors.CourseError` naming the file, the key and the reason.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pfd.config import RobotConfig
+from pfd.errors import CourseError
+from pfd.geometry import FloatArray, Pose2D, as_points, cumulative_length, distances_to_polyline, point_in_polygon, segments_intersect
+from pfd.sim_drivers.raycast import PERSON_BODY_RADIUS
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+PERSON_PATH_MARGIN = 0.05
+"""The person's path must keep half the robot's width plus this margin from every obstacle and wall (m)."""
+
+
+def _frozen(points: ArrayLike) -> FloatArray:
+    p = as_points(points).copy()
+    p.setflags(write=False)
+    return p
+
+
+def _signed_area(poly: FloatArray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def polygon_problem(polygon: ArrayLike) -> str | None:
+    """Why ``polygon`` cannot be an obstacle footprint (not a simple convex polygon), or None if it can."""
+    p = as_points(polygon)
+    n = len(p)
+    if n < 3:
+        return f"a polygon needs at least 3 vertices, got {n}"
+    edges = np.roll(p, -1, axis=0) - p
+    for i in np.flatnonzero(np.hypot(edges[:, 0], edges[:, 1]) == 0):
+        return f"vertices {i} and {(i + 1) % n} coincide"
+    for i in range(n):
+        for j in range(i + 2, n):
+            if i == 0 and j == n - 1:
+                continue  # adjacent through the closing edge
+            if segments_intersect(p[i], p[(i + 1) % n], p[j], p[(j + 1) % n]):
+                return f"edges {i} and {j} cross (self-intersecting polygon); split it into convex parts"
+    cross = edges[:, 0] * np.roll(edges[:, 1], -1) - edges[:, 1] * np.roll(edges[:, 0], -1)
+    dot = np.einsum("ij,ij->i", edges, np.roll(edges, -1, axis=0))
+    if np.any((cross == 0) & (dot < 0)):
+        return "the outline folds back on itself (self-intersecting polygon)"
+    if np.any(cross > 0) and np.any(cross < 0):
+        return "the polygon is not convex (the renderer needs convex obstacles); split it into convex parts"
+    if abs(_signed_area(p)) < 1e-9:
+        return "the polygon has no area"
+    return None
+
+
+def path_problem(path: ArrayLike) -> str | None:
+    """Why ``path`` cannot be walked (too few points, repeated points), or None if it can."""
+    p = as_points(path)
+    if len(p) < 2:
+        return f"a path needs at least 2 points, got {len(p)}"
+    seg = np.hypot(*np.diff(p, axis=0).T)
+    for i in np.flatnonzero(seg == 0):
+        return f"points {i} and {i + 1} coincide"
+    return None
+
+
+@dataclass(frozen=True, eq=False)
+class Obstacle:
+    """A convex vertical prism standing on the floor; the footprint is stored counter-clockwise."""
+
+    polygon: FloatArray
+    height: float
+
+    def __post_init__(self) -> None:
+        problem = polygon_problem(self.polygon)
+        if problem:
+            raise ValueError(problem)
+        if not self.height > 0:
+            raise ValueError(f"obstacle height must be positive, got {self.height}")
+        poly = as_points(self.polygon)
+        object.__setattr__(self, "polygon", _frozen(poly if _signed_area(poly) > 0 else poly[::-1]))
+
+
+@dataclass(frozen=True, eq=False)
+class Wall:
+    """A wall along a polyline: one thin rectangle per segment, squared off past the ends so corners close."""
+
+    points: FloatArray
+    height: float = 2.5
+    thickness: float = 0.1
+
+    def __post_init__(self) -> None:
+        problem = path_problem(self.points)
+        if problem:
+            raise ValueError(problem)
+        if not (self.height > 0 and self.thickness > 0):
+            raise ValueError("wall height and thickness must be positive")
+        object.__setattr__(self, "points", _frozen(self.points))
+
+    def footprints(self) -> tuple[FloatArray, ...]:
+        """The rectangle (4, 2), counter-clockwise, of each segment."""
+        half = self.thickness / 2
+        out = []
+        for a, b in zip(self.points[:-1], self.points[1:]):
+            u = (b - a) / np.hypot(*(b - a))
+            n = np.array([-u[1], u[0]])
+            a0, b0 = a - half * u, b + half * u
+            out.append(_frozen([a0 - half * n, b0 - half * n, b0 + half * n, a0 + half * n]))
+        return tuple(out)
+
+
+@dataclass(frozen=True, eq=False)
+class Walker:
+    """Someone walking a polyline at constant speed, starting after ``start_after`` and then standing at its end."""
+
+    path: FloatArray
+    speed: float
+    start_after: float = 0.0
+    _cum: FloatArray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        problem = path_problem(self.path)
+        if problem:
+            raise ValueError(problem)
+        if not self.speed > 0:
+            raise ValueError(f"speed must be positive, got {self.speed}")
+        if self.start_after < 0:
+            raise ValueError(f"start_after must not be negative, got {self.start_after}")
+        object.__setattr__(self, "path", _frozen(self.path))
+        object.__setattr__(self, "_cum", cumulative_length(self.path))
+
+    @property
+    def length(self) -> float:
+        """Length of the path (m)."""
+        return float(self._cum[-1])
+
+    @property
+    def end_time(self) -> float:
+        """Time at which the walker reaches the end of the path (s)."""
+        return self.start_after + self.length / self.speed
+
+    def distance_walked(self, t: float) -> float:
+        """Arc length along the path reached at time ``t``."""
+        return min(max((t - self.start_after) * self.speed, 0.0), self.length)
+
+    def _segment(self, s: float) -> int:
+        return int(min(np.searchsorted(self._cum, s, side="right") - 1, len(self._cum) - 2))
+
+    def position(self, t: float) -> FloatArray:
+        """Where the walker stands at time ``t``."""
+        s = self.distance_walked(t)
+        i = self._segment(s)
+        f = (s - self._cum[i]) / (self._cum[i + 1] - self._cum[i])
+        return self.path[i] + f * (self.path[i + 1] - self.path[i])
+
+    def heading(self, t: float) -> float:
+        """Direction of the path segment the walker is on at time ``t`` (last segment once finished)."""
+        i = self._segment(self.distance_walked(t))
+        d = self.path[i + 1] - self.path[i]
+        return float(np.arctan2(d[1], d[0]))
+
+    def finished(self, t: float) -> bool:
+        """Whether the walker has reached the end of the path."""
+        return t >= self.end_time
+
+
+@dataclass(frozen=True, eq=False)
+class Course:
+    """A complete simulated course."""
+
+    name: str
+    obstacles: tuple[Obstacle, ...]
+    walls: tuple[Wall, ...]
+    person: Walker
+    robot_pose: Pose2D
+    bystanders: tuple[Walker, ...] = ()
+    source: str = ""
+
+    @property
+    def walkers(self) -> tuple[Walker, ...]:
+        """The target person first, then the bystanders."""
+        return (self.person, *self.bystanders)
+
+    def footprints(self) -> list[tuple[str, FloatArray, float]]:
+        """Every static footprint as (label like ``obstacle[1]`` or ``wall[0]``, polygon, height)."""
+        out = [(f"obstacle[{i}]", o.polygon, o.height) for i, o in enumerate(self.obstacles)]
+        for i, w in enumerate(self.walls):
+            out += [(f"wall[{i}]", rect, w.height) for rect in w.footprints()]
+        return out
+
+
+# --- File schema ----------------------------------------------------------------------------
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+
+_Point = Annotated[list[float], Field(min_length=2, max_length=2)]
+
+
+class _ObstacleModel(_Strict):
+    polygon: list[_Point]
+    height: float = Field(gt=0, le=20)
+
+
+class _WallModel(_Strict):
+    points: list[_Point]
+    height: float = Field(2.5, gt=0, le=20)
+    thickness: float = Field(0.1, gt=0, le=2)
+
+
+class _WalkerModel(_Strict):
+    path: list[_Point]
+    speed: float = Field(gt=0, le=5)
+    start_after: float = Field(0.0, ge=0, le=3600)
+
+
+class _RobotModel(_Strict):
+    pose: Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class _CourseModel(_Strict):
+    name: str = Field(min_length=1)
+    obstacle: list[_ObstacleModel] = []
+    wall: list[_WallModel] = []
+    person: _WalkerModel
+    robot: _RobotModel
+    bystander: list[_WalkerModel] = []
+
+
+def _key(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def _schema_error(source: str, exc: ValidationError) -> CourseError:
+    err = exc.errors()[0]
+    kind = err["type"]
+    if kind == "extra_forbidden":
+        reason = "unknown key"
+    elif kind == "missing":
+        reason = "required key is missing"
+    else:
+        reason = err["msg"]
+        if not isinstance(err.get("input"), (dict, list)):
+            reason += f" (got {err['input']!r})"
+    return CourseError(source, _key(err["loc"]), reason)
+
+
+# --- Geometric checks ---------------------------------------------------------------------
+
+
+def _crossings(a0: FloatArray, a1: FloatArray, b0: FloatArray, b1: FloatArray) -> bool:
+    """Whether any segment a0[i]-a1[i] properly crosses any segment b0[j]-b1[j]."""
+
+    def orient(p: FloatArray, q: FloatArray, r: FloatArray) -> FloatArray:
+        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
+
+    A0, A1 = a0[:, None, :], a1[:, None, :]
+    B0, B1 = b0[None, :, :], b1[None, :, :]
+    d1, d2 = np.sign(orient(B0, B1, A0)), np.sign(orient(B0, B1, A1))
+    d3, d4 = np.sign(orient(A0, A1, B0)), np.sign(orient(A0, A1, B1))
+    return bool(np.any((d1 * d2 < 0) & (d3 * d4 < 0)))
+
+
+def polyline_polygon_distance(path: ArrayLike, polygon: ArrayLike) -> float:
+    """Smallest distance between a polyline and a polygon's area (0 when they touch or overlap)."""
+    p, poly = as_points(path), as_points(polygon)
+    ring = np.vstack([poly, poly[:1]])
+    if np.any(point_in_polygon(p, poly)) or _crossings(p[:-1], p[1:], ring[:-1], ring[1:]):
+        return 0.0
+    return float(min(distances_to_polyline(p, ring).min(), distances_to_polyline(poly, p).min()))
+
+
+def _closest_footprint(path: FloatArray, course_parts: list[tuple[str, FloatArray, float]]) -> tuple[str, float]:
+    distances = ((label, polyline_polygon_distance(path, poly)) for label, poly, _ in course_parts)
+    return min(distances, key=lambda x: x[1], default=("", np.inf))
+
+
+def _check_clearances(source: str, course: Course, robot_width: float) -> None:
+    parts = course.footprints()
+    need = robot_width / 2 + PERSON_PATH_MARGIN
+    label, d = _closest_footprint(course.person.path, parts)
+    if d < need:
+        what = "crosses" if d == 0 else f"passes {d:.2f} m from"
+        raise CourseError(source, "person.path", f"{what} {label}; the robot following it needs {need:.2f} m clearance")
+    for i, walker in enumerate(course.bystanders):
+        label, d = _closest_footprint(walker.path, parts)
+        if d < PERSON_BODY_RADIUS:
+            raise CourseError(source, f"bystander[{i}].path", f"walks through {label} (passes {d:.2f} m from it)")
+    label, d = _closest_footprint(course.robot_pose.position[None, :], parts)
+    if d < robot_width / 2:
+        raise CourseError(source, "robot.pose", f"the robot starts inside (or within half its width of) {label}")
+
+
+def course_from_dict(data: dict[str, Any], source: str = "<course>", robot_width: float = RobotConfig().width) -> Course:
+    """Validate a dict (as read from TOML) into a Course; ``robot_width`` sets the clearance the person's path needs."""
+    try:
+        m = _CourseModel.model_validate(data)
+    except ValidationError as exc:
+        raise _schema_error(source, exc) from None
+    for i, o in enumerate(m.obstacle):
+        if problem := polygon_problem(o.polygon):
+            raise CourseError(source, f"obstacle[{i}].polygon", problem)
+    for i, w in enumerate(m.wall):
+        if problem := path_problem(w.points):
+            raise CourseError(source, f"wall[{i}].points", problem)
+    for key, walker in [("person", m.person), *((f"bystander[{i}]", b) for i, b in enumerate(m.bystander))]:
+        if problem := path_problem(walker.path):
+            raise CourseError(source, f"{key}.path", problem)
+    course = Course(
+        name=m.name,
+        obstacles=tuple(Obstacle(np.array(o.polygon), o.height) for o in m.obstacle),
+        walls=tuple(Wall(np.array(w.points), w.height, w.thickness) for w in m.wall),
+        person=Walker(np.array(m.person.path), m.person.speed, m.person.start_after),
+        robot_pose=Pose2D(*m.robot.pose),
+        bystanders=tuple(Walker(np.array(b.path), b.speed, b.start_after) for b in m.bystander),
+        source=source,
+    )
+    _check_clearances(source, course, robot_width)
+    return course
+
+
+def _builtin_dir() -> Any:
+    return resources.files("pfd.sim_drivers").joinpath("courses")
+
+
+def builtin_courses() -> list[str]:
+    """Names of the courses shipped with pfd."""
+    return sorted(e.name.removesuffix(".toml") for e in _builtin_dir().iterdir() if e.name.endswith(".toml"))
+
+
+def _parse(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise CourseError(source, "", f"invalid TOML: {exc}") from None
+
+
+def load_course(name_or_path: str | Path, *, robot_width: float = RobotConfig().width) -> Course:
+    """Load a built-in course by name (see :func:`builtin_courses`) or a course file by path."""
+    path = Path(name_or_path)
+    if path.is_file():
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise CourseError(str(path), "", f"cannot read: {exc}") from None
+        return course_from_dict(_parse(text, str(path)), str(path), robot_width)
+    name = str(name_or_path)
+    if name in builtin_courses():
+        source = f"builtin:{name}"
+        text = _builtin_dir().joinpath(f"{name}.toml").read_text(encoding="utf-8")
+        return course_from_dict(_parse(text, source), source, robot_width)
+    raise CourseError(name, "", f"no such file or built-in course (built-in: {', '.join(builtin_courses())})")

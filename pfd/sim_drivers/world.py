@@ -1,0 +1,319 @@
+"""The simulated world: a course, the walking people, the robot base, its pan axis and its sensors.
+
+Ground truth (robot pose, pan angle, people) lives here next to what the robot's own devices would report
+(drifting odometry, noisy scans and depth frames), so an evaluation can compare the two. Everything is
+deterministic for a seed; each noise source draws from its own stream so that, for example, rendering at a
+different stride does not change the odometry.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from pfd.config import PfdConfig
+from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry
+from pfd.geometry import FloatArray, Pose2D
+from pfd.sim_drivers.course import Course
+from pfd.sim_drivers.raycast import PERSON_BODY_RADIUS, Prisms, Scene, cast_scan, render_depth
+
+S300_ANGLES = np.deg2rad(np.arange(541) * 0.5 - 135.0)
+"""Beam angles of the SICK S300 in its own frame: -135 deg to +135 deg every 0.5 deg."""
+S300_ANGLES.setflags(write=False)
+S300_RANGE_MAX = 29.96
+"""Largest range the S300 reports (m); beams with no return are ``inf``."""
+
+
+class Twist(NamedTuple):
+    """Body twist of the base."""
+
+    v: float
+    omega: float
+
+
+def _clamp(x: float, limit: float) -> float:
+    return min(max(x, -limit), limit)
+
+
+def _ramp(current: float, target: float, max_change_rate: float, dt: float) -> tuple[float, float]:
+    """Move ``current`` toward ``target`` at a bounded rate for dt: the new value and its exact mean over dt."""
+    change = target - current
+    limit = max_change_rate * dt
+    if abs(change) > limit:
+        new = current + math.copysign(limit, change)
+        return new, (current + new) / 2
+    ramping = abs(change) / limit if limit > 0 else 0.0  # fraction of dt spent changing
+    return target, target - ramping * change / 2
+
+
+def _wrap(angle: float) -> float:
+    """Scalar angle wrap to [-pi, pi), without numpy's per-call overhead (it runs every physics step)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _arc(x: float, y: float, theta: float, v: float, omega: float, dt: float) -> tuple[float, float, float]:
+    """Exact unicycle motion for a constant twist over dt."""
+    dth = omega * dt
+    if abs(dth) < 1e-9:
+        mid = theta + dth / 2
+        return x + v * dt * math.cos(mid), y + v * dt * math.sin(mid), theta + dth
+    r = v / omega
+    return x + r * (math.sin(theta + dth) - math.sin(theta)), y - r * (math.cos(theta + dth) - math.cos(theta)), theta + dth
+
+
+def static_prisms(course: Course) -> Prisms:
+    """The course's obstacles and wall segments as prisms standing on the floor."""
+    parts = course.footprints()
+    return Prisms.from_polygons([p for _, p, _ in parts], 0.0, [h for _, _, h in parts])
+
+
+class World:
+    """A course with its people moving, a commanded differential-drive robot and its sensors."""
+
+    def __init__(self, course: Course, cfg: PfdConfig, seed: int) -> None:
+        self.course = course
+        self.cfg = cfg
+        odom_seed, laser_seed, depth_seed = np.random.SeedSequence(seed).spawn(3)
+        self._odom_rng = np.random.default_rng(odom_seed)
+        self._laser_rng = np.random.default_rng(laser_seed)
+        self._depth_rng = np.random.default_rng(depth_seed)
+        self._max_dt = 1.0 / cfg.sim.physics_hz
+        self._t = 0.0
+
+        self._x, self._y, self._theta = course.robot_pose.as_tuple()
+        self._v = self._omega = 0.0
+        self._cmd_v = self._cmd_omega = 0.0
+
+        self._pan = self._pan_rate = self._pan_cmd = 0.0
+        self._pan_target: float | None = None
+
+        self._odom = [self._x, self._y, self._theta]
+        self._odom_bias = (self._odom_rng.normal(0.0, cfg.sim.odom_noise_v), self._odom_rng.normal(0.0, cfg.sim.odom_noise_omega))
+        self._odom_v = self._odom_omega = 0.0
+
+        self._scene = Scene(static_prisms(course))
+        prisms = self._scene.prisms
+        self._prism_lo = prisms.vertices.min(axis=1)  # bounding boxes, to skip far prisms quickly
+        self._prism_hi = prisms.vertices.max(axis=1)
+        r = cfg.robot
+        self._robot_radius = math.hypot(max(r.front, r.rear), r.width / 2)
+        self._corners = np.array([[r.front, r.width / 2], [-r.rear, r.width / 2], [-r.rear, -r.width / 2], [r.front, -r.width / 2]])
+        self._people = self._walker_positions()
+        self._touching_static = np.zeros(len(prisms), dtype=bool)
+        self._touching_people = np.zeros(len(course.walkers), dtype=bool)
+        self._collisions = 0
+        self._scan_seq = self._frame_seq = 0
+
+    # --- Commands ---------------------------------------------------------------------------
+
+    def command_base(self, v: float, omega: float) -> None:
+        """Command a body twist; it is clamped to the base's speed limits and reached at its acceleration limits."""
+        self._cmd_v = _clamp(float(v), self.cfg.robot.max_v)
+        self._cmd_omega = _clamp(float(omega), self.cfg.robot.max_omega)
+
+    def command_pan_rate(self, rate: float) -> None:
+        """Command a pan rate (clamped to the unit's maximum rate)."""
+        self._pan_target = None
+        self._pan_cmd = _clamp(float(rate), self.cfg.pan.max_rate)
+
+    def command_pan_angle(self, angle: float) -> None:
+        """Move the pan axis to ``angle`` as fast as its rate and acceleration limits allow, then hold."""
+        self._pan_target = _clamp(float(angle), self.cfg.pan.limit)
+
+    def reset_pan(self) -> None:
+        """Put the pan axis at 0, at rest (as after homing)."""
+        self._pan = self._pan_rate = self._pan_cmd = 0.0
+        self._pan_target = None
+
+    # --- Simulation ---------------------------------------------------------------------------
+
+    def step(self, dt: float) -> None:
+        """Advance the world by ``dt`` seconds, in sub-steps no longer than one physics period."""
+        if dt < 0:
+            raise ValueError(f"cannot step back in time (dt={dt})")
+        if dt == 0:
+            return
+        n = max(1, math.ceil(dt / self._max_dt - 1e-9))
+        h = dt / n
+        for _ in range(n):
+            self._substep(h)
+
+    def _substep(self, h: float) -> None:
+        self._t += h
+        self._people = self._walker_positions()
+        self._move_robot(h)
+        self._move_pan(h)
+        self._detect_collisions()
+
+    def _move_robot(self, h: float) -> None:
+        r = self.cfg.robot
+        self._v, v = _ramp(self._v, self._cmd_v, r.max_accel, h)
+        self._omega, w = _ramp(self._omega, self._cmd_omega, r.max_alpha, h)
+        x, y, th = _arc(self._x, self._y, self._theta, v, w, h)
+        self._x, self._y, self._theta = x, y, _wrap(th)
+
+        noise_v, noise_w = self._odom_rng.standard_normal(2)
+        s = self.cfg.sim
+        self._odom_v = v * (1.0 + self._odom_bias[0] + s.odom_noise_v * noise_v)
+        self._odom_omega = w * (1.0 + self._odom_bias[1] + s.odom_noise_omega * noise_w)
+        ox, oy, oth = _arc(*self._odom, self._odom_v, self._odom_omega, h)
+        self._odom = [ox, oy, _wrap(oth)]
+
+    def _move_pan(self, h: float) -> None:
+        p = self.cfg.pan
+        target = self._pan_target
+        if target is None:
+            wanted = self._pan_cmd
+        else:
+            err = target - self._pan
+            if abs(err) < 1e-6 and abs(self._pan_rate) <= p.max_accel * h:
+                self._pan, self._pan_rate = target, 0.0
+                return
+            # The fastest rate after this step from which the axis can still brake to a stop at the target.
+            toward = self._pan_rate * math.copysign(1.0, err)
+            budget = abs(err) - toward * h / 2
+            half = p.max_accel * h / 2
+            fastest = -half + math.sqrt(half * half + 2.0 * p.max_accel * budget) if budget > 0 else 0.0
+            wanted = math.copysign(min(p.max_rate, fastest), err)
+        self._pan_rate, mean_rate = _ramp(self._pan_rate, wanted, p.max_accel, h)
+        angle = self._pan + mean_rate * h
+        if target is not None and (angle - target) * (self._pan - target) < 0:
+            angle, self._pan_rate = target, 0.0  # arrived within the step
+        if abs(angle) >= p.limit:
+            angle, self._pan_rate = math.copysign(p.limit, angle), 0.0
+        self._pan = angle
+
+    def _walker_positions(self) -> FloatArray:
+        return np.array([w.position(self._t) for w in self.course.walkers])
+
+    def _detect_collisions(self) -> None:
+        r = self.cfg.robot
+        pose = self.robot_pose
+        centre = pose.position
+        near = np.all((self._prism_lo <= centre + self._robot_radius) & (self._prism_hi >= centre - self._robot_radius), axis=1)
+        touching = np.zeros_like(self._touching_static)
+        if near.any():
+            touching[near] = self._footprint_overlaps(pose, np.flatnonzero(near))
+        rel = pose.inverse_apply(self._people)
+        dx = np.maximum(np.maximum(-r.rear - rel[:, 0], rel[:, 0] - r.front), 0.0)
+        dy = np.maximum(np.abs(rel[:, 1]) - r.width / 2, 0.0)
+        people = dx * dx + dy * dy < PERSON_BODY_RADIUS**2
+        self._collisions += int(np.count_nonzero(touching & ~self._touching_static) + np.count_nonzero(people & ~self._touching_people))
+        self._touching_static, self._touching_people = touching, people
+
+    def _footprint_overlaps(self, pose: Pose2D, idx: np.ndarray) -> np.ndarray:
+        """Separating-axis test of the robot's footprint rectangle against some prisms' footprints."""
+        r = self.cfg.robot
+        prisms = self._scene.prisms
+        # Along each prism edge normal: the rectangle is clear if all its corners are beyond the edge.
+        proj = (prisms.normals[idx] @ pose.apply(self._corners).T).min(axis=2)
+        separated = np.any(proj >= prisms.offsets[idx], axis=1)
+        # Along the robot's own axes: clear if all polygon vertices are beyond one side of the rectangle.
+        local = pose.inverse_apply(prisms.vertices[idx])
+        x, y = local[..., 0], local[..., 1]
+        half = r.width / 2
+        separated |= (x.min(axis=1) >= r.front) | (x.max(axis=1) <= -r.rear) | (y.min(axis=1) >= half) | (y.max(axis=1) <= -half)
+        return ~separated
+
+    # --- Ground truth -------------------------------------------------------------------------
+
+    @property
+    def t(self) -> float:
+        """Simulated time since the start (s)."""
+        return self._t
+
+    @property
+    def robot_pose(self) -> Pose2D:
+        """True pose of Fm in F0."""
+        return Pose2D(self._x, self._y, self._theta)
+
+    @property
+    def robot_twist(self) -> Twist:
+        """True body twist."""
+        return Twist(self._v, self._omega)
+
+    @property
+    def pan_angle(self) -> float:
+        """True pan angle theta_k(Fm) (rad)."""
+        return self._pan
+
+    @property
+    def pan_rate(self) -> float:
+        """True pan rate (rad/s)."""
+        return self._pan_rate
+
+    @property
+    def camera_pose(self) -> Pose2D:
+        """Pose of Fk in F0: the robot pose, then Pk(Fm), then the pan angle."""
+        return self.robot_pose.compose(Pose2D(*self.cfg.robot.kinect_fm, self._pan))
+
+    @property
+    def laser_pose(self) -> Pose2D:
+        """Pose of the laser scanner in F0."""
+        return self.robot_pose.compose(Pose2D(self.cfg.robot.laser_x, self.cfg.robot.laser_y, 0.0))
+
+    @property
+    def person_position(self) -> FloatArray:
+        """Where the target person stands now."""
+        return self._people[0].copy()
+
+    def people_positions(self) -> FloatArray:
+        """Where everyone stands now, (N, 2), the target person first."""
+        return self._people.copy()
+
+    @property
+    def person_finished(self) -> bool:
+        """Whether the target person has reached the end of their path."""
+        return self.course.person.finished(self._t)
+
+    @property
+    def collisions(self) -> int:
+        """Collision events so far: each time the robot's footprint comes into contact with something."""
+        return self._collisions
+
+    @property
+    def in_collision(self) -> bool:
+        """Whether the robot's footprint touches an obstacle, a wall or a person now."""
+        return bool(self._touching_static.any() or self._touching_people.any())
+
+    # --- Sensors ----------------------------------------------------------------------------
+
+    def odometry(self) -> Odometry:
+        """Dead-reckoned pose (drifting with a per-run bias and white noise) and the measured twist."""
+        return Odometry(self._t, Pose2D(*self._odom), self._odom_v, self._odom_omega)
+
+    def scene(self) -> Scene:
+        """What the sensors can see now: the static prisms and everyone standing where they are."""
+        return self._scene.with_people(self._people)
+
+    def scan(self) -> LaserScan:
+        """A scan of the S300 now: only objects covering the scan plane's height are seen."""
+        pose = self.laser_pose
+        ranges = cast_scan(pose.position, pose.theta, S300_ANGLES, self.cfg.robot.laser_height, self.scene(), S300_RANGE_MAX)
+        finite = np.isfinite(ranges)
+        noise = self.cfg.sim.laser_noise_m
+        if noise > 0:
+            ranges[finite] = np.maximum(ranges[finite] + self._laser_rng.normal(0.0, noise, np.count_nonzero(finite)), 0.0)
+        ranges[ranges > S300_RANGE_MAX] = np.inf
+        ranges.setflags(write=False)
+        self._scan_seq += 1
+        return LaserScan(self._t, S300_ANGLES, ranges, S300_RANGE_MAX, self._scan_seq)
+
+    def depth_frame(self, stride: int = 1) -> DepthFrame:
+        """A Kinect v2 depth frame now, every ``stride``-th pixel."""
+        s = self.cfg.sim
+        depth = render_depth(
+            self.camera_pose,
+            self.cfg.robot.camera_height,
+            KINECT_V2_DEPTH,
+            self.scene(),
+            stride,
+            self._depth_rng,
+            depth_noise_m=s.depth_noise_m,
+            dropout=s.depth_dropout,
+        )
+        depth.setflags(write=False)
+        self._frame_seq += 1
+        return DepthFrame(self._t, depth, KINECT_V2_DEPTH.scaled(stride), self._frame_seq, source="sim")

@@ -1,0 +1,62 @@
+"""Configuration defaults are the paper's values; bad files are refused with one precise line."""
+
+import math
+
+import pytest
+
+from pfd.config import config_to_dict, load_config
+from pfd.errors import ConfigError
+
+
+def test_defaults_are_the_papers_values():
+    c = load_config(None)
+    assert (c.follower.u1, c.follower.k0, c.follower.l1, c.follower.l2) == (0.5, 20.0, 0.15, 0.0)
+    assert c.follower.theta_e_max == pytest.approx(math.radians(60))
+    assert c.pan.kp == 4.0 and c.pan.max_rate_deg == 170 and c.pan.max_accel_deg == 3000
+    assert c.path.max_accel_g == 1.0 and c.path.max_speed == 1.5 and c.path.jitter_radius == 0.15
+    assert c.path.smoothing_span == 5 and c.path.spacing == 0.02
+    assert (c.safety.stop_distance, c.safety.slow_distance) == (0.3, 1.0)
+    assert c.tracking.loss_timeout_s == 0.5 and c.pan.loss_hold_s == 0.5
+    assert c.robot.kinect_fm == (-0.08, 0.0)
+    assert c.follower.follow_distance == 1.0
+
+
+def test_example_file_is_valid_and_complete():
+    c = load_config("systemd/pfd.toml")
+    assert config_to_dict(c) == config_to_dict(load_config(None))
+
+
+@pytest.mark.parametrize(
+    ("text", "key", "reason"),
+    [
+        ("[follower]\nbogus = 1\n", "follower.bogus", "unknown key"),
+        ("[follower]\nk0 = \"20\"\n", "follower.k0", "valid number"),
+        ("[pan]\nkp = -1\n", "pan.kp", "greater than 0"),
+        ("[path]\nsmoothing_span = 2.5\n", "path.smoothing_span", "valid integer"),
+        ("[nope]\n", "nope", "unknown key"),
+        ("algorithm = \"teleport\"\n", "algorithm", "path-following"),
+    ],
+)
+def test_bad_values_name_file_key_and_reason(tmp_path, text, key, reason):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_config(f)
+    msg = str(exc.value)
+    assert msg.startswith(str(f)) and f": {key}:" in msg and reason in msg
+    assert "\n" not in msg
+
+
+def test_integers_accepted_for_floats(tmp_path):
+    f = tmp_path / "ok.toml"
+    f.write_text("[follower]\nk0 = 25\n")
+    assert load_config(f).follower.k0 == 25.0
+
+
+def test_syntax_error_and_missing_file(tmp_path):
+    f = tmp_path / "broken.toml"
+    f.write_text("[follower\n")
+    with pytest.raises(ConfigError, match="invalid TOML"):
+        load_config(f)
+    with pytest.raises(ConfigError, match="file not found"):
+        load_config(tmp_path / "absent.toml")

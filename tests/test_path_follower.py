@@ -1,0 +1,231 @@
+"""Morin-Samson path follower (equation 1), distance keeping and recovery, in closed loop."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from pfd.config import FollowerConfig, RobotConfig
+from pfd.control.path_follower import FollowerCommand, PathFollower, clamp_twist, morin_samson
+from pfd.errors import ConfigError
+from pfd.geometry import Pose2D, resample_polyline
+
+CFG = FollowerConfig()
+ROBOT = RobotConfig()
+
+
+def move(pose: Pose2D, v: float, omega: float, dt: float) -> Pose2D:
+    """Exact unicycle motion over dt at constant (v, omega)."""
+    th = pose.theta
+    if abs(omega) < 1e-12:
+        return Pose2D(pose.x + v * math.cos(th) * dt, pose.y + v * math.sin(th) * dt, th)
+    th1 = th + omega * dt
+    r = v / omega
+    return Pose2D(pose.x + r * (math.sin(th1) - math.sin(th)), pose.y - r * (math.cos(th1) - math.cos(th)), th1)
+
+
+def run(
+    follower: PathFollower,
+    pose: Pose2D,
+    seconds: float,
+    dt: float = 0.01,
+    gap: Callable[[Pose2D], float | None] = lambda _: None,
+) -> tuple[list[FollowerCommand], list[Pose2D]]:
+    commands, poses = [], [pose]
+    for k in range(int(round(seconds / dt))):
+        cmd = follower.step(k * dt, pose, gap(pose))
+        pose = move(pose, cmd.v, cmd.omega, dt)
+        commands.append(cmd)
+        poses.append(pose)
+    return commands, poses
+
+
+def line(x0: float, x1: float) -> np.ndarray:
+    return resample_polyline([[x0, 0.0], [x1, 0.0]], 0.02)
+
+
+def circle(radius: float, turns: float) -> np.ndarray:
+    phi = np.arange(0.0, 2.0 * math.pi * turns, 0.02 / radius)
+    return np.column_stack([radius * np.sin(phi), radius * (1.0 - np.cos(phi))])  # starts at 0, heading +x
+
+
+# --- The law ---------------------------------------------------------------------------------
+
+
+def test_law_reduces_to_equation_1_for_l2_zero() -> None:
+    for d, th in [(0.3, 0.2), (-0.1, -0.5), (0.0, 0.9)]:
+        assert morin_samson(0.5, d, th, 20.0, 0.15) == pytest.approx(-0.5 * (math.tan(th) / 0.15 + 20.0 * d))
+
+
+@pytest.mark.parametrize("l2", [0.0, 0.04, -0.06])
+def test_law_gives_exponential_lateral_dynamics(l2: float) -> None:
+    """On the x axis d is the y of P: one tiny motion step must give d' = -k0 l1 u1 cos(theta_e) d."""
+    u1, k0, l1, dt = 0.5, 20.0, 0.15, 1e-7
+    for d, th in [(0.2, 0.3), (-0.3, -0.4), (0.05, -0.6)]:
+        pose = Pose2D(1.0, d - l1 * math.sin(th) - l2 * math.cos(th), th)  # P at height d
+        u2 = morin_samson(u1, d, th, k0, l1, l2)
+        after = move(pose, u1, u2, dt)
+        p_after = after.apply([l1, l2])
+        assert (p_after[1] - d) / dt == pytest.approx(-k0 * l1 * u1 * math.cos(th) * d, rel=1e-5)
+
+
+def test_clamp_preserves_curvature() -> None:
+    v, w = clamp_twist(0.5, 5.0, 1.0, 2.0)
+    assert (v, w) == pytest.approx((0.2, 2.0))
+    v, w = clamp_twist(1.5, -0.3, 1.0, 2.0)
+    assert (v, w) == pytest.approx((1.0, -0.2))
+    v, w = clamp_twist(3.0, 3.0, 1.0, 2.0)
+    assert (v, w) == pytest.approx((1.0, 1.0))
+    assert clamp_twist(0.0, -5.0, 1.0, 2.0) == (0.0, -2.0)
+
+
+def test_control_point_too_far_sideways_is_refused() -> None:
+    with pytest.raises(ConfigError, match="l2"):
+        PathFollower(FollowerConfig(l2=0.3), ROBOT)
+
+
+# --- Closed loop -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("heading_deg", [30.0, -30.0])
+def test_converges_onto_a_straight_line(heading_deg: float) -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(-1.0, 20.0))
+    commands, _ = run(f, Pose2D(0.0, 0.5, math.radians(heading_deg)), seconds=12.0)
+    d = np.abs([c.d for c in commands])
+    assert all(c.mode == "follow" for c in commands)
+    assert d[-200:].max() < 0.01
+    assert d[-1] < 1e-4
+    # Exponential: while 1e-4 < |d| < 0.05 it shrinks at least as fast as exp(-1.2 t)
+    # (the law's rate is k0 l1 u1 cos(theta_e) = 1.5 cos(theta_e) per second).
+    band = np.flatnonzero((d < 0.05) & (d > 1e-4))
+    k0, k1 = band[0], band[-1]
+    rate = math.log(d[k0] / d[k1]) / ((k1 - k0) * 0.01)
+    assert rate > 1.2
+    assert np.all(np.diff(d[k0:k1]) <= 1e-12)
+
+
+def test_converges_with_a_lateral_control_point() -> None:
+    cfg = FollowerConfig(l2=0.05)
+    f = PathFollower(cfg, ROBOT)
+    f.extend(line(-1.0, 20.0))
+    commands, poses = run(f, Pose2D(0.0, 0.3, 0.2), seconds=10.0)
+    assert abs(commands[-1].d) < 1e-3
+    assert poses[-1].y == pytest.approx(-0.05, abs=2e-3)  # P is on the line, Pm is l2 to its right
+
+
+def test_follows_a_circle_that_overlaps_itself() -> None:
+    f = PathFollower(CFG, ROBOT)
+    path = circle(2.0, 1.5)  # the second half lies on top of the first
+    f.extend(path)
+    commands, _ = run(f, Pose2D(0.0, 0.0, 0.0), seconds=0.9 * f.length / CFG.u1, dt=1.0 / 30.0)
+    assert all(c.mode == "follow" for c in commands)
+    steady = np.abs([c.d for c in commands[90:]])
+    assert steady.max() < 0.02
+    remaining = np.array([c.remaining for c in commands])
+    assert np.all(np.diff(remaining) <= 1e-9)  # progress is monotonic: no jump to the other lap
+    assert remaining[-1] < 0.2 * f.length
+
+
+def test_recovery_when_facing_backwards() -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(0.0, 6.0))
+    commands, poses = run(f, Pose2D(1.0, 0.05, math.pi), seconds=16.0, dt=1.0 / 30.0)
+    assert commands[0].mode == "recovery" and commands[0].v == 0.0
+    modes = [c.mode for c in commands]
+    first_follow = modes.index("follow")
+    assert set(modes[:first_follow]) == {"recovery"}
+    # It turned in place before driving: no forward speed while the heading error was large.
+    assert all(c.v == 0.0 for c in commands[:first_follow] if abs(c.theta_e) > math.radians(90))
+    assert "recovery" not in modes[first_follow:]
+    assert abs(commands[-1].d) < 0.01
+    assert modes[-1] == "done"
+    assert poses[-1].x == pytest.approx(6.0 - CFG.l1, abs=0.02)
+
+
+def test_recovery_drives_to_the_last_point_when_far_off_the_path() -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(0.0, 3.0))
+    commands, poses = run(f, Pose2D(1.0, -1.5, -math.pi / 2), seconds=20.0, dt=1.0 / 30.0)
+    assert commands[0].mode == "recovery"
+    assert commands[-1].mode == "done"
+    p = f.control_point(poses[-1])
+    assert np.hypot(p[0] - 3.0, p[1]) <= CFG.recovery_tolerance + 0.01
+
+
+def test_keeps_the_follow_distance_without_overshoot() -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(0.0, 8.0))
+    person = np.array([8.0, 0.0])
+
+    def gap(pose: Pose2D) -> float:
+        return f.remaining_length(pose) + float(np.hypot(*(person - f.path[-1])))
+
+    commands, poses = run(f, Pose2D(0.0, 0.0, 0.0), seconds=30.0, dt=1.0 / 30.0, gap=gap)
+    gaps = np.array([gap(p) for p in poses])
+    v = np.array([c.v for c in commands])
+    assert gaps.min() >= CFG.follow_distance - 1e-3
+    assert gaps[-1] == pytest.approx(CFG.follow_distance, abs=0.01)
+    assert v[-1] == 0.0
+    # One smooth deceleration: once the speed starts dropping it never rises again (no stop-and-go).
+    first_drop = int(np.flatnonzero(v < CFG.u1 - 1e-9)[0])
+    assert np.all(np.diff(v[first_drop:]) <= 1e-12)
+    assert commands[-1].mode == "follow"
+
+
+def test_stops_at_the_end_of_the_buffer_and_resumes_with_new_points() -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(0.0, 3.0))
+    commands, poses = run(f, Pose2D(0.0, 0.0, 0.0), seconds=15.0, dt=1.0 / 30.0)
+    assert commands[-1].mode == "done" and commands[-1].v == 0.0 and commands[-1].omega == 0.0
+    assert f.control_point(poses[-1])[0] <= 3.0 + 1e-6  # never past the end
+    assert f.control_point(poses[-1])[0] == pytest.approx(3.0, abs=0.011)
+    f.extend(line(3.0, 5.0)[1:])
+    cmd = f.step(100.0, poses[-1], None)
+    assert cmd.mode == "follow" and cmd.v > 0.0
+
+
+def test_saturated_turn_rate_keeps_the_laws_curvature() -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(-1.0, 20.0))
+    pose = Pose2D(0.0, 0.4, 0.0)
+    cmd = f.step(0.0, pose, None)
+    u2 = morin_samson(CFG.u1, cmd.d, cmd.theta_e, CFG.k0, CFG.l1)
+    assert abs(u2) > ROBOT.max_omega
+    assert abs(cmd.omega) == pytest.approx(ROBOT.max_omega)
+    assert cmd.omega / cmd.v == pytest.approx(u2 / CFG.u1)
+
+
+def test_slowing_down_scales_the_turn_rate_with_the_speed() -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(-1.0, 20.0))
+    pose = Pose2D(0.0, 0.02, 0.05)
+    fast = f.step(0.0, pose, None)
+    slow = f.step(1.0, pose, CFG.follow_distance + 0.05)
+    assert slow.v < fast.v
+    assert slow.omega / slow.v == pytest.approx(fast.omega / fast.v)
+
+
+def test_idle_without_a_path_and_remaining_length_before_the_start() -> None:
+    f = PathFollower(CFG, ROBOT)
+    assert f.step(0.0, Pose2D(), None) == FollowerCommand(0.0, 0.0, "idle", 0.0, 0.0, 0.0)
+    f.extend([[1.0, 0.0]])
+    assert f.step(0.1, Pose2D(), None).mode == "idle"
+    f.extend([[1.0, 0.0], [3.0, 0.0]])  # the repeated point is dropped
+    assert len(f.path) == 2
+    # Behind the start, the distance to the start counts: P is at x = l1, 1 - l1 before the start.
+    assert f.remaining_length(Pose2D()) == pytest.approx(2.0 + 1.0 - CFG.l1)
+    cmd = f.step(0.2, Pose2D(0.0, 0.1, 0.0), None)
+    assert cmd.mode == "follow" and cmd.d == pytest.approx(0.1)
+
+
+def test_replace_restarts_progress() -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(0.0, 3.0))
+    run(f, Pose2D(0.0, 0.0, 0.0), seconds=4.0)
+    f.replace(resample_polyline([[2.0, 0.0], [2.0, 3.0]], 0.02))
+    assert f.length == pytest.approx(3.0)
+    assert f.remaining_length(Pose2D(2.0, -0.15, math.pi / 2)) == pytest.approx(3.0)

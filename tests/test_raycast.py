@@ -1,0 +1,222 @@
+"""Ray casting against hand-computed cases, plus a property test of the ray/convex-polygon interval."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pfd.drivers.interfaces import KINECT_V2_DEPTH
+from pfd.geometry import Pose2D, point_in_polygon
+from pfd.sim_drivers.raycast import (
+    PERSON_BODY_RADIUS,
+    PERSON_HEAD_TOP,
+    Prisms,
+    Scene,
+    cast_scan,
+    ray_circle_intervals,
+    ray_prism_intervals,
+    render_depth,
+)
+
+CAMERA_HEIGHT = 1.3
+
+
+def box(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+
+
+def scene_of(boxes: list[tuple[np.ndarray, float]], people: list[tuple[float, float]] = ()) -> Scene:
+    prisms = Prisms.from_polygons([b for b, _ in boxes], 0.0, [h for _, h in boxes])
+    return Scene(prisms).with_people(np.array(people, dtype=float).reshape(-1, 2))
+
+
+def test_box_at_known_distance_gives_exact_range() -> None:
+    scene = scene_of([(box(2.0, -0.5, 2.4, 0.5), 1.0)])
+    ranges = cast_scan([0.0, 0.0], 0.0, [0.0, math.atan2(0.4, 2.0), 0.2, math.pi], 0.24, scene, 29.96)
+    assert ranges[0] == pytest.approx(2.0, abs=1e-12)
+    assert ranges[1] == pytest.approx(math.hypot(2.0, 0.4), abs=1e-12)
+    assert ranges[2] == pytest.approx(2.0 / math.cos(0.2), abs=1e-12)
+    assert ranges[3] == math.inf
+
+
+def test_scan_respects_heading_and_origin() -> None:
+    scene = scene_of([(box(-0.2, 3.0, 0.2, 3.5), 1.0)])
+    ranges = cast_scan([0.0, 1.0], math.pi / 2, [0.0], 0.24, scene, 29.96)
+    assert ranges[0] == pytest.approx(2.0)
+
+
+def test_obstacle_lower_than_scan_plane_is_invisible_to_laser() -> None:
+    low = scene_of([(box(1.0, -0.5, 1.4, 0.5), 0.2)])
+    assert cast_scan([0.0, 0.0], 0.0, [0.0], 0.24, low, 29.96)[0] == math.inf
+    assert cast_scan([0.0, 0.0], 0.0, [0.0], 0.1, low, 29.96)[0] == pytest.approx(1.0)
+
+
+def test_person_body_is_seen_by_laser_and_range_max_caps() -> None:
+    scene = scene_of([], people=[(3.0, 0.0)])
+    assert cast_scan([0.0, 0.0], 0.0, [0.0], 0.24, scene, 29.96)[0] == pytest.approx(3.0 - PERSON_BODY_RADIUS)
+    assert cast_scan([0.0, 0.0], 0.0, [0.0], 0.24, scene, 2.0)[0] == math.inf
+
+
+def test_ray_circle_interval() -> None:
+    s_in, s_out = ray_circle_intervals([0.0, 0.0], [[1.0, 0.0], [0.0, 1.0]], [[5.0, 0.0]], [1.0])
+    assert (s_in[0, 0], s_out[0, 0]) == pytest.approx((4.0, 6.0))
+    assert s_in[0, 1] > s_out[0, 1]
+
+
+def test_parallel_ray_outside_polygon_misses() -> None:
+    prisms = Prisms.from_polygons([box(1.0, 1.0, 2.0, 2.0)], 0.0, 1.0)
+    s_in, s_out = ray_prism_intervals([0.0, 0.0], [[1.0, 0.0]], prisms)
+    assert s_in[0, 0] > s_out[0, 0]
+
+
+def test_polygons_with_different_vertex_counts_share_one_layout() -> None:
+    tri = np.array([[3.0, -1.0], [4.0, 0.0], [3.0, 1.0]])
+    prisms = Prisms.from_polygons([box(1.0, 2.0, 2.0, 3.0), tri], 0.0, [1.0, 2.0])
+    s_in, s_out = ray_prism_intervals([0.0, 0.0], [[1.0, 0.0]], prisms)
+    assert s_in[0, 0] > s_out[0, 0]
+    assert (s_in[1, 0], s_out[1, 0]) == pytest.approx((3.0, 4.0))
+
+
+convex_polygons = st.builds(
+    lambda cx, cy, r, n, phase, stretch: np.column_stack(
+        [cx + r * stretch * np.cos(phase + 2 * np.pi * np.arange(n) / n), cy + r * np.sin(phase + 2 * np.pi * np.arange(n) / n)]
+    ),
+    st.floats(-5, 5),
+    st.floats(-5, 5),
+    st.floats(0.2, 3.0),
+    st.integers(3, 9),
+    st.floats(0, 2 * np.pi),
+    st.floats(0.3, 3.0),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(polygon=convex_polygons, ox=st.floats(-10, 10), oy=st.floats(-10, 10), angle=st.floats(-np.pi, np.pi), reverse=st.booleans())
+def test_ray_polygon_interval_property(polygon: np.ndarray, ox: float, oy: float, angle: float, reverse: bool) -> None:
+    poly = polygon[::-1] if reverse else polygon
+    origin = np.array([ox, oy])
+    d = np.array([math.cos(angle), math.sin(angle)])
+    s_in, s_out = ray_prism_intervals(origin, d[None, :], Prisms.from_polygons([poly], 0.0, 1.0))
+    s_in, s_out = float(s_in[0, 0]), float(s_out[0, 0])
+    if s_in > s_out:
+        samples = origin + np.linspace(-30, 30, 2001)[:, None] * d
+        assert not point_in_polygon(samples, poly).any()
+        return
+    if s_out - s_in > 1e-6:
+        assert point_in_polygon(origin + (s_in + s_out) / 2 * d, poly)[0]
+    eps = 1e-6
+    assert not point_in_polygon(origin + (s_in - eps) * d, poly)[0]
+    assert not point_in_polygon(origin + (s_out + eps) * d, poly)[0]
+
+
+def row_of_slope(k: float) -> int:
+    intr = KINECT_V2_DEPTH
+    return round(k * intr.fy + intr.cy - intr.pixel_offset)
+
+
+def test_floor_depth_matches_height_over_slope() -> None:
+    intr = KINECT_V2_DEPTH
+    depth = render_depth(Pose2D(), CAMERA_HEIGHT, intr, scene_of([]))
+    assert depth.shape == (intr.height, intr.width) and depth.dtype == np.float32
+    for v in (330, 380, 423):
+        k = (v + intr.pixel_offset - intr.cy) / intr.fy
+        assert np.allclose(depth[v], CAMERA_HEIGHT / k, rtol=1e-6)
+
+
+def test_depth_is_nan_outside_kinect_range() -> None:
+    intr = KINECT_V2_DEPTH
+    depth = render_depth(Pose2D(), CAMERA_HEIGHT, intr, scene_of([]))
+    assert np.isnan(depth[: int(intr.cy)]).all()  # above the horizon: no return
+    far_floor = row_of_slope(CAMERA_HEIGHT / 5.0)  # floor at 5 m
+    assert np.isnan(depth[far_floor]).all()
+    near = render_depth(Pose2D(), CAMERA_HEIGHT, intr, scene_of([(box(0.3, -1.0, 0.4, 1.0), 2.0)]))
+    assert np.isnan(near[:, 200:300]).all()  # a wall 0.3 m away is too close
+
+
+def test_box_face_depth_is_optical_z() -> None:
+    intr = KINECT_V2_DEPTH
+    depth = render_depth(Pose2D(), CAMERA_HEIGHT, intr, scene_of([(box(2.0, -3.0, 2.5, 3.0), 2.0)]))
+    assert np.allclose(depth[100:250, 50:460], 2.0, atol=1e-5)  # a plane facing the camera has constant z
+
+
+def test_camera_pose_rotates_view() -> None:
+    intr = KINECT_V2_DEPTH
+    scene = scene_of([(box(-3.0, 2.0, 3.0, 2.5), 2.0)])
+    depth = render_depth(Pose2D(0.0, 0.0, math.pi / 2), CAMERA_HEIGHT, intr, scene)
+    assert np.allclose(depth[100:250, 50:460], 2.0, atol=1e-5)
+
+
+def person_heights(boxes: list[tuple[np.ndarray, float]], person: tuple[float, float]) -> np.ndarray:
+    """Heights of the points where pixels see the person: those that change when the person is added."""
+    intr = KINECT_V2_DEPTH
+    without = render_depth(Pose2D(), CAMERA_HEIGHT, intr, scene_of(boxes))
+    depth = render_depth(Pose2D(), CAMERA_HEIGHT, intr, scene_of(boxes, [person]))
+    rows, _ = np.nonzero(~np.isclose(depth, without, equal_nan=True))
+    k = (rows + intr.pixel_offset - intr.cy) / intr.fy
+    return CAMERA_HEIGHT - k * depth[~np.isclose(depth, without, equal_nan=True)]
+
+
+def test_low_obstacle_hides_legs_but_not_head() -> None:
+    h_clear = person_heights([], (3.0, 0.0))
+    assert h_clear.min() < 0.01 and h_clear.max() == pytest.approx(PERSON_HEAD_TOP, abs=0.01)
+
+    h = person_heights([(box(1.5, -0.3, 1.9, 0.3), 0.8)], (3.0, 0.0))
+    assert h.max() == pytest.approx(PERSON_HEAD_TOP, abs=0.01)  # the head is still visible
+    # The legs are hidden below the sight line over the box's back top edge (z = 1.9 m, h = 0.8 m); it meets
+    # the body between its front (z = 2.82 m) and its silhouette (z = 3.0 m).
+    def grazing(z: float) -> float:
+        return CAMERA_HEIGHT - (CAMERA_HEIGHT - 0.8) * z / 1.9
+
+    assert grazing(3.0) - 0.01 < h.min() < grazing(3.0 - PERSON_BODY_RADIUS) + 0.01
+
+
+def test_tall_obstacle_hides_person_entirely() -> None:
+    assert len(person_heights([(box(1.5, -0.5, 1.9, 0.5), 2.0)], (3.0, 0.0))) == 0
+
+
+def test_box_top_face_is_seen_from_above() -> None:
+    intr = KINECT_V2_DEPTH
+    depth = render_depth(Pose2D(), CAMERA_HEIGHT, intr, scene_of([(box(1.0, -0.5, 2.0, 0.5), 0.5)]))
+    # The top face (h = 0.5) is seen at depths between the front (1.0 m) and the back (2.0 m) edges.
+    v = row_of_slope((CAMERA_HEIGHT - 0.5) / 1.5)
+    kv = (v + intr.pixel_offset - intr.cy) / intr.fy
+    assert depth[v, 256] == pytest.approx((CAMERA_HEIGHT - 0.5) / kv, rel=1e-5)
+
+
+def test_stride_subsamples_the_full_render() -> None:
+    scene = scene_of([(box(1.5, -0.3, 1.9, 0.3), 0.8)], [(3.0, 0.2)])
+    full = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene)
+    half = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, stride=2)
+    assert half.shape == (212, 256)
+    np.testing.assert_allclose(half, full[::2, ::2], rtol=1e-6)
+
+
+def test_depth_noise_and_dropout() -> None:
+    scene = scene_of([(box(2.0, -3.0, 2.5, 3.0), 2.0)])
+    rng = np.random.default_rng(1)
+    depth = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 1, rng, depth_noise_m=0.01, dropout=0.1)
+    face = depth[100:250, 50:460]
+    assert np.isnan(face).mean() == pytest.approx(0.1, abs=0.01)
+    assert np.nanstd(face) == pytest.approx(0.01 * 2.0**2, rel=0.05)
+    with pytest.raises(ValueError):
+        render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 1, None, depth_noise_m=0.01)
+
+
+@pytest.mark.slow
+def test_render_timing() -> None:
+    """Full 512x424 render within ~30 ms, stride 2 within a few ms, on a cluttered scene."""
+    boxes = [(box(x, y, x + 0.5, y + 0.5), 0.8) for x in (1.0, 2.0, 3.0) for y in (-1.5, 0.0, 1.5)]
+    walls = [(box(-3.0, -2.5, 10.0, -2.4), 2.5), (box(-3.0, 2.4, 10.0, 2.5), 2.5)]
+    scene = scene_of(boxes + walls, [(2.5, 0.8), (3.5, -0.9)])
+    rng = np.random.default_rng(0)
+    for stride, budget in ((1, 0.03), (2, 0.006)):
+        render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, stride, rng, 0.0015, 0.02)
+        t0 = time.perf_counter()
+        for _ in range(20):
+            render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, stride, rng, 0.0015, 0.02)
+        assert (time.perf_counter() - t0) / 20 < budget

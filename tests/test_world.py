@@ -1,0 +1,220 @@
+"""The simulated world: kinematics and limits, determinism, collisions, odometry drift and sensors."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from pfd.config import PfdConfig, with_overrides
+from pfd.sim_drivers.course import Course, course_from_dict, load_course
+from pfd.sim_drivers.raycast import PERSON_BODY_RADIUS
+from pfd.sim_drivers.world import S300_RANGE_MAX, World
+
+CFG = PfdConfig()
+
+
+def open_floor(
+    robot: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    obstacles: tuple[dict[str, Any], ...] = (),
+    person_at: float = 8.0,
+    start_after: float = 0.0,
+) -> Course:
+    """A course without walls: the person walks from (person_at, 0) along +x."""
+    return course_from_dict(
+        {
+            "name": "open",
+            "obstacle": list(obstacles),
+            "person": {"path": [[person_at, 0.0], [person_at + 10.0, 0.0]], "speed": 0.5, "start_after": start_after},
+            "robot": {"pose": list(robot)},
+        }
+    )
+
+
+def box(x0: float, y0: float, x1: float, y1: float, height: float) -> dict[str, Any]:
+    return {"polygon": [[x0, y0], [x1, y0], [x1, y1], [x0, y1]], "height": height}
+
+
+def test_acceleration_limits_are_respected() -> None:
+    world = World(open_floor(), CFG, 0)
+    world.command_base(5.0, 5.0)
+    world.step(0.1)
+    assert world.robot_twist.v == pytest.approx(CFG.robot.max_accel * 0.1)
+    assert world.robot_twist.omega == pytest.approx(CFG.robot.max_alpha * 0.1)
+    world.step(2.0)
+    assert world.robot_twist == pytest.approx((CFG.robot.max_v, CFG.robot.max_omega))
+
+
+def test_straight_command_gives_expected_pose() -> None:
+    theta = 0.3
+    world = World(open_floor(robot=(1.0, 2.0, theta), person_at=20.0), CFG, 0)
+    world.command_base(0.5, 0.0)
+    world.step(3.0)
+    # 0.5 s ramp at 1 m/s^2 (0.125 m), then 2.5 s at 0.5 m/s.
+    distance = 0.125 + 2.5 * 0.5
+    pose = world.robot_pose
+    assert pose.x == pytest.approx(1.0 + distance * math.cos(theta), abs=1e-9)
+    assert pose.y == pytest.approx(2.0 + distance * math.sin(theta), abs=1e-9)
+    assert pose.theta == pytest.approx(theta, abs=1e-12)
+
+
+def test_constant_turn_follows_a_circle() -> None:
+    world = World(open_floor(person_at=20.0), CFG, 0)
+    world.command_base(0.4, 0.8)
+    world.step(1.0)  # reach the twist (0.4 s for v, 0.2 s for omega)
+    start, r = world.robot_pose, 0.4 / 0.8
+    centre = start.apply([0.0, r])
+    world.step(2.0)
+    end = world.robot_pose
+    assert math.hypot(*(end.position - centre)) == pytest.approx(r, abs=1e-9)
+    assert end.theta == pytest.approx(start.theta + 1.6, abs=1e-9)
+
+
+def test_pan_rate_is_limited() -> None:
+    world = World(open_floor(), CFG, 0)
+    world.command_pan_rate(100.0)
+    world.step(0.01)
+    assert world.pan_rate == pytest.approx(CFG.pan.max_accel * 0.01)
+    world.step(0.5)
+    assert world.pan_rate == pytest.approx(CFG.pan.max_rate)
+
+
+def test_pan_stops_at_its_limit() -> None:
+    cfg = with_overrides(CFG, pan={"limit_deg": 90.0})
+    world = World(open_floor(), cfg, 0)
+    world.command_pan_rate(-10.0)
+    world.step(2.0)
+    assert world.pan_angle == pytest.approx(-math.pi / 2)
+    assert world.pan_rate == 0.0
+    world.command_pan_rate(1.0)
+    world.step(0.5)
+    assert -math.pi / 2 < world.pan_angle < 0
+
+
+@pytest.mark.parametrize("target", [1.0, -0.3, 0.01, 3.0])
+def test_pan_moves_to_an_angle_without_overshoot(target: float) -> None:
+    world = World(open_floor(), CFG, 0)
+    world.command_pan_angle(target)
+    angles = []
+    for _ in range(300):
+        world.step(0.01)
+        angles.append(world.pan_angle)
+    assert np.max(np.array(angles) * np.sign(target)) <= abs(target) + 1e-9
+    assert world.pan_angle == target and world.pan_rate == 0.0
+    world.reset_pan()
+    assert (world.pan_angle, world.pan_rate) == (0.0, 0.0)
+
+
+def run(world: World, seconds: float, v: float, omega: float) -> None:
+    world.command_base(v, omega)
+    world.step(seconds)
+
+
+def test_same_seed_is_deterministic() -> None:
+    course = load_course("short")
+    worlds = [World(course, CFG, 7) for _ in range(2)]
+    for w in worlds:
+        run(w, 2.0, 0.5, 0.2)
+    a, b = worlds
+    assert a.odometry() == b.odometry()
+    np.testing.assert_array_equal(a.scan().ranges, b.scan().ranges)
+    np.testing.assert_array_equal(a.depth_frame(2).depth_m, b.depth_frame(2).depth_m)
+
+
+def test_different_seeds_give_different_noise() -> None:
+    course = load_course("short")
+    a, b = World(course, CFG, 1), World(course, CFG, 2)
+    for w in (a, b):
+        run(w, 2.0, 0.5, 0.2)
+    assert a.robot_pose == b.robot_pose
+    assert a.odometry().pose != b.odometry().pose
+    assert not np.array_equal(a.scan().ranges, b.scan().ranges)
+    assert not np.array_equal(a.depth_frame(2).depth_m, b.depth_frame(2).depth_m, equal_nan=True)
+
+
+def test_odometry_drifts_but_stays_close() -> None:
+    world = World(open_floor(person_at=30.0), CFG, 3)
+    odom0 = world.odometry()
+    assert odom0.pose == world.robot_pose and odom0.t == 0.0
+    run(world, 4.0, 0.8, 0.0)
+    run(world, 3.0, 0.5, 0.5)
+    odom = world.odometry()
+    truth = world.robot_pose
+    error = math.hypot(odom.pose.x - truth.x, odom.pose.y - truth.y)
+    assert 0.0 < error < 0.15
+    assert odom.v == pytest.approx(0.5, rel=0.1) and odom.t == world.t
+
+
+def test_collision_with_a_box_counts_events_not_steps() -> None:
+    world = World(open_floor(obstacles=[box(1.5, -0.5, 2.0, 0.5, 0.5)]), CFG, 0)
+    run(world, 3.0, 0.5, 0.0)  # front of the footprint reaches 1.625 m
+    assert world.in_collision and world.collisions == 1
+    run(world, 1.0, 0.0, 0.0)
+    assert world.in_collision and world.collisions == 1
+    run(world, 3.0, -0.5, 0.0)
+    assert not world.in_collision
+    run(world, 4.0, 0.5, 0.0)
+    assert world.collisions == 2
+
+
+def test_collision_with_a_person() -> None:
+    world = World(open_floor(person_at=2.0, start_after=100.0), CFG, 0)
+    run(world, 1.0, 0.5, 0.0)
+    assert world.collisions == 0
+    run(world, 3.0, 0.5, 0.0)
+    assert world.collisions == 1
+
+
+def test_people_walk_their_paths() -> None:
+    course = load_course("corridor")
+    world = World(course, CFG, 0)
+    np.testing.assert_allclose(world.person_position, course.person.path[0])
+    world.step(3.0)
+    np.testing.assert_allclose(world.person_position, [1.0, 0.0], atol=1e-9)
+    people = world.people_positions()
+    assert people.shape == (2, 2)
+    np.testing.assert_allclose(people[1], course.bystanders[0].position(3.0))
+    assert not world.person_finished
+    world.step(course.person.end_time - 3.0 + 0.1)
+    assert world.person_finished
+
+
+def test_scan_sees_what_covers_its_plane() -> None:
+    obstacles = [box(3.0, -0.5, 3.5, 0.5, 1.0), box(1.0, 1.0, 1.5, 2.0, 0.2)]
+    cfg = with_overrides(CFG, sim={"laser_noise_m": 0.0})
+    world = World(open_floor(obstacles=obstacles, person_at=8.0), cfg, 0)
+    scan = world.scan()
+    assert len(scan.angles) == 541 and scan.range_max == S300_RANGE_MAX
+    assert scan.angles[0] == pytest.approx(-3 * math.pi / 4) and scan.angles[-1] == pytest.approx(3 * math.pi / 4)
+    ahead = int(np.argmin(np.abs(scan.angles)))
+    assert scan.ranges[ahead] == pytest.approx(3.0 - CFG.robot.laser_x)
+    low = np.abs(scan.angles - math.atan2(1.5, 1.25 - CFG.robot.laser_x)) < 0.05
+    assert np.isinf(scan.ranges[low]).all()  # the 0.2 m box is under the scan plane
+    assert np.isinf(scan.ranges[0])  # nothing behind the robot
+
+
+def test_scan_sees_people_and_has_noise() -> None:
+    world = World(open_floor(person_at=2.0), CFG, 0)
+    scan = world.scan()
+    ahead = int(np.argmin(np.abs(scan.angles)))
+    expected = 2.0 - PERSON_BODY_RADIUS - CFG.robot.laser_x
+    assert scan.ranges[ahead] == pytest.approx(expected, abs=5 * CFG.sim.laser_noise_m)
+    assert scan.ranges[ahead] != pytest.approx(expected, abs=1e-9)
+
+
+def test_depth_frame_from_the_camera_on_the_pan_axis() -> None:
+    cfg = with_overrides(CFG, sim={"depth_noise_m": 0.0, "depth_dropout": 0.0})
+    world = World(open_floor(person_at=2.0, start_after=100.0), cfg, 0)
+    world.step(0.5)
+    frame = world.depth_frame(2)
+    assert frame.depth_m.shape == (212, 256) and frame.intrinsics.width == 256
+    assert frame.t == world.t and frame.sequence == 1
+    centre = frame.depth_m[90, 128]
+    assert centre == pytest.approx(2.0 - CFG.robot.kinect_x - PERSON_BODY_RADIUS, abs=0.01)
+
+    world.command_pan_angle(math.pi / 2)
+    world.step(2.0)
+    assert world.camera_pose.theta == pytest.approx(math.pi / 2)
+    assert np.isnan(world.depth_frame(2).depth_m[90, 128])  # looking left, at nothing
