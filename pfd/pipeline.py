@@ -75,6 +75,7 @@ class FollowPipeline:
         self._poses = PoseTimeline()
         self._pans = Timeline((True,))
         self._last_frame_seq: int | None = None
+        self._last_tracker_update = float("-inf")
         self._track: TrackState | None = None
         self._laser_pose = _laser_pose(cfg)
 
@@ -104,14 +105,26 @@ class FollowPipeline:
         people = detect_people(frame, float(self.cfg.robot.camera_height), self.cfg.detector)
         fk = np.array([[p.x, p.y] for p in people]).reshape(-1, 2)
         f0 = kinect_to_world(fk, pan_angle, kinect_fm, pose) if len(fk) else np.zeros((0, 2))
-        viewpoint = pose.compose(Pose2D(kinect_fm[0], kinect_fm[1], pan_angle))
-        self._track = self.tracker.update(frame.t, f0, viewpoint)
+        self._update_tracker(frame.t, f0, pose, pan_angle)
         new = np.zeros((0, 2))
         if self._track.measured and self._track.position is not None:
             new = self.path.add(frame.t, self._track.position)
             if len(new):
                 self.follower.extend(new)
         return len(people), new
+
+    def _update_tracker(self, t: float, people_f0: FloatArray, pose: Pose2D, pan_angle: float) -> None:
+        kinect_fm = self.cfg.robot.kinect_fm
+        viewpoint = pose.compose(Pose2D(kinect_fm[0], kinect_fm[1], pan_angle))
+        self._track = self.tracker.update(t, people_f0, viewpoint)
+        self._last_tracker_update = t
+
+    def _notice_silent_camera(self, inp: TickInputs) -> None:
+        """With no usable frame for a loss timeout, tell the tracker it saw nobody, so loss is declared."""
+        if self._track is None or inp.odometry is None or inp.pan is None:
+            return
+        if inp.t - self._last_tracker_update >= self.cfg.tracking.loss_timeout_s:
+            self._update_tracker(inp.t, np.zeros((0, 2)), inp.odometry.pose, inp.pan.angle)
 
     def _gap(self, pose: Pose2D, person: FloatArray | None) -> float | None:
         """Path distance to the person: buffer left ahead of the robot plus buffer end to the person."""
@@ -137,6 +150,8 @@ class FollowPipeline:
             if inp.t - frame.t <= self.cfg.loop.depth_stale_s:
                 n_det, new = self._process_frame(frame)
                 processed = True
+        if not processed:
+            self._notice_silent_camera(inp)
 
         person = self.tracker.predict(inp.t) if self._track is not None else None
         tracking = self._track is not None and not self._track.lost and person is not None

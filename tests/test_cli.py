@@ -1,0 +1,90 @@
+"""The `pfd` command line: config show/check, trial, sim, detect; exit codes and one-line errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pfd.cli import main
+from pfd.config import load_config
+
+PCD = Path(__file__).parent / "data" / "person.pcd"
+
+
+def test_config_show_prints_valid_toml_of_the_defaults(capsys, tmp_path):
+    assert main(["config", "show"]) == 0
+    out = capsys.readouterr().out
+    f = tmp_path / "shown.toml"
+    f.write_text(out)
+    assert load_config(f) == load_config(None)
+    assert "k0 = 20.0" in out and "# " in out
+
+
+def test_config_show_with_a_file_shows_its_values(capsys, tmp_path):
+    f = tmp_path / "mine.toml"
+    f.write_text("[follower]\nfollow_distance = 1.5\n")
+    assert main(["config", "show", "--bare", "--config", str(f)]) == 0
+    out = capsys.readouterr().out
+    assert "follow_distance = 1.5" in out and "#" not in out
+
+
+def test_config_check_ok_and_bad(capsys, tmp_path):
+    assert main(["config", "check", "systemd/pfd.toml"]) == 0
+    assert "ok" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[pan]\nkp = 'fast'\n")
+    assert main(["config", "check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pan.kp" in err and str(bad) in err
+
+
+def test_bad_config_refuses_to_start_without_traceback(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[follower]\nu1 = -0.5\n")
+    proc = subprocess.run([sys.executable, "-m", "pfd.cli", "trial", "--config", str(bad)], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [f"pfd: error: {bad}: follower.u1: Input should be greater than 0 (got -0.5)"]
+
+
+def test_bad_course_file_is_one_line_exit_2(capsys, tmp_path):
+    bad = tmp_path / "course.toml"
+    bad.write_text("name = 'x'\n[person]\npath = [[0, 0]]\nspeed = 0.5\n[robot]\npose = [0, 0, 0]\n")
+    assert main(["trial", "--course", str(bad), "--trials", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "person.path" in err
+
+
+def test_trial_writes_json_and_plots(capsys, tmp_path):
+    js, plots = tmp_path / "r.json", tmp_path / "plots"
+    code = main(["trial", "--course", "short", "--trials", "2", "--seed", "5", "--json", str(js), "--plot-dir", str(plots), "--no-progress"])
+    assert code == 0
+    doc = json.loads(js.read_text())
+    assert [t["seed"] for t in doc["trials"]] == [5, 6]
+    assert doc["summary"]["collisions"]["max"] == 0
+    assert sorted(p.name for p in plots.iterdir()) == ["short-seed5.png", "short-seed6.png"]
+    assert "Robot path length to person path length ratio [%]" in capsys.readouterr().out
+
+
+def test_sim_runs_the_daemon_and_prints_metrics(capsys, tmp_path):
+    plot = tmp_path / "sim.png"
+    assert main(["sim", "--course", "short", "--speed-up", "4", "--plot", str(plot)]) == 0
+    out = capsys.readouterr().out
+    assert "completion 100.0 %" in out or "completion 99." in out
+    assert "collisions 0" in out and plot.stat().st_size > 10_000
+
+
+def test_detect_on_the_real_capture(capsys):
+    assert main(["detect", str(PCD), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["size"] == [640, 480] and doc["valid_pixels"] == 242_749
+    blob = doc["nearest_blob"]
+    assert blob is not None and 0.70 < blob["depth"] < 0.80
+
+
+@pytest.mark.parametrize("argv", [["trial", "--trials", "0"], ["sim", "--speed-up", "0"]])
+def test_bad_arguments_exit_2(capsys, argv):
+    assert main(argv) == 2
+    assert capsys.readouterr().err.startswith("pfd: error:")

@@ -1,0 +1,98 @@
+"""The control pipeline: deterministic ticks, safety stops, silent camera, never-seen person, bad pixels."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pfd.config import with_overrides
+from pfd.daemon.loop import ControlLoop, read_inputs
+from pfd.drivers.interfaces import BaseStatus, DepthFrame, KINECT_V2_DEPTH, LaserScan, Odometry, PanState
+from pfd.evaluation.trials import build_bench, run_trial
+from pfd.geometry import Pose2D
+from pfd.pipeline import FollowPipeline, TickInputs
+
+
+def _run(course, cfg, seconds, seed=0, drop_frames=None):
+    """Tick a bench; ``drop_frames(t)`` True hides the camera at time t. Returns outputs, pipeline, bench."""
+    bench, devices = build_bench(course, cfg, seed)
+    pipeline = FollowPipeline(cfg)
+    loop = ControlLoop(devices, pipeline, cfg.loop.rate_hz, before_tick=lambda t: bench.advance(t - bench.t))
+    outs = []
+    for k in range(int(seconds * cfg.loop.rate_hz)):
+        t = k / cfg.loop.rate_hz
+        if drop_frames is not None and drop_frames(t):
+            bench.advance(t - bench.t)
+            inp = dataclasses.replace(read_inputs(devices, t), frame=None)
+            out = pipeline.step(inp)
+            devices.base.command(out.v, out.omega)
+            devices.pan.command_rate(out.pan_rate)
+        else:
+            out = loop.tick(t)
+        outs.append(out)
+    return outs, pipeline, bench
+
+
+def test_same_inputs_same_outputs(cfg, short_course):
+    a, _, _ = _run(short_course, cfg, 6.0)
+    b, _, _ = _run(short_course, cfg, 6.0)
+    np.testing.assert_array_equal([o.v for o in a], [o.v for o in b])
+    np.testing.assert_array_equal([o.omega for o in a], [o.omega for o in b])
+    np.testing.assert_array_equal([o.pan_rate for o in a], [o.pan_rate for o in b])
+    assert max(o.v for o in a) > 0.3  # and it actually followed
+
+
+def _inputs(t=10.0, odom_t=10.0, scan_t=10.0, base=None):
+    scan = LaserScan(scan_t, np.linspace(-2.35, 2.35, 541), np.full(541, np.inf), 29.96)
+    return TickInputs(t, Odometry(odom_t, Pose2D(), 0.0, 0.0), PanState(t, 0.0, 0.0), scan, None, base)
+
+
+@pytest.mark.parametrize(
+    ("inp", "reason"),
+    [
+        (_inputs(scan_t=9.7), "laser scan stale"),
+        (_inputs(odom_t=9.5), "odometry stale"),
+        (dataclasses.replace(_inputs(), scan=None), "no laser scan"),
+        (dataclasses.replace(_inputs(), odometry=None), "no odometry"),
+        (_inputs(base=BaseStatus(10.0, True, True)), "e-stop"),
+        (_inputs(base=BaseStatus(10.0, False, False)), "disabled"),
+    ],
+)
+def test_unsafe_inputs_hold_the_base_at_zero(cfg, inp, reason):
+    pipeline = FollowPipeline(cfg)
+    pipeline.follower.extend(np.column_stack([np.linspace(0, 5, 251), np.zeros(251)]))
+    out = pipeline.step(inp)
+    assert (out.v, out.omega) == (0.0, 0.0)
+    assert out.mode == "stopped" and reason in out.stop_reason
+
+
+def test_fresh_inputs_allow_motion(cfg):
+    pipeline = FollowPipeline(cfg)
+    out = pipeline.step(_inputs())
+    assert out.stop_reason == "" and out.mode != "stopped"
+
+
+def test_silent_camera_is_one_loss_of_track_then_reacquired(cfg, short_course):
+    outs, pipeline, _ = _run(short_course, cfg, 9.0, drop_frames=lambda t: 4.0 <= t < 5.5)
+    assert pipeline.tracker.loss_events == 1
+    lost = [o.t for o in outs if o.track is not None and o.track.lost]
+    assert lost and 4.45 <= lost[0] <= 4.6  # declared 500 ms after the last frame
+    assert outs[-1].track is not None and not outs[-1].track.lost  # re-acquired
+
+
+def test_person_never_visible_robot_stays_put(cfg, hidden_person_course):
+    result = run_trial(hidden_person_course, with_overrides(cfg, sim={"max_time_s": 12.0}), 0)
+    assert result.completion_ratio == 0.0
+    moved = np.hypot(*(result.robot_path[-1] - result.robot_path[0]))
+    assert moved < 0.01
+    assert result.collisions == 0
+
+
+@pytest.mark.parametrize("bad", [np.nan, 0.0, np.inf, -np.inf, -1.0])
+def test_bad_depth_pixels_never_crash(cfg, bad):
+    pipeline = FollowPipeline(cfg)
+    depth = np.full((424, 512), bad, dtype=np.float32)
+    depth[::7, ::5] = 2.0  # a sprinkle of valid pixels
+    inp = dataclasses.replace(_inputs(), frame=DepthFrame(10.0, depth, KINECT_V2_DEPTH, sequence=1))
+    out = pipeline.step(inp)
+    assert out.frame_processed and out.n_detections == 0
