@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -91,7 +92,7 @@ class ScaledClock:
         await asyncio.sleep(max(0.0, (t - self.now()) / self.speed_up))
 
 
-OVERRUN_TOLERANCE = 0.25  # a tick starting later than this fraction of a period is an overrun
+RECENT_TICKS = 9000  # tick durations kept for percentiles: the last 5 minutes at 30 Hz
 
 
 @dataclass
@@ -102,15 +103,16 @@ class LoopStats:
     overruns: int = 0
     max_lateness: float = 0.0
     total_lateness: float = 0.0
-    tick_durations: list[float] = field(default_factory=list)
+    tick_durations: deque[float] = field(default_factory=lambda: deque(maxlen=RECENT_TICKS))
 
-    def record(self, lateness: float, duration: float, period: float) -> None:
+    def record(self, lateness: float, duration: float) -> None:
+        """Account one tick; ``lateness`` > 0 means it ended after the next tick's deadline."""
         self.ticks += 1
         self.tick_durations.append(duration)
-        self.max_lateness = max(self.max_lateness, lateness)
-        if lateness > OVERRUN_TOLERANCE * period:
+        if lateness > 0:
             self.overruns += 1
             self.total_lateness += lateness
+            self.max_lateness = max(self.max_lateness, lateness)
 
 
 TickHook = Callable[[float], None]
@@ -152,22 +154,24 @@ class ControlLoop:
         return out
 
     async def run(self, stop: asyncio.Event) -> None:
-        """Tick on absolute deadlines until ``stop`` is set or ``after_tick`` says the job is done."""
+        """Tick on absolute deadlines until ``stop`` is set or ``after_tick`` says the job is done.
+
+        A tick that ends after the next deadline is an overrun; the schedule then restarts from the
+        end of that tick rather than bursting through the missed ticks.
+        """
         deadline = self.clock.now()
         while not stop.is_set():
             await self.clock.sleep_until(deadline)
             if stop.is_set():
                 break
-            now = self.clock.now()
-            lateness = max(0.0, now - deadline)
             started = time.perf_counter()
-            out = self.tick(now)
-            self.stats.record(lateness, time.perf_counter() - started, self.period)
-            if lateness > self.period:
+            out = self.tick(self.clock.now())
+            duration = time.perf_counter() - started
+            deadline += self.period
+            lateness = self.clock.now() - deadline
+            self.stats.record(lateness, duration)
+            if lateness > 0:
                 log.warning("loop overrun", lateness_s=round(lateness, 4), tick=self.stats.ticks)
+                deadline += lateness
             if self.after_tick is not None and not self.after_tick(out):
                 break
-            deadline += self.period
-            behind = self.clock.now() - deadline
-            if behind > self.period:  # skip missed ticks instead of bursting to catch up
-                deadline += self.period * int(behind / self.period)

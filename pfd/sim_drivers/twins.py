@@ -48,9 +48,6 @@ class SimPanUnit(PanUnit):
     def park(self) -> None:
         self._world.command_pan_angle(0.0)
 
-    async def stop(self) -> None:
-        self._world.command_pan_rate(0.0)
-
 
 class SimLaserScanner(LaserScanner):
     """The S300 of the world; holds the scan taken at the latest :meth:`capture`."""
