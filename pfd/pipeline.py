@@ -128,12 +128,12 @@ class FollowPipeline:
 
     def _gap(self, pose: Pose2D, person: FloatArray | None) -> float | None:
         """Path distance to the person: buffer left ahead of the robot plus buffer end to the person."""
-        buffer = self.path.path
-        if person is None or len(buffer) == 0:
+        end = self.follower.end_point
+        if person is None or end is None:
             return None
         # remaining_length is measured from the control point P, l1 ahead of Pm; the follow distance is from Pm.
         ahead = self.follower.remaining_length(pose) + float(self.cfg.follower.l1)
-        return float(ahead + np.hypot(*(person - buffer[-1])))
+        return float(ahead + np.hypot(*(person - end)))
 
     def step(self, inp: TickInputs) -> TickOutputs:
         """Run one tick."""

@@ -7,39 +7,64 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+import pytest
+
 from pfd.daemon.loop import ControlLoop, ScaledClock
 from pfd.daemon.service import run_service
 from pfd.evaluation.trials import build_bench
 from pfd.pipeline import FollowPipeline
 
 
-class SlowPipeline(FollowPipeline):
-    """A pipeline whose every fifth tick takes 60 ms of host time (two periods at 30 Hz)."""
+class SteppedClock:
+    """A loop clock that jumps to each deadline at once; ticks cost what the pipeline says they cost."""
 
-    def __init__(self, cfg):
+    def __init__(self):
+        self.t = 0.0
+
+    def now(self):
+        return self.t
+
+    async def sleep_until(self, t):
+        self.t = max(self.t, t)
+        await asyncio.sleep(0)
+
+
+class SlowPipeline(FollowPipeline):
+    """Every fifth tick costs 60 ms of loop time (almost two periods at 30 Hz), the others 5 ms."""
+
+    def __init__(self, cfg, clock):
         super().__init__(cfg)
+        self.clock = clock
         self.calls = 0
 
     def step(self, inp):
         self.calls += 1
-        if self.calls % 5 == 0:
-            time.sleep(0.06)
+        self.clock.t += 0.06 if self.calls % 5 == 0 else 0.005
         return super().step(inp)
 
 
 def test_loop_runs_at_its_rate_and_counts_overruns(cfg, short_course):
     bench, devices = build_bench(short_course, cfg, 0)
-    loop = ControlLoop(devices, SlowPipeline(cfg), 30.0, ScaledClock(1.0), before_tick=lambda t: bench.advance(t - bench.t))
+    clock = SteppedClock()
+    starts = []
+    loop = ControlLoop(devices, SlowPipeline(cfg, clock), 30.0, clock, before_tick=lambda t: (starts.append(t), bench.advance(t - bench.t)))
     stop = asyncio.Event()
+    asyncio.run(_run_ticks(loop, stop, 50))
+    assert loop.stats.ticks == 50
+    assert loop.stats.overruns == 10  # every slow tick ends past the next deadline
+    assert abs(loop.stats.max_lateness - (0.06 - 1 / 30)) < 1e-9
+    gaps = np.diff(starts)
+    assert np.allclose(gaps[gaps < 0.05], 1 / 30)  # on time otherwise, no drift and no bursts
+    assert gaps.max() == pytest.approx(0.06)
 
-    async def main():
-        asyncio.get_running_loop().call_later(1.0, stop.set)
-        await loop.run(stop)
 
-    asyncio.run(main())
-    assert 20 <= loop.stats.ticks <= 31
-    assert loop.stats.overruns >= 3  # each slow tick makes the next one late
-    assert loop.stats.max_lateness > 0.02
+async def _run_ticks(loop, stop, n):
+    def count(out):
+        return loop.stats.ticks < n
+
+    loop.after_tick = count
+    await loop.run(stop)
 
 
 def test_sigterm_stops_the_base_and_parks_the_pan(cfg, short_course):

@@ -229,3 +229,20 @@ def test_replace_restarts_progress() -> None:
     f.replace(resample_polyline([[2.0, 0.0], [2.0, 3.0]], 0.02))
     assert f.length == pytest.approx(3.0)
     assert f.remaining_length(Pose2D(2.0, -0.15, math.pi / 2)) == pytest.approx(3.0)
+
+
+def test_long_run_keeps_a_bounded_buffer_and_still_follows() -> None:
+    """Points fed 2 cm at a time over 60 m: consumed ones are dropped, tracking is unaffected."""
+    follower = PathFollower(FollowerConfig(), RobotConfig())
+    pose, dt = Pose2D(0.0, 0.3, 0.0), 1.0 / 30.0
+    fed = 0.0
+    sizes = []
+    for _ in range(int(130 / dt)):
+        while fed < min(pose.x + 3.0, 60.0):
+            follower.extend([[fed, 0.0], [fed + 0.02, 0.0]])
+            fed += 0.04
+        cmd = follower.step(_ * dt, pose, None)
+        pose = move(pose, cmd.v, cmd.omega, dt)
+        sizes.append(len(follower.path))
+    assert pose.x > 59.0 and abs(pose.y) < 0.01
+    assert max(sizes) < 1000  # 60 m of 2 cm points would be 3000

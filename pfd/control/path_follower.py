@@ -36,6 +36,8 @@ from pfd.geometry import FloatArray, Pose2D, as_points, closest_point, wrap_angl
 
 Mode = Literal["idle", "follow", "recovery", "done"]
 
+_KEEP_BEHIND = 1.0  # buffer kept behind the search window (m)
+_TRIM_BATCH = 500  # consumed points are dropped in batches of at least this many
 _DONE_EPS = 0.01  # the buffer counts as used up when less than this remains ahead of P (m)
 _ALIGNED = math.radians(5.0)  # recovery drives at its target once the heading error to it is below this
 _DUPLICATE = 1e-9  # consecutive buffer points closer than this are dropped (no heading) (m)
@@ -106,8 +108,21 @@ class PathFollower:
 
     @property
     def length(self) -> float:
-        """Length of the buffered path (m)."""
+        """Arc length at the end of the buffer (m), counted from the first point ever buffered."""
         return float(self._cum[-1]) if len(self._cum) else 0.0
+
+    @property
+    def end_point(self) -> FloatArray | None:
+        """The last buffered point, None when the buffer is empty."""
+        return self._points[-1].copy() if len(self._points) else None
+
+    def _drop_consumed(self) -> None:
+        """Forget points far behind the robot, so a long run neither grows memory nor slows the search."""
+        keep_from = self._s - self._cfg.lookback_m - _KEEP_BEHIND
+        i = int(np.searchsorted(self._cum, keep_from, side="right")) - 1
+        if i >= _TRIM_BATCH:
+            self._points = self._points[i:]
+            self._cum = self._cum[i:]
 
     def extend(self, points: ArrayLike) -> None:
         """Append points (F0) to the end of the buffer."""
@@ -125,6 +140,7 @@ class PathFollower:
         base = self._cum[-1] if len(self._cum) else 0.0
         self._points = np.vstack([self._points, new[keep]])
         self._cum = np.concatenate([self._cum, base + np.cumsum(steps[keep])])
+        self._drop_consumed()
 
     def replace(self, points: ArrayLike) -> None:
         """Replace the buffer (a new plan); progress restarts at its beginning."""
@@ -166,7 +182,7 @@ class PathFollower:
         lateral = float(tangent[0] * rel[1] - tangent[1] * rel[0])
         theta_s = math.atan2(tangent[1], tangent[0])
         if seg == 0 and along < 0.0:
-            return _Projection(along, lateral, theta_s)
+            return _Projection(float(cum[0]) + along, lateral, theta_s)
         if seg == n_seg - 1 and along > seg_len:
             return _Projection(self.length + along - seg_len, lateral, theta_s)
         return _Projection(float(cum[seg]) + min(max(along, 0.0), seg_len), cp.signed_distance, theta_s)

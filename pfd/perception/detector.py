@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from pfd.config import DetectorConfig
-from pfd.drivers.interfaces import DepthFrame
+from pfd.drivers.interfaces import CameraIntrinsics, DepthFrame
 
 FloatArray = NDArray[np.float64]
 
@@ -126,6 +126,30 @@ class Blob:
         )
 
 
+_RAY_CACHE: dict[tuple[CameraIntrinsics, int, int, int], tuple[NDArray[np.float32], NDArray[np.float32], float]] = {}
+_RAY_CACHE_SIZE = 16
+
+
+def _rays(intrinsics: CameraIntrinsics, stride: int, rows: int, cols: int) -> tuple[NDArray[np.float32], NDArray[np.float32], float]:
+    """Back-projection factors of the subsampled image: x / z per column, y / z per row, and fx * fy.
+
+    They depend only on the intrinsics, the stride and the image size, so they are cached (read-only arrays).
+    """
+    key = (intrinsics, stride, rows, cols)
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        intr = intrinsics.scaled(stride)
+        xf = ((np.arange(cols) + intr.pixel_offset - intr.cx) / intr.fx).astype(np.float32)
+        yf = ((np.arange(rows) + intr.pixel_offset - intr.cy) / intr.fy).astype(np.float32)
+        xf.flags.writeable = False
+        yf.flags.writeable = False
+        rays = (xf, yf, intr.fx * intr.fy)
+        if len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
+            _RAY_CACHE.clear()
+        _RAY_CACHE[key] = rays
+    return rays
+
+
 @dataclass(frozen=True)
 class _Levelled:
     """Per-pixel geometry of the subsampled image (float32, shape of the subsampled image)."""
@@ -143,18 +167,16 @@ class _Levelled:
 def _level(frame: DepthFrame, stride: int, camera_height: float, tilt: float, max_range: float) -> _Levelled:
     """Back-project every stride-th pixel and express it in floor coordinates; invalid pixels get depth 0."""
     depth = np.asarray(frame.depth_m, dtype=np.float32)[::stride, ::stride]
-    intr = frame.intrinsics.scaled(stride)
     rows, cols = depth.shape
+    xf, yf, focal_area = _rays(frame.intrinsics, stride, rows, cols)
     valid = (depth > 0) & (depth <= max_range)
     z = np.where(valid, depth, np.float32(0))
-    xf = ((np.arange(cols) + intr.pixel_offset - intr.cx) / intr.fx).astype(np.float32)
-    yf = ((np.arange(rows) + intr.pixel_offset - intr.cy) / intr.fy).astype(np.float32)
     x = xf[None, :] * z
     y = yf[:, None] * z
     c, s = math.cos(tilt), math.sin(tilt)
     height = camera_height - c * y - s * z
     forward = c * z - s * y
-    return _Levelled(valid, x, y, z, height, forward, -x, intr.fx * intr.fy)
+    return _Levelled(valid, x, y, z, height, forward, -x, focal_area)
 
 
 def _bbox(flat: NDArray[np.intp], cols: int, stride: int, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
@@ -188,6 +210,8 @@ def _heads(hmap: NDArray[np.float32], cell: float, min_height: float) -> list[tu
     radius = max(1, int(round(HEAD_SEPARATION / cell)))
     local_max = ndimage.maximum_filter(hmap, size=2 * radius + 1, mode="constant", cval=-np.inf)
     ci, cj = np.nonzero((hmap == local_max) & (hmap >= min_height))
+    if len(ci) == 1:  # the common case: one peak, one head
+        return [(int(ci[0]), int(cj[0]))]
     order = np.argsort(-hmap[ci, cj], kind="stable")
     ci, cj = ci[order], cj[order]
     alive = np.ones(len(ci), dtype=bool)
@@ -212,13 +236,70 @@ def _heads(hmap: NDArray[np.float32], cell: float, min_height: float) -> list[tu
 
 @dataclass(frozen=True)
 class _Kept:
-    """The points kept for clustering: flat pixel indices into the subsampled image and their floor coordinates."""
+    """The points kept for clustering: flat pixel indices into the subsampled image, their optical and floor
+    coordinates, and what :func:`_person` needs to know about the image."""
 
     pixels: NDArray[np.intp]
+    column: NDArray[np.intp]  # pixels % cols
+    y: NDArray[np.float32]  # optical y (optical x is -left)
+    z: NDArray[np.float32]  # optical z
     height: NDArray[np.float32]
     forward: NDArray[np.float32]
     left: NDArray[np.float32]
+    cols: int  # width of the subsampled image
     sides: tuple[int, int]  # first and last column of the subsampled image that hold any depth
+    margin: int  # SIDE_MARGIN in columns
+    focal_area: float  # fx * fy of the subsampled image
+
+
+def _keep(
+    frame: DepthFrame, stride: int, camera_height: float, tilt: float, cfg: DetectorConfig, half: float
+) -> _Kept | None:
+    """Back-project every stride-th pixel and keep those in the height band and in the ground grid.
+
+    The arithmetic is that of :func:`_level`, but only the points inside the height band (the floor is most
+    of the image) get their floor coordinates.
+    """
+    depth = np.asarray(frame.depth_m, dtype=np.float32)[::stride, ::stride]
+    rows, cols = depth.shape
+    xf, yf, focal_area = _rays(frame.intrinsics, stride, rows, cols)
+    valid = (depth > 0) & (depth <= cfg.max_range)
+    z = np.where(valid, depth, np.float32(0))
+    y = yf[:, None] * z
+    c, s = math.cos(tilt), math.sin(tilt)
+    height = camera_height - c * y - s * z
+    band = valid & (height >= cfg.min_point_height) & (height <= cfg.max_point_height)
+    flat = np.flatnonzero(band)
+    if len(flat) == 0:
+        return None
+    z_k = z.ravel()[flat]
+    y_k = y.ravel()[flat]
+    col = flat % cols
+    forward = c * z_k - s * y_k
+    left = -(xf[col] * z_k)
+    inside = (forward >= 0) & (forward < half) & (np.abs(left) < half)
+    if not inside.all():
+        flat, col, z_k, y_k, forward, left = flat[inside], col[inside], z_k[inside], y_k[inside], forward[inside], left[inside]
+        if len(flat) == 0:
+            return None
+    # The side edges of the view are the outermost columns holding any depth: registered Kinect v1 images
+    # have invalid bands at their sides. (The floor spans every column, so this stays at the true edge
+    # otherwise. The top edge stays row 0: above people there is often nothing in range.)
+    has_depth = valid.any(axis=0)
+    sides = (int(np.argmax(has_depth)), len(has_depth) - 1 - int(np.argmax(has_depth[::-1])))
+    return _Kept(
+        flat,
+        col,
+        y_k,
+        z_k,
+        height.ravel()[flat],
+        forward,
+        left,
+        cols,
+        sides,
+        int(round(SIDE_MARGIN * cols)),
+        focal_area,
+    )
 
 
 def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, tilt: float = 0.0) -> list[PersonDetection]:
@@ -229,52 +310,41 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
     """
     stride = cfg.stride
     cell = cfg.cell
-    lev = _level(frame, stride, camera_height, tilt, cfg.max_range)
     n_fwd = int(math.ceil(cfg.max_range / cell))
     n_left = 2 * n_fwd
     half = n_fwd * cell
-    keep = (
-        lev.valid
-        & (lev.height >= cfg.min_point_height)
-        & (lev.height <= cfg.max_point_height)
-        & (lev.forward >= 0)
-        & (lev.forward < half)
-        & (np.abs(lev.left) < half)
-    )
-    flat = np.flatnonzero(keep)
-    if len(flat) == 0:
+    kept = _keep(frame, stride, camera_height, tilt, cfg, half)
+    if kept is None:
         return []
-    # The side edges of the view are the outermost columns holding any depth: registered Kinect v1 images
-    # have invalid bands at their sides. (The floor spans every column, so this stays at the true edge
-    # otherwise. The top edge stays row 0: above people there is often nothing in range.)
-    has_depth = lev.valid.any(axis=0)
-    sides = (int(np.argmax(has_depth)), len(has_depth) - 1 - int(np.argmax(has_depth[::-1])))
-    kept = _Kept(flat, lev.height.ravel()[flat], lev.forward.ravel()[flat], lev.left.ravel()[flat], sides)
     ix = np.minimum((kept.forward / cell).astype(np.intp), n_fwd - 1)
     iy = np.clip(((kept.left + half) / cell).astype(np.intp), 0, n_left - 1)
-    cells = ix * n_left + iy
+    # Only the part of the grid holding points is built; cropping keeps the raster order of the clusters.
+    i0, j0 = int(ix.min()), int(iy.min())
+    ix -= i0
+    iy -= j0
+    grid_shape = (int(ix.max()) + 1, int(iy.max()) + 1)
+    width = grid_shape[1]
+    cells = ix * width + iy
 
-    counts = np.bincount(cells, minlength=n_fwd * n_left)
-    hmax = np.full(n_fwd * n_left, -np.inf, dtype=np.float32)
+    counts = np.bincount(cells, minlength=grid_shape[0] * width)
+    hmax = np.full(len(counts), -np.inf, dtype=np.float32)
     np.maximum.at(hmax, cells, kept.height)
-    labels, n = ndimage.label(counts.reshape(n_fwd, n_left) > 0, structure=_CLUSTER_STRUCTURE)
+    labels, _ = ndimage.label(counts.reshape(grid_shape) > 0, structure=_CLUSTER_STRUCTURE)
     lab_flat = labels.ravel()
-    comp_points = np.bincount(lab_flat, weights=counts, minlength=n + 1)
-    comp_top = np.full(n + 1, -np.inf, dtype=np.float32)
-    np.maximum.at(comp_top, lab_flat, hmax)
+    point_label = lab_flat[cells]
     min_points = max(1, int(math.ceil(cfg.min_points / stride**2)))
-    # Label 0 (empty cells) never qualifies: its top is -inf.
-    candidates = np.flatnonzero((comp_top >= cfg.min_person_height) & (comp_points >= min_points))
+    candidates = _candidates(kept, cells, point_label, hmax, lab_flat, min_points, cfg)
     if len(candidates) == 0:
         return []
 
-    point_label = lab_flat[cells]
-    hmap_grid = hmax.reshape(n_fwd, n_left)
-    slices = ndimage.find_objects(labels)
+    hmap_grid = hmax.reshape(grid_shape)
+    occupied = np.flatnonzero(counts)
+    occupied_label = lab_flat[occupied]
     groups: list[NDArray[np.intp]] = []
     for k in candidates:
         members = np.flatnonzero(point_label == k)
-        sl = slices[k - 1]
+        ci, cj = np.divmod(occupied[occupied_label == k], width)
+        sl = (slice(int(ci.min()), int(ci.max()) + 1), slice(int(cj.min()), int(cj.max()) + 1))
         inside = labels[sl] == k
         heads = _heads(np.where(inside, hmap_grid[sl], -np.inf).astype(np.float32), cell, cfg.min_person_height)
         if len(heads) < 2:
@@ -292,15 +362,53 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
     people = [
         p
         for g in groups
-        if len(g) >= min_points and (p := _person(kept, g, lev, cfg, stride, np.shape(frame.depth_m))) is not None
+        if len(g) >= min_points and (p := _person(kept, g, cfg, stride, np.shape(frame.depth_m))) is not None
     ]
     people.sort(key=lambda p: p.range)
     return people
 
 
-def _person(
-    kept: _Kept, g: NDArray[np.intp], lev: _Levelled, cfg: DetectorConfig, stride: int, shape: tuple[int, ...]
-) -> PersonDetection | None:
+def _candidates(
+    kept: _Kept,
+    cells: NDArray[np.intp],
+    point_label: NDArray[np.int32],
+    hmax: NDArray[np.float32],
+    lab_flat: NDArray[np.int32],
+    min_points: int,
+    cfg: DetectorConfig,
+) -> NDArray[np.intp]:
+    """Labels of the clusters that may hold a person, from statistics of all clusters at once.
+
+    :func:`_person` judges a part of a cluster (the cluster, or its share around one head) by the tallest
+    point of the part, and a part is made of whole grid cells. So a part is rejected whenever the cell
+    holding its tallest point is "doomed": its top is outside the person heights, or the top-fraction band
+    of that height reaches the first image row within the cell itself, or the cell holds a point at a side
+    edge of the view. A cluster of only doomed cells yields nobody and needs no head analysis. These tests
+    are exact or err towards keeping a cluster, so the result is that of judging every cluster in full.
+    """
+    n_labels = int(lab_flat.max()) + 1
+    points = np.bincount(point_label, minlength=n_labels)
+    occupied = np.flatnonzero(hmax > -np.inf)
+    top = hmax[occupied].astype(np.float64)
+    doomed = (top < cfg.min_person_height) | (top > cfg.max_person_height)
+    cols = kept.cols
+    first_row = kept.pixels < cols
+    if first_row.any():
+        row_top = np.full(len(hmax), -np.inf, dtype=np.float32)
+        np.maximum.at(row_top, cells[first_row], kept.height[first_row])
+        doomed |= row_top[occupied].astype(np.float64) >= top * (1.0 - cfg.head_fraction)
+    col = kept.column
+    at_side = (col <= kept.sides[0] + kept.margin) | (col >= kept.sides[1] - kept.margin)
+    if at_side.any():
+        side_cell = np.zeros(len(hmax), dtype=bool)
+        side_cell[cells[at_side]] = True
+        doomed |= side_cell[occupied]
+    hopeful = np.zeros(n_labels, dtype=bool)
+    hopeful[lab_flat[occupied[~doomed]]] = True
+    return np.flatnonzero(hopeful & (points >= min_points))
+
+
+def _person(kept: _Kept, g: NDArray[np.intp], cfg: DetectorConfig, stride: int, shape: tuple[int, ...]) -> PersonDetection | None:
     """Judge one cluster (indices ``g`` into the kept points) and locate it, or None if it is not a person."""
     h = kept.height[g]
     top = float(h.max())
@@ -308,40 +416,41 @@ def _person(
         return None
     head_band = h >= top * (1.0 - cfg.head_fraction)
     pix = kept.pixels[g]
-    cols = lev.z.shape[1]
+    cols = kept.cols
+    head_pix = pix[head_band]
     # A top in the first image row is cut off: the true height is unknown, and anything from a person to a
     # wall taller than the field of view looks like this.
-    if np.any(pix[head_band] < cols):
+    if head_pix.min() < cols:
         return None
     # Likewise a cluster running off the side of the view: its width is unknown, and a wall's end or a
     # door frame at the edge of the view would look person-sized.
-    c = pix % cols
-    margin = int(round(SIDE_MARGIN * cols))
-    if c.min() <= kept.sides[0] + margin or c.max() >= kept.sides[1] - margin:
+    c = kept.column[g]
+    if c.min() <= kept.sides[0] + kept.margin or c.max() >= kept.sides[1] - kept.margin:
         return None
     fwd, lft = kept.forward[g], kept.left[g]
     extent = _major_extent(fwd, lft)
     if extent > cfg.max_person_width:
         return None
 
-    head_pix = pix[head_band]
+    head_g = g[head_band]
     head = np.array(
-        [lev.x.ravel()[head_pix].mean(), lev.y.ravel()[head_pix].mean(), lev.z.ravel()[head_pix].mean()],
+        [(-kept.left[head_g]).mean(), kept.y[head_g].mean(), kept.z[head_g].mean()],
         dtype=np.float64,
     )
     # The camera sees the near surface of the head; move from that surface's centroid to the head's axis.
     # A round cross-section of radius r sampled evenly across has a lateral std of r / sqrt(3) and its
     # surface centroid pi/4 * r in front of the axis (for a sphere the same estimate gives 0.68 r, true 2/3 r).
-    gx, gy = float(fwd[head_band].mean()), float(lft[head_band].mean())
+    head_fwd, head_lft = fwd[head_band], lft[head_band]
+    gx, gy = float(head_fwd.mean()), float(head_lft.mean())
     dist = math.hypot(gx, gy)
     ux, uy = (gx / dist, gy / dist) if dist > 0 else (1.0, 0.0)
-    lateral = fwd[head_band] * -uy + lft[head_band] * ux
+    lateral = head_fwd * -uy + head_lft * ux
     radius = min(math.sqrt(3.0) * float(np.std(lateral)), MAX_BODY_RADIUS)
     gx += math.pi / 4 * radius * ux
     gy += math.pi / 4 * radius * uy
 
     rng = max(float(np.linalg.norm(head)), 1e-3)
-    expected = SCORE_AREA * lev.focal_area / rng**2
+    expected = SCORE_AREA * kept.focal_area / rng**2
     fill = min(1.0, len(g) / max(expected, 1.0))
     score = fill * (1.0 - 0.5 * extent / cfg.max_person_width)
     return PersonDetection(

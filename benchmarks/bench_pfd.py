@@ -1,0 +1,136 @@
+"""pfd performance figures: pipeline tick, detector, trial speed, peak memory of a set of trials.
+
+Run ``python benchmarks/bench_pfd.py`` (``--quick`` for a shorter run). Every figure is printed with a
+ratio against a reference measured in the same process: the 33 ms sensor period for the tick, a bare
+back-projection of the same frames for the detector, real time for the trials.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from pfd.config import PfdConfig, load_config
+from pfd.daemon.loop import read_inputs
+from pfd.drivers.interfaces import DepthFrame
+from pfd.evaluation.trials import build_bench, run_trial, run_trials
+from pfd.perception.detector import detect_people
+from pfd.pipeline import FollowPipeline, TickInputs
+from pfd.sim_drivers.course import load_course
+
+
+def _percentiles(samples: list[float]) -> tuple[float, float]:
+    a = np.asarray(samples)
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def record_inputs(cfg: PfdConfig, course: str, seconds: float) -> list[TickInputs]:
+    """Tick inputs of a full-resolution (512 x 424) run, recorded once so the pipeline can be timed alone."""
+    bench, devices = build_bench(load_course(course), cfg, seed=0, render_stride=1)
+    pipeline = FollowPipeline(cfg)
+    inputs = []
+    period = 1.0 / cfg.loop.rate_hz
+    for k in range(int(seconds * cfg.loop.rate_hz)):
+        bench.advance(k * period - bench.t)
+        inp = read_inputs(devices, k * period)
+        out = pipeline.step(inp)
+        devices.base.command(out.v, out.omega)
+        devices.pan.command_rate(out.pan_rate)
+        inputs.append(inp)
+    return inputs
+
+
+def bench_tick(cfg: PfdConfig, inputs: list[TickInputs]) -> None:
+    pipeline = FollowPipeline(cfg)
+    times = []
+    for inp in inputs:
+        t0 = time.perf_counter()
+        pipeline.step(inp)
+        times.append(time.perf_counter() - t0)
+    med, p99 = _percentiles(times[30:])  # skip the first second (imports warm, caches filled)
+    period = 1.0 / cfg.loop.rate_hz
+    print(f"pipeline tick, 512x424 frames, detector stride {cfg.detector.stride}: median {med * 1e3:.2f} ms, p99 {p99 * 1e3:.2f} ms "
+          f"(p99 = {p99 / period:.2f} of the {period * 1e3:.1f} ms sensor period; target p99 <= 10 ms)")
+
+
+def _backproject(frame: DepthFrame, stride: int) -> np.ndarray:
+    """The least any depth detector must do: back-project the valid pixels at the detector's stride."""
+    k = frame.intrinsics.scaled(stride)
+    z = frame.depth_m[::stride, ::stride]
+    v, u = np.indices(z.shape, dtype=np.float32)
+    ok = np.isfinite(z) & (z > 0)
+    zz = z[ok]
+    return np.column_stack([(u[ok] + k.pixel_offset - k.cx) * zz / k.fx, (v[ok] + k.pixel_offset - k.cy) * zz / k.fy, zz])
+
+
+def bench_detector(cfg: PfdConfig, frames: list[DepthFrame]) -> None:
+    height = float(cfg.robot.camera_height)
+
+    def rate(fn) -> float:
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for f in frames:
+                fn(f)
+            best = min(best, time.perf_counter() - t0)
+        return len(frames) / best
+
+    det = rate(lambda f: detect_people(f, height, cfg.detector))
+    base = rate(lambda f: _backproject(f, cfg.detector.stride))
+    print(f"detector, 512x424 frames at stride {cfg.detector.stride}: {det:.0f} frames/s "
+          f"({base / det:.2f}x the time of a bare back-projection at {base:.0f} frames/s; target >= 150 frames/s)")
+
+
+def bench_trial(cfg: PfdConfig, course: str) -> None:
+    c = load_course(course)
+    t0 = time.perf_counter()
+    r = run_trial(c, cfg, seed=0)
+    wall = time.perf_counter() - t0
+    print(f"trial speed, {course}, rendering on (stride {cfg.sim.render_stride}): {r.sim_time_s / wall:.1f} simulated s per wall s "
+          f"({r.sim_time_s:.1f} s in {wall:.2f} s, one process; target >= 20)")
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(2) as pool:
+        rs = list(pool.map(run_trial, [c, c], [cfg, cfg], [1, 2]))
+    wall = time.perf_counter() - t0
+    sim = sum(x.sim_time_s for x in rs)
+    print(f"trial speed, two trials in two processes: {sim / wall:.1f} simulated s per wall s ({sim:.1f} s in {wall:.2f} s)")
+
+
+def _trials_peak_rss(cfg: PfdConfig, course: str, trials: int) -> tuple[float, float, float]:
+    """In a fresh process: resident peak before and after ``trials`` trials (KiB), and their wall time."""
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    run_trials(load_course(course), cfg, trials, seed=0)
+    return before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter() - t0
+
+
+def bench_memory(cfg: PfdConfig, course: str, trials: int) -> None:
+    with ProcessPoolExecutor(1) as pool:
+        before, after, wall = pool.submit(_trials_peak_rss, cfg, course, trials).result()
+    print(f"peak memory of a {trials}-trial run on {course}: {after / 1024:.0f} MiB resident in its own process "
+          f"({(after - before) / 1024:+.0f} MiB over the {before / 1024:.0f} MiB after start-up; {wall:.1f} s)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="fewer ticks and trials")
+    p.add_argument("--course", default="slalom")
+    args = p.parse_args(argv)
+    cfg = load_config(None)
+    print(f"pfd benchmarks, Python {sys.version.split()[0]}, numpy {np.__version__}")
+    bench_memory(cfg, args.course, 2 if args.quick else 10)
+    inputs = record_inputs(cfg, args.course, 10.0 if args.quick else 20.0)
+    bench_tick(cfg, inputs)
+    frames = [i.frame for i in inputs[30:] if i.frame is not None][: 60 if args.quick else 300]
+    bench_detector(cfg, frames)
+    bench_trial(cfg, args.course)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
