@@ -35,18 +35,26 @@ class SimPanUnit(PanUnit):
 
     def __init__(self, world: World) -> None:
         self._world = world
+        self._parking = False
 
     def state(self) -> PanState:
         return PanState(self._world.t, self._world.pan_angle, self._world.pan_rate, homed=True)
 
     def command_rate(self, rate: float) -> None:
+        self._parking = False
         self._world.command_pan_rate(rate)
 
     def home(self) -> None:
         self._world.reset_pan()
 
     def park(self) -> None:
+        self._parking = True
         self._world.command_pan_angle(0.0)
+
+    async def stop(self) -> None:
+        """Halt the axis, unless it is on its way to park (then it finishes parking and holds)."""
+        if not self._parking:
+            self._world.command_pan_rate(0.0)
 
 
 class SimLaserScanner(LaserScanner):
