@@ -25,7 +25,9 @@ def configure_logging(level: str = "info", stream: TextIO | None = None, json: b
             renderer,
         ],
         wrapper_class=structlog.make_filtering_bound_logger(logging.getLevelName(level.upper())),
-        logger_factory=structlog.PrintLoggerFactory(out),
+        # Look the stream up at each use, so a replaced sys.stderr (a test's capture, a re-opened stream)
+        # is written to instead of a closed one.
+        logger_factory=lambda *_: structlog.PrintLogger(stream if stream is not None else sys.stderr),
         cache_logger_on_first_use=False,
     )
 

@@ -126,28 +126,42 @@ class Blob:
         )
 
 
-_RAY_CACHE: dict[tuple[CameraIntrinsics, int, int, int], tuple[NDArray[np.float32], NDArray[np.float32], float]] = {}
+@dataclass(frozen=True)
+class _Rays:
+    """Back-projection factors of a subsampled image: optical x / z per column and y / z per row."""
+
+    x: NDArray[np.float32]
+    y: NDArray[np.float32]
+    column: NDArray[np.int32]  # column index of every pixel (flattened)
+    focal_area: float  # fx * fy of the subsampled image: pixels per m^2 at 1 m
+
+
+_RAY_CACHE: dict[tuple[CameraIntrinsics, int, int, int], _Rays] = {}
 _RAY_CACHE_SIZE = 16
 
 
-def _rays(intrinsics: CameraIntrinsics, stride: int, rows: int, cols: int) -> tuple[NDArray[np.float32], NDArray[np.float32], float]:
-    """Back-projection factors of the subsampled image: x / z per column, y / z per row, and fx * fy.
-
-    They depend only on the intrinsics, the stride and the image size, so they are cached (read-only arrays).
-    """
+def _rays(intrinsics: CameraIntrinsics, stride: int, rows: int, cols: int) -> _Rays:
+    """The (cached, read-only) back-projection factors of the image subsampled by ``stride`` to rows x cols."""
     key = (intrinsics, stride, rows, cols)
     rays = _RAY_CACHE.get(key)
     if rays is None:
         intr = intrinsics.scaled(stride)
         xf = ((np.arange(cols) + intr.pixel_offset - intr.cx) / intr.fx).astype(np.float32)
         yf = ((np.arange(rows) + intr.pixel_offset - intr.cy) / intr.fy).astype(np.float32)
-        xf.flags.writeable = False
-        yf.flags.writeable = False
-        rays = (xf, yf, intr.fx * intr.fy)
+        column = np.tile(np.arange(cols, dtype=np.int32), rows)
+        for a in (xf, yf, column):
+            a.flags.writeable = False
+        rays = _Rays(xf, yf, column, intr.fx * intr.fy)
         if len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
             _RAY_CACHE.clear()
         _RAY_CACHE[key] = rays
     return rays
+
+
+def _subsample(frame: DepthFrame, stride: int) -> NDArray[np.float32]:
+    """Every stride-th pixel of the depth image as a contiguous float32 array."""
+    depth = np.asarray(frame.depth_m)[::stride, ::stride]
+    return depth.astype(np.float32, order="C")
 
 
 @dataclass(frozen=True)
@@ -166,17 +180,16 @@ class _Levelled:
 
 def _level(frame: DepthFrame, stride: int, camera_height: float, tilt: float, max_range: float) -> _Levelled:
     """Back-project every stride-th pixel and express it in floor coordinates; invalid pixels get depth 0."""
-    depth = np.asarray(frame.depth_m, dtype=np.float32)[::stride, ::stride]
-    rows, cols = depth.shape
-    xf, yf, focal_area = _rays(frame.intrinsics, stride, rows, cols)
+    depth = _subsample(frame, stride)
+    rays = _rays(frame.intrinsics, stride, *depth.shape)
     valid = (depth > 0) & (depth <= max_range)
     z = np.where(valid, depth, np.float32(0))
-    x = xf[None, :] * z
-    y = yf[:, None] * z
+    x = rays.x[None, :] * z
+    y = rays.y[:, None] * z
     c, s = math.cos(tilt), math.sin(tilt)
     height = camera_height - c * y - s * z
     forward = c * z - s * y
-    return _Levelled(valid, x, y, z, height, forward, -x, focal_area)
+    return _Levelled(valid, x, y, z, height, forward, -x, rays.focal_area)
 
 
 def _bbox(flat: NDArray[np.intp], cols: int, stride: int, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
@@ -192,13 +205,26 @@ def _bbox(flat: NDArray[np.intp], cols: int, stride: int, shape: tuple[int, ...]
 
 def _major_extent(forward: NDArray[np.float32], left: NDArray[np.float32]) -> float:
     """Extent of a footprint along its principal axis (m): orientation-free, unlike a bounding box."""
-    if len(forward) < 2:
+    n = len(forward)
+    if n < 2:
         return 0.0
-    pts = np.column_stack([forward, left]).astype(np.float64)
-    pts -= pts.mean(axis=0)
+    pts = np.empty((n, 2), dtype=np.float64)
+    pts[:, 0] = forward
+    pts[:, 1] = left
+    # The column means summed in order, as pts.mean(axis=0) does, but without its per-row overhead.
+    pts[:, 0] -= np.cumsum(pts[:, 0])[-1] / n
+    pts[:, 1] -= np.cumsum(pts[:, 1])[-1] / n
     _, vecs = np.linalg.eigh(pts.T @ pts)
     proj = pts @ vecs[:, -1]
     return float(proj.max() - proj.min())
+
+
+def _peaks(hmap: NDArray[np.float32], cell: float, min_height: float) -> tuple[NDArray[np.intp], NDArray[np.intp], int]:
+    """Local maxima of one cluster's height map at least ``min_height`` high, and the suppression radius (cells)."""
+    radius = max(1, int(round(HEAD_SEPARATION / cell)))
+    local_max = ndimage.maximum_filter(hmap, size=2 * radius + 1, mode="constant", cval=-np.inf)
+    ci, cj = np.nonzero((hmap == local_max) & (hmap >= min_height))
+    return ci, cj, radius
 
 
 def _heads(hmap: NDArray[np.float32], cell: float, min_height: float) -> list[tuple[int, int]]:
@@ -207,20 +233,21 @@ def _heads(hmap: NDArray[np.float32], cell: float, min_height: float) -> list[tu
     Candidates are local maxima at least HEAD_SEPARATION apart; a lower candidate joins a higher one when
     both stay connected above (its height - HEAD_DIP), i.e. there is no neck-and-shoulders dip between them.
     """
-    radius = max(1, int(round(HEAD_SEPARATION / cell)))
-    local_max = ndimage.maximum_filter(hmap, size=2 * radius + 1, mode="constant", cval=-np.inf)
-    ci, cj = np.nonzero((hmap == local_max) & (hmap >= min_height))
-    if len(ci) == 1:  # the common case: one peak, one head
-        return [(int(ci[0]), int(cj[0]))]
+    return _heads_of_peaks(hmap, *_peaks(hmap, cell, min_height))
+
+
+def _heads_of_peaks(
+    hmap: NDArray[np.float32], ci: NDArray[np.intp], cj: NDArray[np.intp], radius: int
+) -> list[tuple[int, int]]:
+    """:func:`_heads` from the local maxima found by :func:`_peaks`."""
+    if len(ci) < 2:  # the common case: one peak, one head
+        return [(int(i), int(j)) for i, j in zip(ci, cj)]
     order = np.argsort(-hmap[ci, cj], kind="stable")
-    ci, cj = ci[order], cj[order]
-    alive = np.ones(len(ci), dtype=bool)
+    r2 = radius * radius
     peaks: list[tuple[int, int]] = []
-    for k in range(len(ci)):
-        if not alive[k]:
-            continue
-        peaks.append((int(ci[k]), int(cj[k])))
-        alive &= (ci - ci[k]) ** 2 + (cj - cj[k]) ** 2 >= radius * radius
+    for i, j in zip(ci[order].tolist(), cj[order].tolist()):
+        if all((i - pi) ** 2 + (j - pj) ** 2 >= r2 for pi, pj in peaks):
+            peaks.append((i, j))
     heads = peaks[:1]
     quantum = 0.02  # connectivity labellings are shared between candidates of nearly equal height
     labellings: dict[int, NDArray[np.int32]] = {}
@@ -236,69 +263,63 @@ def _heads(hmap: NDArray[np.float32], cell: float, min_height: float) -> list[tu
 
 @dataclass(frozen=True)
 class _Kept:
-    """The points kept for clustering: flat pixel indices into the subsampled image, their optical and floor
-    coordinates, and what :func:`_person` needs to know about the image."""
+    """The points kept for clustering, in pixel order: flat pixel indices into the subsampled image, their
+    columns and floor coordinates, and what :func:`_person` needs to know about the image."""
 
     pixels: NDArray[np.intp]
-    column: NDArray[np.intp]  # pixels % cols
-    y: NDArray[np.float32]  # optical y (optical x is -left)
-    z: NDArray[np.float32]  # optical z
+    column: NDArray[np.int32]
     height: NDArray[np.float32]
     forward: NDArray[np.float32]
     left: NDArray[np.float32]
+    depth: NDArray[np.float32]  # the whole subsampled depth image, flattened
+    rays: _Rays
     cols: int  # width of the subsampled image
     sides: tuple[int, int]  # first and last column of the subsampled image that hold any depth
     margin: int  # SIDE_MARGIN in columns
-    focal_area: float  # fx * fy of the subsampled image
 
 
-def _keep(
-    frame: DepthFrame, stride: int, camera_height: float, tilt: float, cfg: DetectorConfig, half: float
-) -> _Kept | None:
-    """Back-project every stride-th pixel and keep those in the height band and in the ground grid.
-
-    The arithmetic is that of :func:`_level`, but only the points inside the height band (the floor is most
-    of the image) get their floor coordinates.
-    """
-    depth = np.asarray(frame.depth_m, dtype=np.float32)[::stride, ::stride]
+def _keep(frame: DepthFrame, stride: int, camera_height: float, tilt: float, cfg: DetectorConfig, half: float) -> _Kept | None:
+    """The points of :func:`_level` between the floor and ceiling bands and inside the ground grid."""
+    depth = _subsample(frame, stride)
     rows, cols = depth.shape
-    xf, yf, focal_area = _rays(frame.intrinsics, stride, rows, cols)
+    rays = _rays(frame.intrinsics, stride, rows, cols)
     valid = (depth > 0) & (depth <= cfg.max_range)
-    z = np.where(valid, depth, np.float32(0))
-    y = yf[:, None] * z
     c, s = math.cos(tilt), math.sin(tilt)
-    height = camera_height - c * y - s * z
-    band = valid & (height >= cfg.min_point_height) & (height <= cfg.max_point_height)
-    flat = np.flatnonzero(band)
+    # Invalid pixels are left as they are (NaN, inf, ...) rather than zeroed: no point of theirs is kept.
+    with np.errstate(invalid="ignore", over="ignore"):
+        x = rays.x[None, :] * depth
+        y = rays.y[:, None] * depth
+        if c == 1.0 and s == 0.0:  # level: the same values as below, without the products
+            height = camera_height - y
+            forward = depth
+            keep = valid & (height >= cfg.min_point_height)  # forward = depth > 0
+        else:
+            height = camera_height - c * y - s * depth
+            forward = c * depth - s * y
+            keep = valid & (height >= cfg.min_point_height)
+            keep &= forward >= 0
+    keep &= height <= cfg.max_point_height
+    keep &= forward < half
+    keep &= np.abs(x) < half
+    flat = np.flatnonzero(keep)
     if len(flat) == 0:
         return None
-    z_k = z.ravel()[flat]
-    y_k = y.ravel()[flat]
-    col = flat % cols
-    forward = c * z_k - s * y_k
-    left = -(xf[col] * z_k)
-    inside = (forward >= 0) & (forward < half) & (np.abs(left) < half)
-    if not inside.all():
-        flat, col, z_k, y_k, forward, left = flat[inside], col[inside], z_k[inside], y_k[inside], forward[inside], left[inside]
-        if len(flat) == 0:
-            return None
     # The side edges of the view are the outermost columns holding any depth: registered Kinect v1 images
     # have invalid bands at their sides. (The floor spans every column, so this stays at the true edge
     # otherwise. The top edge stays row 0: above people there is often nothing in range.)
     has_depth = valid.any(axis=0)
     sides = (int(np.argmax(has_depth)), len(has_depth) - 1 - int(np.argmax(has_depth[::-1])))
     return _Kept(
-        flat,
-        col,
-        y_k,
-        z_k,
-        height.ravel()[flat],
-        forward,
-        left,
-        cols,
-        sides,
-        int(round(SIDE_MARGIN * cols)),
-        focal_area,
+        pixels=flat,
+        column=rays.column[flat],
+        height=height.ravel()[flat],
+        forward=forward.ravel()[flat],
+        left=-x.ravel()[flat],
+        depth=depth.ravel(),
+        rays=rays,
+        cols=cols,
+        sides=sides,
+        margin=int(round(SIDE_MARGIN * cols)),
     )
 
 
@@ -318,7 +339,7 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
         return []
     ix = np.minimum((kept.forward / cell).astype(np.intp), n_fwd - 1)
     iy = np.clip(((kept.left + half) / cell).astype(np.intp), 0, n_left - 1)
-    # Only the part of the grid holding points is built; cropping keeps the raster order of the clusters.
+    # Only the part of the ground grid holding points is built; the crop keeps the clusters' raster order.
     i0, j0 = int(ix.min()), int(iy.min())
     ix -= i0
     iy -= j0
@@ -329,24 +350,33 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
     counts = np.bincount(cells, minlength=grid_shape[0] * width)
     hmax = np.full(len(counts), -np.inf, dtype=np.float32)
     np.maximum.at(hmax, cells, kept.height)
-    labels, _ = ndimage.label(counts.reshape(grid_shape) > 0, structure=_CLUSTER_STRUCTURE)
+    labels, n_labels = ndimage.label(counts.reshape(grid_shape) > 0, structure=_CLUSTER_STRUCTURE)
     lab_flat = labels.ravel()
-    point_label = lab_flat[cells]
+    occupied = np.flatnonzero(counts)
+    occupied_label = lab_flat[occupied]
     min_points = max(1, int(math.ceil(cfg.min_points / stride**2)))
-    candidates = _candidates(kept, cells, point_label, hmax, lab_flat, min_points, cfg)
+    candidates = _candidates(kept, cells, counts, hmax, grid_shape, occupied, occupied_label, n_labels, min_points, cfg)
     if len(candidates) == 0:
         return []
 
+    # The points of the candidate clusters, and their labels.
+    is_candidate = np.zeros(n_labels + 1, dtype=bool)
+    is_candidate[candidates] = True
+    chosen = np.flatnonzero(is_candidate[lab_flat][cells])
+    chosen_label = lab_flat[cells[chosen]]
     hmap_grid = hmax.reshape(grid_shape)
-    occupied = np.flatnonzero(counts)
-    occupied_label = lab_flat[occupied]
     groups: list[NDArray[np.intp]] = []
     for k in candidates:
-        members = np.flatnonzero(point_label == k)
+        members = chosen if len(candidates) == 1 else chosen[chosen_label == k]
         ci, cj = np.divmod(occupied[occupied_label == k], width)
         sl = (slice(int(ci.min()), int(ci.max()) + 1), slice(int(cj.min()), int(cj.max()) + 1))
         inside = labels[sl] == k
-        heads = _heads(np.where(inside, hmap_grid[sl], -np.inf).astype(np.float32), cell, cfg.min_person_height)
+        hmap = np.where(inside, hmap_grid[sl], np.float32(-np.inf))
+        pi, pj, radius = _peaks(hmap, cell, cfg.min_person_height)
+        # Every part of the cluster holds its head, a peak: when all peaks are too tall, so are all parts.
+        if len(pi) > 0 and float(hmap[pi, pj].min()) > cfg.max_person_height:
+            continue
+        heads = _heads_of_peaks(hmap, pi, pj, radius)
         if len(heads) < 2:
             groups.append(members)
             continue
@@ -371,31 +401,33 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
 def _candidates(
     kept: _Kept,
     cells: NDArray[np.intp],
-    point_label: NDArray[np.int32],
+    counts: NDArray[np.intp],
     hmax: NDArray[np.float32],
-    lab_flat: NDArray[np.int32],
+    grid_shape: tuple[int, int],
+    occupied: NDArray[np.intp],
+    occupied_label: NDArray[np.int32],
+    n_labels: int,
     min_points: int,
     cfg: DetectorConfig,
 ) -> NDArray[np.intp]:
-    """Labels of the clusters that may hold a person, from statistics of all clusters at once.
+    """Labels of the clusters that may hold a person, from statistics of all cells and clusters at once.
 
-    :func:`_person` judges a part of a cluster (the cluster, or its share around one head) by the tallest
-    point of the part, and a part is made of whole grid cells. So a part is rejected whenever the cell
-    holding its tallest point is "doomed": its top is outside the person heights, or the top-fraction band
-    of that height reaches the first image row within the cell itself, or the cell holds a point at a side
-    edge of the view. A cluster of only doomed cells yields nobody and needs no head analysis. These tests
-    are exact or err towards keeping a cluster, so the result is that of judging every cluster in full.
+    :func:`_person` judges a part of a cluster (the whole cluster, or its share around one head) by the
+    tallest point of the part, and a part is made of whole grid cells. So a part is rejected whenever the
+    cell holding its tallest point is "doomed": that top is outside the person heights, or the head band
+    below it reaches the first image row within the cell itself, or the cell holds a point at a side edge
+    of the view. Each part also holds its head, a peak of the height map at least min_person_height high,
+    and its top is no lower than that. A cluster of doomed cells only, without a peak of person height or
+    with too few points yields nobody and needs no head analysis. The tests are exact or err towards
+    keeping a cluster, so the result is that of judging every cluster in full.
     """
-    n_labels = int(lab_flat.max()) + 1
-    points = np.bincount(point_label, minlength=n_labels)
-    occupied = np.flatnonzero(hmax > -np.inf)
     top = hmax[occupied].astype(np.float64)
     doomed = (top < cfg.min_person_height) | (top > cfg.max_person_height)
-    cols = kept.cols
-    first_row = kept.pixels < cols
-    if first_row.any():
+    # The kept points are in pixel order, so those in the first image row come first.
+    n_first = int(np.searchsorted(kept.pixels, kept.cols))
+    if n_first > 0:
         row_top = np.full(len(hmax), -np.inf, dtype=np.float32)
-        np.maximum.at(row_top, cells[first_row], kept.height[first_row])
+        np.maximum.at(row_top, cells[:n_first], kept.height[:n_first])
         doomed |= row_top[occupied].astype(np.float64) >= top * (1.0 - cfg.head_fraction)
     col = kept.column
     at_side = (col <= kept.sides[0] + kept.margin) | (col >= kept.sides[1] - kept.margin)
@@ -403,9 +435,30 @@ def _candidates(
         side_cell = np.zeros(len(hmax), dtype=bool)
         side_cell[cells[at_side]] = True
         doomed |= side_cell[occupied]
-    hopeful = np.zeros(n_labels, dtype=bool)
-    hopeful[lab_flat[occupied[~doomed]]] = True
+    hopeful = np.zeros(n_labels + 1, dtype=bool)
+    hopeful[occupied_label[~doomed]] = True
+    # A part's head is a peak of the cluster's height map, no higher than the part's top. A peak is no
+    # lower than its 8 neighbours, and occupied neighbours belong to the same cluster.
+    h_occ = hmax[occupied]
+    neighbourhood = ndimage.maximum_filter(hmax.reshape(grid_shape), size=3, mode="constant", cval=-np.inf).ravel()
+    may_head = (h_occ == neighbourhood[occupied]) & (h_occ >= cfg.min_person_height) & (top <= cfg.max_person_height)
+    headed = np.zeros(n_labels + 1, dtype=bool)
+    headed[occupied_label[may_head]] = True
+    hopeful &= headed
+    points = np.bincount(occupied_label, weights=counts[occupied], minlength=n_labels + 1)
     return np.flatnonzero(hopeful & (points >= min_points))
+
+
+def _mean(a: NDArray[np.floating]) -> np.floating:
+    """``a.mean()`` of a non-empty 1-D array, the same value without numpy's per-call overhead."""
+    return a.dtype.type(float(np.add.reduce(a)) / len(a))
+
+
+def _std(a: NDArray[np.floating]) -> np.floating:
+    """``np.std(a)`` of a non-empty 1-D array, the same value without numpy's per-call overhead."""
+    d = a - _mean(a)
+    d *= d
+    return np.sqrt(_mean(d))
 
 
 def _person(kept: _Kept, g: NDArray[np.intp], cfg: DetectorConfig, stride: int, shape: tuple[int, ...]) -> PersonDetection | None:
@@ -414,13 +467,13 @@ def _person(kept: _Kept, g: NDArray[np.intp], cfg: DetectorConfig, stride: int, 
     top = float(h.max())
     if not cfg.min_person_height <= top <= cfg.max_person_height or top - float(h.min()) < MIN_VISIBLE_SPAN:
         return None
-    head_band = h >= top * (1.0 - cfg.head_fraction)
+    head_band = h >= top * (1.0 - cfg.head_fraction)  # never empty: it holds the top
     pix = kept.pixels[g]
     cols = kept.cols
     head_pix = pix[head_band]
     # A top in the first image row is cut off: the true height is unknown, and anything from a person to a
     # wall taller than the field of view looks like this.
-    if head_pix.min() < cols:
+    if head_pix[0] < cols:  # pixel order: the first is the highest in the image
         return None
     # Likewise a cluster running off the side of the view: its width is unknown, and a wall's end or a
     # door frame at the edge of the view would look person-sized.
@@ -432,27 +485,27 @@ def _person(kept: _Kept, g: NDArray[np.intp], cfg: DetectorConfig, stride: int, 
     if extent > cfg.max_person_width:
         return None
 
-    head_g = g[head_band]
-    head = np.array(
-        [(-kept.left[head_g]).mean(), kept.y[head_g].mean(), kept.z[head_g].mean()],
-        dtype=np.float64,
-    )
+    # The head's points in the optical frame (x = -left), as _level computes them.
+    head_fwd, head_lft = fwd[head_band], lft[head_band]
+    z = kept.depth[head_pix]
+    y = kept.rays.y[head_pix // cols] * z
+    head = np.array([_mean(-head_lft), _mean(y), _mean(z)], dtype=np.float64)
     # The camera sees the near surface of the head; move from that surface's centroid to the head's axis.
     # A round cross-section of radius r sampled evenly across has a lateral std of r / sqrt(3) and its
     # surface centroid pi/4 * r in front of the axis (for a sphere the same estimate gives 0.68 r, true 2/3 r).
-    head_fwd, head_lft = fwd[head_band], lft[head_band]
-    gx, gy = float(head_fwd.mean()), float(head_lft.mean())
+    gx, gy = float(_mean(head_fwd)), float(_mean(head_lft))
     dist = math.hypot(gx, gy)
     ux, uy = (gx / dist, gy / dist) if dist > 0 else (1.0, 0.0)
     lateral = head_fwd * -uy + head_lft * ux
-    radius = min(math.sqrt(3.0) * float(np.std(lateral)), MAX_BODY_RADIUS)
+    radius = min(math.sqrt(3.0) * float(_std(lateral)), MAX_BODY_RADIUS)
     gx += math.pi / 4 * radius * ux
     gy += math.pi / 4 * radius * uy
 
     rng = max(float(np.linalg.norm(head)), 1e-3)
-    expected = SCORE_AREA * kept.focal_area / rng**2
+    expected = SCORE_AREA * kept.rays.focal_area / rng**2
     fill = min(1.0, len(g) / max(expected, 1.0))
     score = fill * (1.0 - 0.5 * extent / cfg.max_person_width)
+    r = pix // cols
     return PersonDetection(
         x=gx,
         y=gy,
@@ -460,7 +513,12 @@ def _person(kept: _Kept, g: NDArray[np.intp], cfg: DetectorConfig, stride: int, 
         head=head,
         n_points=int(len(g)),
         score=float(score),
-        bbox=_bbox(pix, cols, stride, shape),
+        bbox=(
+            int(r[0]) * stride,
+            int(c.min()) * stride,
+            min(int(r[-1]) * stride + stride, shape[0]),
+            min(int(c.max()) * stride + stride, shape[1]),
+        ),
     )
 
 
