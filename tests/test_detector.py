@@ -264,6 +264,41 @@ def test_person_next_to_a_wall() -> None:
     assert math.hypot(people[0].x - 2.5, people[0].y - 0.4) < 0.05
 
 
+@pytest.mark.parametrize("intr", [KINECT_V2_DEPTH, KINECT_V2_DEPTH.scaled(2)], ids=["512x424", "256x212"])
+def test_corridor_with_walls_and_low_boxes(intr: CameraIntrinsics) -> None:
+    """Two people in a corridor: side walls running out of the view, a back wall taller than the ceiling
+    band (its noisy footprint spreads into cells of all heights), and low boxes. Only the people count."""
+    walls = [Box(4.2, 4.4, -5.0, 5.0, 0.0, 2.5), Box(0.0, 6.0, 1.5, 1.7, 0.0, 2.5), Box(0.0, 6.0, -1.7, -1.5, 0.0, 2.5)]
+    boxes = [Box(1.5, 1.9, -1.0, -0.6, 0.0, 0.5), Box(2.6, 3.0, 0.6, 1.0, 0.0, 0.7)]
+    frame = noisy(render(walls + boxes + person(2.0, 0.4) + person(3.2, -0.6, 1.65), intr=intr), seed=10)
+    people = detect_people(frame, CAMERA_HEIGHT, CFG)
+    assert len(people) == 2
+    near, far = people
+    assert math.hypot(near.x - 2.0, near.y - 0.4) < 0.05 and near.height == pytest.approx(1.75, abs=0.05)
+    assert math.hypot(far.x - 3.2, far.y + 0.6) < 0.05 and far.height == pytest.approx(1.65, abs=0.05)
+
+
+def test_result_does_not_depend_on_the_depth_array_layout_or_on_earlier_frames() -> None:
+    """The detector is a pure function of the frame: float64 or strided depth, or other cameras and strides
+    seen in between, change nothing."""
+
+    def summary(frame: DepthFrame, cfg: DetectorConfig = CFG) -> list[tuple]:
+        return [(p.x, p.y, p.height, tuple(p.head), p.n_points, p.score, p.bbox) for p in detect_people(frame, CAMERA_HEIGHT, cfg)]
+
+    frame = noisy(render(person(2.2, -0.3) + person(3.0, 0.6, 1.6) + [Box(1.4, 1.8, 0.1, 0.5, 0.0, 0.6)]), seed=11)
+    first = summary(frame)
+    assert len(first) == 2
+    as_float64 = DepthFrame(0.0, frame.depth_m.astype(np.float64), frame.intrinsics)
+    fortran = DepthFrame(0.0, np.asfortranarray(frame.depth_m), frame.intrinsics)
+    padded = np.full((frame.depth_m.shape[0], 2 * frame.depth_m.shape[1]), np.nan, dtype=np.float32)
+    padded[:, ::2] = frame.depth_m
+    strided = DepthFrame(0.0, padded[:, ::2], frame.intrinsics)
+    for other in (as_float64, fortran, strided):
+        assert summary(other) == first
+    summary(render(person(2.0, 0.0), intr=KINECT_V1_REGISTERED))
+    summary(frame, DetectorConfig(stride=3))
+    assert summary(frame) == first
+
 def test_short_and_floating_objects_are_not_people() -> None:
     shapes = [Box(2.0, 2.4, -0.2, 0.2, 0.0, 0.7), Box(3.0, 3.2, 0.5, 0.7, 1.2, 1.4)]  # a crate, a shelf item
     assert detect_people(render(shapes), CAMERA_HEIGHT, CFG) == []

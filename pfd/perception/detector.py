@@ -8,7 +8,9 @@ form clusters, and a cluster counts as a person by its height, footprint and poi
 the top or a side edge of the view is not judged at all: its true height or width is unknown, and walls
 taller or wider than the view would otherwise pass. The position is taken from the head, because
 obstacles lower than the camera hide the legs while the head stays in view.
-Everything is vectorised over pixels; Python loops only run over the few candidate clusters.
+Everything is vectorised over pixels and grid cells: clusters that cannot hold a person (low, too tall, cut
+by the edge of the view, without a head) are rejected from statistics of all cells at once, and Python
+loops only run over the few candidate clusters that remain.
 """
 
 from __future__ import annotations
@@ -134,6 +136,7 @@ class _Rays:
     y: NDArray[np.float32]
     column: NDArray[np.int32]  # column index of every pixel (flattened)
     focal_area: float  # fx * fy of the subsampled image: pixels per m^2 at 1 m
+    x_bound: float  # the largest |x / z|
 
 
 _RAY_CACHE: dict[tuple[CameraIntrinsics, int, int, int], _Rays] = {}
@@ -151,7 +154,7 @@ def _rays(intrinsics: CameraIntrinsics, stride: int, rows: int, cols: int) -> _R
         column = np.tile(np.arange(cols, dtype=np.int32), rows)
         for a in (xf, yf, column):
             a.flags.writeable = False
-        rays = _Rays(xf, yf, column, intr.fx * intr.fy)
+        rays = _Rays(xf, yf, column, intr.fx * intr.fy, float(np.abs(xf).max()) if cols else 0.0)
         if len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
             _RAY_CACHE.clear()
         _RAY_CACHE[key] = rays
@@ -159,9 +162,8 @@ def _rays(intrinsics: CameraIntrinsics, stride: int, rows: int, cols: int) -> _R
 
 
 def _subsample(frame: DepthFrame, stride: int) -> NDArray[np.float32]:
-    """Every stride-th pixel of the depth image as a contiguous float32 array."""
-    depth = np.asarray(frame.depth_m)[::stride, ::stride]
-    return depth.astype(np.float32, order="C")
+    """Every stride-th pixel of the depth image as a contiguous float32 array (not to be written to)."""
+    return np.ascontiguousarray(np.asarray(frame.depth_m)[::stride, ::stride], dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -208,39 +210,33 @@ def _major_extent(forward: NDArray[np.float32], left: NDArray[np.float32]) -> fl
     n = len(forward)
     if n < 2:
         return 0.0
+    # pts = column_stack([forward, left]) - its mean, with the column means summed in order as
+    # pts.mean(axis=0) does, but without the cost of reducing and updating strided columns.
+    f = forward.astype(np.float64)
+    l = left.astype(np.float64)
     pts = np.empty((n, 2), dtype=np.float64)
-    pts[:, 0] = forward
-    pts[:, 1] = left
-    # The column means summed in order, as pts.mean(axis=0) does, but without its per-row overhead.
-    pts[:, 0] -= np.cumsum(pts[:, 0])[-1] / n
-    pts[:, 1] -= np.cumsum(pts[:, 1])[-1] / n
+    np.subtract(f, np.cumsum(f)[-1] / n, out=pts[:, 0])
+    np.subtract(l, np.cumsum(l)[-1] / n, out=pts[:, 1])
     _, vecs = np.linalg.eigh(pts.T @ pts)
     proj = pts @ vecs[:, -1]
     return float(proj.max() - proj.min())
 
 
-def _peaks(hmap: NDArray[np.float32], cell: float, min_height: float) -> tuple[NDArray[np.intp], NDArray[np.intp], int]:
-    """Local maxima of one cluster's height map at least ``min_height`` high, and the suppression radius (cells)."""
-    radius = max(1, int(round(HEAD_SEPARATION / cell)))
+def _peaks(hmap: NDArray[np.float32], radius: int, min_height: float) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Grid cells of the local maxima (within ``radius`` cells) of one cluster's height map (-inf outside the
+    cluster) that are at least ``min_height`` high, in raster order."""
     local_max = ndimage.maximum_filter(hmap, size=2 * radius + 1, mode="constant", cval=-np.inf)
-    ci, cj = np.nonzero((hmap == local_max) & (hmap >= min_height))
-    return ci, cj, radius
+    return np.nonzero((hmap == local_max) & (hmap >= min_height))
 
 
-def _heads(hmap: NDArray[np.float32], cell: float, min_height: float) -> list[tuple[int, int]]:
-    """Grid cells of the separate heads in one cluster's height map (-inf outside the cluster).
+def _heads(hmap: NDArray[np.float32], ci: NDArray[np.intp], cj: NDArray[np.intp], radius: int) -> list[tuple[int, int]]:
+    """Grid cells of the separate heads in one cluster's height map, from its :func:`_peaks` ``ci, cj``.
 
-    Candidates are local maxima at least HEAD_SEPARATION apart; a lower candidate joins a higher one when
-    both stay connected above (its height - HEAD_DIP), i.e. there is no neck-and-shoulders dip between them.
+    Candidates are local maxima at least HEAD_SEPARATION (``radius`` cells) apart, highest first; a lower
+    candidate joins a higher one when both stay connected above (its height - HEAD_DIP), i.e. there is no
+    neck-and-shoulders dip between them.
     """
-    return _heads_of_peaks(hmap, *_peaks(hmap, cell, min_height))
-
-
-def _heads_of_peaks(
-    hmap: NDArray[np.float32], ci: NDArray[np.intp], cj: NDArray[np.intp], radius: int
-) -> list[tuple[int, int]]:
-    """:func:`_heads` from the local maxima found by :func:`_peaks`."""
-    if len(ci) < 2:  # the common case: one peak, one head
+    if len(ci) < 2:
         return [(int(i), int(j)) for i, j in zip(ci, cj)]
     order = np.argsort(-hmap[ci, cj], kind="stable")
     r2 = radius * radius
@@ -300,15 +296,18 @@ def _keep(frame: DepthFrame, stride: int, camera_height: float, tilt: float, cfg
             keep &= forward >= 0
     keep &= height <= cfg.max_point_height
     keep &= forward < half
-    keep &= np.abs(x) < half
+    # |x| < half holds for every valid pixel when the field of view is narrow enough (with a margin for
+    # the single-precision rounding of x and of the comparison).
+    if not rays.x_bound * cfg.max_range * (1.0 + 1e-6) < half * (1.0 - 1e-6):
+        keep &= np.abs(x) < half
     flat = np.flatnonzero(keep)
     if len(flat) == 0:
         return None
     # The side edges of the view are the outermost columns holding any depth: registered Kinect v1 images
     # have invalid bands at their sides. (The floor spans every column, so this stays at the true edge
     # otherwise. The top edge stays row 0: above people there is often nothing in range.)
-    has_depth = valid.any(axis=0)
-    sides = (int(np.argmax(has_depth)), len(has_depth) - 1 - int(np.argmax(has_depth[::-1])))
+    with_depth = np.flatnonzero(valid.any(axis=0))  # not empty: some pixel is kept
+    sides = (int(with_depth[0]), int(with_depth[-1]))
     return _Kept(
         pixels=flat,
         column=rays.column[flat],
@@ -337,12 +336,12 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
     kept = _keep(frame, stride, camera_height, tilt, cfg, half)
     if kept is None:
         return []
+    # Both are >= 0 already: forward >= 0, and left > -half in the arithmetic used for left + half.
     ix = np.minimum((kept.forward / cell).astype(np.intp), n_fwd - 1)
-    iy = np.clip(((kept.left + half) / cell).astype(np.intp), 0, n_left - 1)
+    iy = np.minimum(((kept.left + half) / cell).astype(np.intp), n_left - 1)
     # Only the part of the ground grid holding points is built; the crop keeps the clusters' raster order.
-    i0, j0 = int(ix.min()), int(iy.min())
-    ix -= i0
-    iy -= j0
+    ix -= int(ix.min())
+    iy -= int(iy.min())
     grid_shape = (int(ix.max()) + 1, int(iy.max()) + 1)
     width = grid_shape[1]
     cells = ix * width + iy
@@ -350,33 +349,52 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
     counts = np.bincount(cells, minlength=grid_shape[0] * width)
     hmax = np.full(len(counts), -np.inf, dtype=np.float32)
     np.maximum.at(hmax, cells, kept.height)
+    occupied = np.flatnonzero(counts)
+    open_cell, head_cell = _cell_hopes(kept, cells, hmax, grid_shape, occupied, cfg)
+    if not (open_cell.any() and head_cell.any()):
+        return []
     labels, n_labels = ndimage.label(counts.reshape(grid_shape) > 0, structure=_CLUSTER_STRUCTURE)
     lab_flat = labels.ravel()
-    occupied = np.flatnonzero(counts)
     occupied_label = lab_flat[occupied]
+    hopeful = np.zeros(n_labels + 1, dtype=bool)
+    hopeful[occupied_label[open_cell]] = True
+    headed = np.zeros(n_labels + 1, dtype=bool)
+    headed[occupied_label[head_cell]] = True
+    points = np.bincount(occupied_label, weights=counts[occupied], minlength=n_labels + 1)
     min_points = max(1, int(math.ceil(cfg.min_points / stride**2)))
-    candidates = _candidates(kept, cells, counts, hmax, grid_shape, occupied, occupied_label, n_labels, min_points, cfg)
+    candidates = np.flatnonzero(hopeful & headed & (points >= min_points))
     if len(candidates) == 0:
         return []
 
-    # The points of the candidate clusters, and their labels.
+    # The points of the candidate clusters (indices into the kept points), and their labels.
     is_candidate = np.zeros(n_labels + 1, dtype=bool)
     is_candidate[candidates] = True
-    chosen = np.flatnonzero(is_candidate[lab_flat][cells])
-    chosen_label = lab_flat[cells[chosen]]
-    hmap_grid = hmax.reshape(grid_shape)
+    candidate_cell = np.zeros(len(counts), dtype=bool)
+    candidate_cell[occupied[is_candidate[occupied_label]]] = True
+    chosen = np.flatnonzero(candidate_cell[cells])
+    chosen_label = lab_flat[cells[chosen]] if len(candidates) > 1 else None
+    radius = max(1, int(round(HEAD_SEPARATION / cell)))
     groups: list[NDArray[np.intp]] = []
     for k in candidates:
-        members = chosen if len(candidates) == 1 else chosen[chosen_label == k]
-        ci, cj = np.divmod(occupied[occupied_label == k], width)
+        members = chosen if chosen_label is None else chosen[chosen_label == k]
+        cluster_cells = occupied[occupied_label == k]
+        ci, cj = np.divmod(cluster_cells, width)
+        # The first head is the highest cell (the first of equals, in raster order). When every other
+        # cell of head height is nearer to it than ``radius``, all other peaks are suppressed by it.
+        tops = hmax[cluster_cells]
+        t = int(np.argmax(tops))
+        tall = tops >= cfg.min_person_height
+        if not np.any((ci[tall] - ci[t]) ** 2 + (cj[tall] - cj[t]) ** 2 >= radius * radius):
+            groups.append(members)
+            continue
         sl = (slice(int(ci.min()), int(ci.max()) + 1), slice(int(cj.min()), int(cj.max()) + 1))
         inside = labels[sl] == k
-        hmap = np.where(inside, hmap_grid[sl], np.float32(-np.inf))
-        pi, pj, radius = _peaks(hmap, cell, cfg.min_person_height)
+        hmap = np.where(inside, hmax.reshape(grid_shape)[sl], np.float32(-np.inf))
+        pi, pj = _peaks(hmap, radius, cfg.min_person_height)
         # Every part of the cluster holds its head, a peak: when all peaks are too tall, so are all parts.
-        if len(pi) > 0 and float(hmap[pi, pj].min()) > cfg.max_person_height:
+        if float(hmap[pi, pj].min()) > cfg.max_person_height:
             continue
-        heads = _heads_of_peaks(hmap, pi, pj, radius)
+        heads = _heads(hmap, pi, pj, radius)
         if len(heads) < 2:
             groups.append(members)
             continue
@@ -398,55 +416,46 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
     return people
 
 
-def _candidates(
+def _cell_hopes(
     kept: _Kept,
     cells: NDArray[np.intp],
-    counts: NDArray[np.intp],
     hmax: NDArray[np.float32],
     grid_shape: tuple[int, int],
     occupied: NDArray[np.intp],
-    occupied_label: NDArray[np.int32],
-    n_labels: int,
-    min_points: int,
     cfg: DetectorConfig,
-) -> NDArray[np.intp]:
-    """Labels of the clusters that may hold a person, from statistics of all cells and clusters at once.
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Which occupied cells may be the top of a person, and which may be a person's head.
 
     :func:`_person` judges a part of a cluster (the whole cluster, or its share around one head) by the
     tallest point of the part, and a part is made of whole grid cells. So a part is rejected whenever the
-    cell holding its tallest point is "doomed": that top is outside the person heights, or the head band
-    below it reaches the first image row within the cell itself, or the cell holds a point at a side edge
-    of the view. Each part also holds its head, a peak of the height map at least min_person_height high,
-    and its top is no lower than that. A cluster of doomed cells only, without a peak of person height or
-    with too few points yields nobody and needs no head analysis. The tests are exact or err towards
-    keeping a cluster, so the result is that of judging every cluster in full.
+    cell holding its top is closed: that top is outside the person heights, or the head band below it
+    reaches the first image row within the cell itself, or the cell holds a point at a side edge of the
+    view. Each part also holds its head, a peak of the cluster's height map at least min_person_height
+    high, and its top is no lower than that. A cluster without an open cell or without a possible head
+    yields nobody and needs no head analysis. The tests are exact or err towards keeping a cluster, so
+    the result is that of judging every cluster in full.
     """
-    top = hmax[occupied].astype(np.float64)
-    doomed = (top < cfg.min_person_height) | (top > cfg.max_person_height)
+    h = hmax[occupied]
+    top = h.astype(np.float64)  # _person compares in double precision
+    open_cell = (top >= cfg.min_person_height) & (top <= cfg.max_person_height)
     # The kept points are in pixel order, so those in the first image row come first.
     n_first = int(np.searchsorted(kept.pixels, kept.cols))
     if n_first > 0:
         row_top = np.full(len(hmax), -np.inf, dtype=np.float32)
         np.maximum.at(row_top, cells[:n_first], kept.height[:n_first])
-        doomed |= row_top[occupied].astype(np.float64) >= top * (1.0 - cfg.head_fraction)
+        open_cell &= row_top[occupied].astype(np.float64) < top * (1.0 - cfg.head_fraction)
     col = kept.column
     at_side = (col <= kept.sides[0] + kept.margin) | (col >= kept.sides[1] - kept.margin)
-    if at_side.any():
+    side_cells = cells[at_side]
+    if len(side_cells) > 0:
         side_cell = np.zeros(len(hmax), dtype=bool)
-        side_cell[cells[at_side]] = True
-        doomed |= side_cell[occupied]
-    hopeful = np.zeros(n_labels + 1, dtype=bool)
-    hopeful[occupied_label[~doomed]] = True
-    # A part's head is a peak of the cluster's height map, no higher than the part's top. A peak is no
-    # lower than its 8 neighbours, and occupied neighbours belong to the same cluster.
-    h_occ = hmax[occupied]
-    neighbourhood = ndimage.maximum_filter(hmax.reshape(grid_shape), size=3, mode="constant", cval=-np.inf).ravel()
-    may_head = (h_occ == neighbourhood[occupied]) & (h_occ >= cfg.min_person_height) & (top <= cfg.max_person_height)
-    headed = np.zeros(n_labels + 1, dtype=bool)
-    headed[occupied_label[may_head]] = True
-    hopeful &= headed
-    points = np.bincount(occupied_label, weights=counts[occupied], minlength=n_labels + 1)
-    return np.flatnonzero(hopeful & (points >= min_points))
+        side_cell[side_cells] = True
+        open_cell &= ~side_cell[occupied]
+    # A peak is no lower than its 8 neighbours, and occupied neighbours belong to the same cluster. (The
+    # peaks' own threshold is applied as _peaks does, in single precision.)
+    head_cell = (h == ndimage.maximum_filter(hmax.reshape(grid_shape), size=3, mode="constant", cval=-np.inf).ravel()[occupied]) & (h >= cfg.min_person_height)
+    head_cell &= top <= cfg.max_person_height
+    return open_cell, head_cell
 
 
 def _mean(a: NDArray[np.floating]) -> np.floating:
@@ -478,7 +487,8 @@ def _person(kept: _Kept, g: NDArray[np.intp], cfg: DetectorConfig, stride: int, 
     # Likewise a cluster running off the side of the view: its width is unknown, and a wall's end or a
     # door frame at the edge of the view would look person-sized.
     c = kept.column[g]
-    if c.min() <= kept.sides[0] + kept.margin or c.max() >= kept.sides[1] - kept.margin:
+    c_min, c_max = int(c.min()), int(c.max())
+    if c_min <= kept.sides[0] + kept.margin or c_max >= kept.sides[1] - kept.margin:
         return None
     fwd, lft = kept.forward[g], kept.left[g]
     extent = _major_extent(fwd, lft)
@@ -501,11 +511,10 @@ def _person(kept: _Kept, g: NDArray[np.intp], cfg: DetectorConfig, stride: int, 
     gx += math.pi / 4 * radius * ux
     gy += math.pi / 4 * radius * uy
 
-    rng = max(float(np.linalg.norm(head)), 1e-3)
+    rng = max(math.sqrt(float(head.dot(head))), 1e-3)  # np.linalg.norm(head)
     expected = SCORE_AREA * kept.rays.focal_area / rng**2
     fill = min(1.0, len(g) / max(expected, 1.0))
     score = fill * (1.0 - 0.5 * extent / cfg.max_person_width)
-    r = pix // cols
     return PersonDetection(
         x=gx,
         y=gy,
@@ -514,10 +523,10 @@ def _person(kept: _Kept, g: NDArray[np.intp], cfg: DetectorConfig, stride: int, 
         n_points=int(len(g)),
         score=float(score),
         bbox=(
-            int(r[0]) * stride,
-            int(c.min()) * stride,
-            min(int(r[-1]) * stride + stride, shape[0]),
-            min(int(c.max()) * stride + stride, shape[1]),
+            int(pix[0]) // cols * stride,  # pixel order: the first and last are in the top and bottom rows
+            c_min * stride,
+            min(int(pix[-1]) // cols * stride + stride, shape[0]),
+            min(c_max * stride + stride, shape[1]),
         ),
     )
 
