@@ -188,7 +188,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
         print(json.dumps(doc))
         return 0
     print(f"{args.file}: {doc['size'][0]}x{doc['size'][1]}, {valid} valid depth pixels")
-    print(f"full-body detector (camera at {height:.2f} m): {len(people)} standing people")
+    print(f"full-body detector (camera at {height:.2f} m): {len(people)} standing {'person' if len(people) == 1 else 'people'}")
     for p in people:
         print(f"  person at x={p.x:.2f} m, y={p.y:.2f} m in Fk, {p.height:.2f} m tall, {p.n_points} points")
     print("nearest blob: " + ("none" if blob is None else blob.describe()))
