@@ -192,10 +192,17 @@ class PfdConfig(Section):
     sim: SimConfig = SimConfig()
 
 
-def _first_error(source: str, exc: ValidationError) -> ConfigError:
+def _dotted_key(loc: tuple[Any, ...]) -> str:
+    """pydantic's error location as the file's key: ``obstacle[2].polygon``, ``follower.k0``."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def validation_error(source: str, exc: ValidationError, error: type[ConfigError] = ConfigError) -> ConfigError:
+    """The first problem pydantic found, as one line naming the file, the key and the reason."""
     err = exc.errors()[0]
-    loc = [str(p) for p in err["loc"] if not str(p).startswith(("float", "int", "function"))]
-    key = ".".join(loc)
     kind = err["type"]
     if kind == "extra_forbidden":
         reason = "unknown key"
@@ -203,9 +210,9 @@ def _first_error(source: str, exc: ValidationError) -> ConfigError:
         reason = "required key is missing"
     else:
         reason = err["msg"]
-        if "input" in err and not isinstance(err["input"], dict):
+        if not isinstance(err.get("input"), (dict, list)):
             reason += f" (got {err['input']!r})"
-    return ConfigError(source, key, reason)
+    return error(source, _dotted_key(err["loc"]), reason)
 
 
 def parse_toml(path: Path) -> dict[str, Any]:
@@ -226,7 +233,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<config>") -> PfdConfi
     try:
         return PfdConfig.model_validate(data)
     except ValidationError as exc:
-        raise _first_error(source, exc) from None
+        raise validation_error(source, exc) from None
 
 
 def load_config(path: str | Path | None) -> PfdConfig:

@@ -206,13 +206,6 @@ def distances_to_polyline(queries: ArrayLike, points: ArrayLike, chunk: int = 20
     return out
 
 
-def heading_of_segment(points: ArrayLike, segment: int) -> float:
-    """Heading (theta_s) of segment ``segment`` of a polyline."""
-    p = as_points(points)
-    d = p[segment + 1] - p[segment]
-    return float(np.arctan2(d[1], d[0]))
-
-
 def point_in_polygon(points: ArrayLike, polygon: ArrayLike) -> NDArray[np.bool_]:
     """Even-odd rule inside test of points against a simple polygon."""
     q = np.atleast_2d(np.asarray(points, dtype=float))
@@ -246,13 +239,3 @@ def segments_intersect(p1: ArrayLike, p2: ArrayLike, q1: ArrayLike, q2: ArrayLik
         or (d3 == 0 and on_segment(p1, p2, q1))
         or (d4 == 0 and on_segment(p1, p2, q2))
     )
-
-
-def distance_point_to_polygon(point: ArrayLike, polygon: ArrayLike) -> float:
-    """Distance from a point to a closed polygon's boundary (0 inside)."""
-    poly = as_points(polygon)
-    q = np.asarray(point, dtype=float)
-    if point_in_polygon(q, poly)[0]:
-        return 0.0
-    closed = np.vstack([poly, poly[:1]])
-    return float(distances_to_polyline(q[None, :], closed)[0])

@@ -10,7 +10,14 @@ import pytest
 
 from pfd.errors import CourseError
 from pfd.geometry import polyline_length
-from pfd.sim_drivers.course import Obstacle, Walker, Wall, builtin_courses, load_course, polyline_polygon_distance
+from pfd.sim_drivers.course import (
+    Obstacle,
+    Walker,
+    Wall,
+    builtin_courses,
+    load_course,
+    polyline_polygon_distance,
+)
 
 GOOD = """
 name = "test"
@@ -177,6 +184,18 @@ def test_walker_timing() -> None:
     assert not w.finished(14.9) and w.finished(15.0)
     np.testing.assert_allclose(w.position(100.0), [3.0, 4.0])
     assert w.heading(100.0) == pytest.approx(math.pi / 2)
+
+
+def test_walker_position_as_floats_is_the_same() -> None:
+    w = Walker(np.array([[0.0, 0.0], [3.0, 0.1], [3.3, 4.0], [-1.0, 2.0]]), speed=0.7, start_after=0.5)
+    for t in np.linspace(-1.0, 20.0, 997):
+        x, y = w.position_xy(float(t))
+        assert isinstance(x, float) and isinstance(y, float)
+        s = w.distance_walked(float(t))
+        i = min(int(np.searchsorted(w._cum, s, side="right")) - 1, len(w.path) - 2)
+        f = (s - w._cum[i]) / (w._cum[i + 1] - w._cum[i])
+        np.testing.assert_array_equal(w.position(float(t)), w.path[i] + f * (w.path[i + 1] - w.path[i]))
+        assert (x, y) == tuple(w.position(float(t)))
 
 
 def test_obstacle_is_stored_counter_clockwise_and_frozen() -> None:

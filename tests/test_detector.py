@@ -13,7 +13,12 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from pfd.config import DetectorConfig
-from pfd.drivers.interfaces import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
+from pfd.drivers.interfaces import (
+    KINECT_V1_REGISTERED,
+    KINECT_V2_DEPTH,
+    CameraIntrinsics,
+    DepthFrame,
+)
 from pfd.perception.detector import BlobBox, detect_people, nearest_blob
 from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
 

@@ -95,6 +95,5 @@ def test_distances_to_polyline_matches_closest_point():
 def test_polygon_helpers():
     sq = [[0, 0], [1, 0], [1, 1], [0, 1]]
     assert g.point_in_polygon([[0.5, 0.5], [2, 2]], sq).tolist() == [True, False]
-    assert g.distance_point_to_polygon([2.0, 0.5], sq) == pytest.approx(1.0)
     assert g.segments_intersect([-1, 0.5], [2, 0.5], [0.5, -1], [0.5, 2])
     assert not g.segments_intersect([0, 0], [1, 0], [0, 1], [1, 1])

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from pfd.config import FollowerConfig, RobotConfig
-from pfd.control.path_follower import FollowerCommand, PathFollower, clamp_twist, morin_samson
+from pfd.control.path_follower import (
+    FollowerCommand,
+    PathFollower,
+    clamp_twist,
+    morin_samson,
+)
 from pfd.errors import ConfigError
 from pfd.geometry import Pose2D, resample_polyline
 

@@ -7,7 +7,14 @@ import pytest
 
 from pfd.config import with_overrides
 from pfd.daemon.loop import ControlLoop, read_inputs
-from pfd.drivers.interfaces import BaseStatus, DepthFrame, KINECT_V2_DEPTH, LaserScan, Odometry, PanState
+from pfd.drivers.interfaces import (
+    KINECT_V2_DEPTH,
+    BaseStatus,
+    DepthFrame,
+    LaserScan,
+    Odometry,
+    PanState,
+)
 from pfd.evaluation.trials import build_bench, run_trial
 from pfd.geometry import Pose2D
 from pfd.pipeline import FollowPipeline, TickInputs

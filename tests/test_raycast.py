@@ -10,18 +10,24 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pfd.drivers.interfaces import KINECT_V2_DEPTH
+from pfd.drivers.interfaces import KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.geometry import Pose2D, point_in_polygon
+from pfd.sim_drivers.course import load_course
 from pfd.sim_drivers.raycast import (
+    KINECT_V2_MAX_RANGE,
+    KINECT_V2_MIN_RANGE,
     PERSON_BODY_RADIUS,
     PERSON_HEAD_TOP,
+    Cylinders,
     Prisms,
     Scene,
     cast_scan,
     ray_circle_intervals,
     ray_prism_intervals,
     render_depth,
+    scene_intervals,
 )
+from pfd.sim_drivers.world import S300_ANGLES, static_prisms
 
 CAMERA_HEIGHT = 1.3
 
@@ -80,6 +86,20 @@ def test_polygons_with_different_vertex_counts_share_one_layout() -> None:
     s_in, s_out = ray_prism_intervals([0.0, 0.0], [[1.0, 0.0]], prisms)
     assert s_in[0, 0] > s_out[0, 0]
     assert (s_in[1, 0], s_out[1, 0]) == pytest.approx((3.0, 4.0))
+
+
+def test_intervals_come_in_the_prisms_order() -> None:
+    pentagon = np.column_stack([5 + np.cos(np.arange(5) * 1.2566), 1 + np.sin(np.arange(5) * 1.2566)])
+    tri = np.array([[3.0, -1.0], [4.0, 0.0], [3.0, 1.0]])
+    polygons = [pentagon, tri, box(1.0, -2.0, 2.0, 2.0), tri + [0.0, 2.5], box(6.0, -1.0, 6.5, 3.0)]
+    prisms = Prisms.from_polygons(polygons, 0.0, 1.0)
+    origin = [-1.0, 0.3]
+    dirs = np.column_stack([np.cos(np.linspace(-0.8, 0.8, 41)), np.sin(np.linspace(-0.8, 0.8, 41))])
+    s_in, s_out = ray_prism_intervals(origin, dirs, prisms)
+    for i, poly in enumerate(polygons):
+        one_in, one_out = ray_prism_intervals(origin, dirs, Prisms.from_polygons([poly], 0.0, 1.0))
+        np.testing.assert_array_equal(s_in[i], one_in[0])
+        np.testing.assert_array_equal(s_out[i], one_out[0])
 
 
 convex_polygons = st.builds(
@@ -205,6 +225,155 @@ def test_depth_noise_and_dropout() -> None:
     assert np.nanstd(face) == pytest.approx(0.01 * 2.0**2, rel=0.05)
     with pytest.raises(ValueError):
         render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 1, None, depth_noise_m=0.01)
+
+
+def test_noise_is_gaussian_and_seeded() -> None:
+    scene = scene_of([(box(2.0, -3.0, 2.5, 3.0), 2.0)])
+
+    def frame(seed: int) -> np.ndarray:
+        return render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 1, np.random.default_rng(seed), depth_noise_m=0.01, dropout=0.05)
+
+    first = frame(3)
+    np.testing.assert_array_equal(first, frame(3))
+    assert not np.array_equal(first, frame(4), equal_nan=True)
+    residual = (first[100:250, 50:460] - 2.0) / (0.01 * 2.0**2)
+    residual = residual[np.isfinite(residual)]
+    assert abs(residual.mean()) < 0.02 and residual.std() == pytest.approx(1.0, abs=0.02)
+    assert np.mean(np.abs(residual) > 2.0) == pytest.approx(0.0455, abs=0.005)
+    assert np.mean(residual**4) == pytest.approx(3.0, abs=0.15)
+
+
+# --- The optimised sensors against straightforward references -----------------------------------
+
+
+def reference_depth(pose: Pose2D, camera_height: float, intrinsics: CameraIntrinsics, scene: Scene, stride: int = 1) -> np.ndarray:
+    """Brute force: every object against every pixel, with no culling, blocks or caches."""
+    intr = intrinsics.scaled(stride)
+    a = (np.arange(intr.width) + intr.pixel_offset - intr.cx) / intr.fx
+    k = (np.arange(intr.height) + intr.pixel_offset - intr.cy) / intr.fy
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    dirs = np.column_stack([c + a * s, s - a * c])  # the column rays, with unit forward component
+    p_in, p_out = ray_prism_intervals(pose.position, dirs, scene.prisms)
+    c_in, c_out = ray_circle_intervals(pose.position, dirs, scene.cylinders.centres, scene.cylinders.radii)
+    s_in = np.maximum(np.concatenate([p_in, c_in]), 0.0)
+    s_out = np.minimum(np.concatenate([p_out, c_out]), KINECT_V2_MAX_RANGE)
+    hit = s_in <= s_out
+    bottom = np.concatenate([scene.prisms.bottom, scene.cylinders.bottom])[:, None]
+    top = np.concatenate([scene.prisms.top, scene.cylinders.top])[:, None]
+    # A row's ray is at height camera_height - k*z: the depths where it is inside an object's extent.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_top, z_bottom = (camera_height - top) / k, (camera_height - bottom) / k
+    level = (bottom <= camera_height) & (camera_height <= top)
+    lo = np.select([k > 0, k < 0], [z_top, z_bottom], np.where(level, -np.inf, np.inf))
+    hi = np.select([k > 0, k < 0], [z_bottom, z_top], np.where(level, np.inf, -np.inf))
+    near = np.maximum(np.where(hit, s_in, np.inf).astype(np.float32)[:, None, :], lo.astype(np.float32)[:, :, None])
+    far = np.minimum(np.where(hit, s_out, -np.inf).astype(np.float32)[:, None, :], hi.astype(np.float32)[:, :, None])
+    objects = np.where(near <= far, near, np.float32(np.inf)).min(axis=0, initial=np.inf)
+    with np.errstate(divide="ignore"):
+        floor = np.where(k > 0, camera_height / k, np.inf)
+    floor = np.where(floor <= KINECT_V2_MAX_RANGE, floor, np.inf).astype(np.float32)
+    depth = np.minimum(floor[:, None], objects)
+    depth[~((depth >= KINECT_V2_MIN_RANGE) & (depth <= KINECT_V2_MAX_RANGE))] = np.nan
+    return depth
+
+
+def reference_scan(origin: np.ndarray, heading: float, height: float, scene: Scene) -> np.ndarray:
+    """Every beam against every object, keeping those covering the scan height."""
+    beam = heading + S300_ANGLES
+    s_in, s_out, bottom, top = scene_intervals(origin, np.column_stack([np.cos(beam), np.sin(beam)]), scene)
+    hit = ((bottom <= height) & (height <= top))[:, None] & (s_in <= s_out) & (s_out >= 0)
+    ranges = np.min(np.where(hit, np.maximum(s_in, 0.0), np.inf), axis=0, initial=np.inf)
+    ranges[ranges > 29.96] = np.inf
+    return ranges
+
+
+prism_specs = st.lists(
+    st.tuples(convex_polygons, st.sampled_from([0.0, 0.0, 0.4, 1.2, 1.6]), st.floats(0.05, 2.5)),  # polygon, bottom, height
+    max_size=6,
+)
+camera_angles = st.sampled_from([0.0, math.pi / 2, -math.pi / 2, math.pi]) | st.floats(-math.pi, math.pi)
+
+
+def random_scene(specs: list[tuple[np.ndarray, float, float]], people: list[tuple[float, float]]) -> Scene:
+    prisms = Prisms.from_polygons([p for p, _, _ in specs], [b for _, b, _ in specs], [b + h for _, b, h in specs])
+    return Scene(prisms, Cylinders.people(np.array(people, dtype=float).reshape(-1, 2)))
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    specs=prism_specs,
+    people=st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), max_size=3),
+    x=st.floats(-6, 6),
+    y=st.floats(-6, 6),
+    theta=camera_angles,
+    height=st.sampled_from([CAMERA_HEIGHT, 0.4, 1.2, 1.6, 2.0]),
+    stride=st.integers(2, 5),
+)
+def test_render_matches_brute_force(
+    specs: list[tuple[np.ndarray, float, float]], people: list[tuple[float, float]], x: float, y: float, theta: float, height: float, stride: int
+) -> None:
+    scene = random_scene(specs, people)
+    pose = Pose2D(x, y, theta)
+    fast = render_depth(pose, height, KINECT_V2_DEPTH, scene, stride)
+    np.testing.assert_array_equal(fast, reference_depth(pose, height, KINECT_V2_DEPTH, scene, stride))
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    specs=prism_specs,
+    people=st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), max_size=3),
+    x=st.floats(-6, 6),
+    y=st.floats(-6, 6),
+    theta=camera_angles,
+    height=st.sampled_from([0.24, 0.05, 1.0, 1.6]),
+)
+def test_scan_matches_brute_force(
+    specs: list[tuple[np.ndarray, float, float]], people: list[tuple[float, float]], x: float, y: float, theta: float, height: float
+) -> None:
+    scene = random_scene(specs, people)
+    origin = np.array([x, y])
+    np.testing.assert_array_equal(cast_scan(origin, theta, S300_ANGLES, height, scene, 29.96), reference_scan(origin, theta, height, scene))
+
+
+@pytest.mark.parametrize("where", ["left edge", "right edge", "max range", "camera plane"])
+def test_objects_at_the_edges_of_the_view_are_drawn(where: str) -> None:
+    """Small objects just inside each boundary of the view (where culling would go wrong first)."""
+    intr = KINECT_V2_DEPTH.scaled(2)
+    a = (np.arange(intr.width) + intr.pixel_offset - intr.cx) / intr.fx
+    # Footprints in camera coordinates (forward f, left l), each reaching 1-2 mm into the view: 1 cm squares
+    # across the first and the last column rays at 2 m, a box starting just before max range on the axis, and
+    # one reaching 2 mm in front of the camera.
+    square = np.array([[-0.005, -0.005], [0.005, -0.005], [0.005, 0.005], [-0.005, 0.005]])
+    footprint = {
+        "left edge": square + [2.0, -a[0] * 2.0 + 0.004],
+        "right edge": square + [2.0, -a[-1] * 2.0 - 0.004],
+        "max range": np.array([[4.499, -0.01], [4.51, -0.01], [4.51, 0.01], [4.499, 0.01]]),
+        "camera plane": np.array([[-0.3, 0.001], [0.002, 0.001], [0.002, 0.3], [-0.3, 0.3]]),
+    }[where]
+    pose = Pose2D(1.0, -2.0, 0.7)
+    scene = Scene(Prisms.from_polygons([pose.apply(footprint)], 0.0, 2.5))
+    fast = render_depth(pose, CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 2)
+    reference = reference_depth(pose, CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 2)
+    empty = render_depth(pose, CAMERA_HEIGHT, KINECT_V2_DEPTH, scene_of([]), 2)
+    assert not np.array_equal(reference, empty, equal_nan=True)  # the object is in view
+    np.testing.assert_array_equal(fast, reference)
+
+
+@pytest.mark.parametrize("name", ["slalom", "corridor", "short"])
+def test_builtin_courses_render_and_scan_like_brute_force(name: str) -> None:
+    course = load_course(name)
+    rng = np.random.default_rng(0)
+    scene = Scene(static_prisms(course))
+    lo, hi = np.min([p.min(axis=0) for _, p, _ in course.footprints()], axis=0), np.max([p.max(axis=0) for _, p, _ in course.footprints()], axis=0)
+    for i in range(12):
+        people = np.array([w.position(3.0 * i) for w in course.walkers])
+        scene_now = scene.with_people(people)
+        x, y = rng.uniform(lo, hi)
+        pose = Pose2D(x, y, rng.uniform(-math.pi, math.pi))
+        stride = 1 if i == 0 else 2
+        fast = render_depth(pose, CAMERA_HEIGHT, KINECT_V2_DEPTH, scene_now, stride)
+        np.testing.assert_array_equal(fast, reference_depth(pose, CAMERA_HEIGHT, KINECT_V2_DEPTH, scene_now, stride))
+        np.testing.assert_array_equal(cast_scan(pose.position, pose.theta, S300_ANGLES, 0.24, scene_now, 29.96), reference_scan(pose.position, pose.theta, 0.24, scene_now))
 
 
 @pytest.mark.slow

@@ -147,6 +147,23 @@ def test_odometry_drifts_but_stays_close() -> None:
     assert odom.v == pytest.approx(0.5, rel=0.1) and odom.t == world.t
 
 
+def test_odometry_noise_is_one_draw_per_physics_step() -> None:
+    """The measured twist: the true one times (1 + per-run bias + white noise), from the odometry stream."""
+    world = World(open_floor(person_at=30.0), CFG, 11)
+    rng = np.random.default_rng(np.random.SeedSequence(11).spawn(3)[0])
+    bias_v, bias_w = rng.normal(0.0, CFG.sim.odom_noise_v), rng.normal(0.0, CFG.sim.odom_noise_omega)
+    world.command_base(0.7, -0.6)
+    for i in range(900):  # several batches of pre-drawn noise
+        world.step(1 / 120)
+        noise_v, noise_w = rng.standard_normal(2)
+        if i < 120:
+            continue  # still accelerating: the measured twist is the step's mean
+        v, w = world.robot_twist
+        odom = world.odometry()
+        assert odom.v == v * (1.0 + bias_v + CFG.sim.odom_noise_v * noise_v)
+        assert odom.omega == w * (1.0 + bias_w + CFG.sim.odom_noise_omega * noise_w)
+
+
 def test_collision_with_a_box_counts_events_not_steps() -> None:
     world = World(open_floor(obstacles=[box(1.5, -0.5, 2.0, 0.5, 0.5)]), CFG, 0)
     run(world, 3.0, 0.5, 0.0)  # front of the footprint reaches 1.625 m
@@ -165,6 +182,62 @@ def test_collision_with_a_person() -> None:
     assert world.collisions == 0
     run(world, 3.0, 0.5, 0.0)
     assert world.collisions == 1
+
+
+def reference_contacts(world: World) -> tuple[set[int], set[int]]:
+    """Brute force: the footprints and people the robot's footprint rectangle overlaps now (separating axes)."""
+    r = world.cfg.robot
+    pose = world.robot_pose
+    corners = pose.apply([[r.front, r.width / 2], [-r.rear, r.width / 2], [-r.rear, -r.width / 2], [r.front, -r.width / 2]])
+    statics = set()
+    for i, (_, poly, _) in enumerate(world.course.footprints()):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.column_stack([edges[:, 1], -edges[:, 0]])  # outward for counter-clockwise polygons
+        apart = any((corners @ n).min() >= n @ p for n, p in zip(normals, poly))
+        x, y = pose.inverse_apply(poly).T
+        apart |= x.min() >= r.front or x.max() <= -r.rear or y.min() >= r.width / 2 or y.max() <= -r.width / 2
+        if not apart:
+            statics.add(i)
+    people = set()
+    for j, p in enumerate(world.people_positions()):
+        x, y = pose.inverse_apply(p)
+        dx, dy = max(-r.rear - x, x - r.front, 0.0), max(abs(y) - r.width / 2, 0.0)
+        if dx * dx + dy * dy < PERSON_BODY_RADIUS**2:
+            people.add(j)
+    return statics, people
+
+
+def test_collisions_match_brute_force_every_step() -> None:
+    """A random drive through clutter: contact state and event count agree with an exhaustive test each step."""
+    obstacles = [box(x, y, x + 0.4, y + 0.3, 0.5) for x in (1.0, 2.2, 3.4) for y in (-1.6, -0.4, 0.8)]
+    course = course_from_dict(
+        {
+            "name": "clutter",
+            "obstacle": obstacles
+            + [{"polygon": [[5.0, -0.2], [5.3, 0.0], [5.2, 0.4], [4.8, 0.4], [4.7, 0.0]], "height": 0.7}],
+            "wall": [{"points": [[-1.5, -2.5], [6.5, -2.5], [6.5, 2.5], [-1.5, 2.5], [-1.5, -2.5]]}],
+            "person": {"path": [[-1.0, 2.0], [2.0, 2.0], [6.0, 2.0]], "speed": 0.4},
+            "bystander": [{"path": [[-1.0, 0.35], [4.2, 0.35], [-1.0, 0.36]], "speed": 0.5}],
+            "robot": {"pose": [-0.5, 0.0, 0.0]},
+        }
+    )
+    world = World(course, CFG, 0)
+    rng = np.random.default_rng(5)
+    events, before, contacts, people = 0, (set(), set()), 0, 0
+    for i in range(3000):
+        if i % 30 == 0:  # wander, drawn back toward the middle of the clutter
+            pose = world.robot_pose
+            towards = math.atan2(-pose.y, 2.5 - pose.x) - pose.theta
+            world.command_base(rng.uniform(0.2, 1.0), 3.0 * math.sin(towards) + rng.uniform(-2.0, 2.0))
+        world.step(1 / 120)
+        now = reference_contacts(world)
+        events += len(now[0] - before[0]) + len(now[1] - before[1])
+        contacts += bool(now[0] or now[1])
+        people += bool(now[1])
+        assert world.in_collision == bool(now[0] or now[1]), f"step {i}"
+        assert world.collisions == events, f"step {i}"
+        before = now
+    assert events >= 5 and 300 < contacts < 2700 and people > 0  # the drive bumps into things and people, and gets free again
 
 
 def test_people_walk_their_paths() -> None:

@@ -18,7 +18,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from pfd.geometry import FloatArray, as_points, closest_point, distances_to_polyline, polyline_length, resample_polyline
+from pfd.geometry import (
+    FloatArray,
+    as_points,
+    closest_point,
+    distances_to_polyline,
+    polyline_length,
+    resample_polyline,
+)
 
 PATH_ERROR_SPACING = 0.01  # the paper resamples the robot path every 1 cm
 

@@ -11,9 +11,8 @@ matplotlib.use("Agg")  # headless: trials run on robots and CI machines without 
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
-from pfd.sim_drivers.course import Course  # noqa: E402
-
 from pfd.evaluation.trials import TrialResult  # noqa: E402
+from pfd.sim_drivers.course import Course  # noqa: E402
 
 
 def plot_trial(course: Course, result: TrialResult, path: str | Path, title: str = "") -> Path:

@@ -17,7 +17,13 @@ import numpy as np
 
 from pfd.config import PfdConfig
 from pfd.daemon.loop import ControlLoop, Devices
-from pfd.evaluation.metrics import Summary, completion_ratio, decimate_path, length_ratio, path_errors
+from pfd.evaluation.metrics import (
+    Summary,
+    completion_ratio,
+    decimate_path,
+    length_ratio,
+    path_errors,
+)
 from pfd.geometry import FloatArray
 from pfd.pipeline import FollowPipeline, TickOutputs
 from pfd.sim_drivers.course import Course

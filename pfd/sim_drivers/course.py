@@ -9,6 +9,7 @@ renderer cannot draw) would make every trial on it meaningless. Every problem ra
 from __future__ import annotations
 
 import sys
+from bisect import bisect_right
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -18,9 +19,17 @@ import numpy as np
 from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from pfd.config import RobotConfig
+from pfd.config import RobotConfig, validation_error
 from pfd.errors import CourseError
-from pfd.geometry import FloatArray, Pose2D, as_points, cumulative_length, distances_to_polyline, point_in_polygon, segments_intersect
+from pfd.geometry import (
+    FloatArray,
+    Pose2D,
+    as_points,
+    cumulative_length,
+    distances_to_polyline,
+    point_in_polygon,
+    segments_intersect,
+)
 from pfd.sim_drivers.raycast import PERSON_BODY_RADIUS
 
 if sys.version_info >= (3, 11):
@@ -133,6 +142,10 @@ class Walker:
     speed: float
     start_after: float = 0.0
     _cum: FloatArray = field(init=False, repr=False)
+    # The same as Python floats, for the scalar lookups the simulation makes every physics step.
+    _cum_list: list[float] = field(init=False, repr=False)
+    _xs: list[float] = field(init=False, repr=False)
+    _ys: list[float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         problem = path_problem(self.path)
@@ -144,6 +157,9 @@ class Walker:
             raise ValueError(f"start_after must not be negative, got {self.start_after}")
         object.__setattr__(self, "path", _frozen(self.path))
         object.__setattr__(self, "_cum", cumulative_length(self.path))
+        object.__setattr__(self, "_cum_list", self._cum.tolist())
+        object.__setattr__(self, "_xs", self.path[:, 0].tolist())
+        object.__setattr__(self, "_ys", self.path[:, 1].tolist())
 
     @property
     def length(self) -> float:
@@ -157,17 +173,22 @@ class Walker:
 
     def distance_walked(self, t: float) -> float:
         """Arc length along the path reached at time ``t``."""
-        return min(max((t - self.start_after) * self.speed, 0.0), self.length)
+        return min(max((t - self.start_after) * self.speed, 0.0), self._cum_list[-1])
 
     def _segment(self, s: float) -> int:
-        return int(min(np.searchsorted(self._cum, s, side="right") - 1, len(self._cum) - 2))
+        return min(bisect_right(self._cum_list, s) - 1, len(self._cum_list) - 2)
+
+    def position_xy(self, t: float) -> tuple[float, float]:
+        """Where the walker stands at time ``t``, as plain floats (the same values as :meth:`position`)."""
+        s = self.distance_walked(t)
+        i = self._segment(s)
+        cum, xs, ys = self._cum_list, self._xs, self._ys
+        f = (s - cum[i]) / (cum[i + 1] - cum[i])
+        return xs[i] + f * (xs[i + 1] - xs[i]), ys[i] + f * (ys[i + 1] - ys[i])
 
     def position(self, t: float) -> FloatArray:
         """Where the walker stands at time ``t``."""
-        s = self.distance_walked(t)
-        i = self._segment(s)
-        f = (s - self._cum[i]) / (self._cum[i + 1] - self._cum[i])
-        return self.path[i] + f * (self.path[i + 1] - self.path[i])
+        return np.array(self.position_xy(t))
 
     def heading(self, t: float) -> float:
         """Direction of the path segment the walker is on at time ``t`` (last segment once finished)."""
@@ -245,27 +266,6 @@ class _CourseModel(_Strict):
     bystander: list[_WalkerModel] = []
 
 
-def _key(loc: tuple[Any, ...]) -> str:
-    out = ""
-    for part in loc:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out
-
-
-def _schema_error(source: str, exc: ValidationError) -> CourseError:
-    err = exc.errors()[0]
-    kind = err["type"]
-    if kind == "extra_forbidden":
-        reason = "unknown key"
-    elif kind == "missing":
-        reason = "required key is missing"
-    else:
-        reason = err["msg"]
-        if not isinstance(err.get("input"), (dict, list)):
-            reason += f" (got {err['input']!r})"
-    return CourseError(source, _key(err["loc"]), reason)
-
-
 # --- Geometric checks ---------------------------------------------------------------------
 
 
@@ -317,7 +317,7 @@ def course_from_dict(data: dict[str, Any], source: str = "<course>", robot_width
     try:
         m = _CourseModel.model_validate(data)
     except ValidationError as exc:
-        raise _schema_error(source, exc) from None
+        raise validation_error(source, exc, CourseError) from None
     for i, o in enumerate(m.obstacle):
         if problem := polygon_problem(o.polygon):
             raise CourseError(source, f"obstacle[{i}].polygon", problem)

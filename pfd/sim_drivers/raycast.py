@@ -6,15 +6,18 @@ object followed by a per-height test: the laser keeps the objects whose extent c
 the depth camera (tilt 0) turns each image column into one horizontal ray whose height falls linearly
 with depth along each image row.
 
-All work is vectorised over objects and rays. Dot products are written out as ``x*x' + y*y'`` rather than
-left to a matrix product, so every ray's interval is the same to the last bit however many rays or objects
-are computed together. The renderer restricts each visible object to the image block it can cover, and
-everything that depends only on the camera model or on the static prisms is computed once and cached.
+All work is vectorised over objects and rays. Dot products are plain sums of products (``np.einsum``, not a
+BLAS matrix product, whose fused multiply-adds vary with the array shapes), so every ray's interval is the
+same to the last bit however many rays or objects are computed together: culling objects out of view or
+rendering only part of them changes nothing. The renderer skips the prisms outside the camera's view and
+restricts each remaining object to the image block it can cover; everything that depends only on the camera
+model or on the static prisms is computed once and cached.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
@@ -57,7 +60,7 @@ class _EdgeGroups:
     the padded layout.
     """
 
-    groups: tuple[tuple[FloatArray, FloatArray, FloatArray], ...]  # (nx, ny, offsets), each (P_g, E_g)
+    groups: tuple[tuple[FloatArray, FloatArray, FloatArray, FloatArray], ...]  # normals (P_g, E_g, 2), nx, ny, offsets (P_g, E_g)
     order: NDArray[np.intp]  # (P_sub,)
     bottom: FloatArray  # (P_sub,)
     top: FloatArray  # (P_sub,)
@@ -73,14 +76,19 @@ class _EdgeGroups:
         for n in np.unique(counts):
             rows = np.flatnonzero(counts == n)
             keep = real[rows]
-            nx, ny = normals[rows, :, 0][keep].reshape(-1, n), normals[rows, :, 1][keep].reshape(-1, n)
-            groups.append((_readonly(nx), _readonly(ny), _readonly(offsets[rows][keep].reshape(-1, n))))
+            nxy = normals[rows][keep].reshape(-1, n, 2)
+            groups.append((_readonly(nxy), _readonly(nxy[..., 0]), _readonly(nxy[..., 1]), _readonly(offsets[rows][keep].reshape(-1, n))))
             order.append(idx[rows])
         order_ = np.concatenate(order) if order else np.zeros(0, dtype=np.intp)
         return cls(tuple(groups), _readonly(order_, np.intp), _readonly(prisms.bottom[order_]), _readonly(prisms.top[order_]))
 
     def __len__(self) -> int:
         return len(self.order)
+
+    @cached_property
+    def in_order(self) -> bool:
+        """Whether the groups list the prisms in increasing index order."""
+        return bool(np.all(self.order[1:] > self.order[:-1]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,9 +142,9 @@ class Prisms:
         return _EdgeGroups.of(self, np.arange(len(self)))
 
     @cached_property
-    def _vertex_xy(self) -> tuple[FloatArray, FloatArray]:
-        v = np.asarray(self.vertices, dtype=float)
-        return _readonly(v[..., 0]), _readonly(v[..., 1])
+    def _vertex_rows(self) -> FloatArray:
+        """All vertices as a (2, P*E) matrix: x in row 0, y in row 1."""
+        return _readonly(np.asarray(self.vertices, dtype=float).reshape(-1, 2).T.copy())
 
     def _subset(self, mask: NDArray[np.bool_]) -> _EdgeGroups:
         """The edge groups of the prisms selected by a boolean mask (cached per mask)."""
@@ -160,15 +168,14 @@ class Prisms:
         coordinates (forward, left). A convex prism is culled only if all its vertices are clearly outside one
         of the half-planes bounding that region (too far, behind, left of the first ray, right of the last).
         """
-        vx, vy = self._vertex_xy
-        if vx.size == 0:
-            return np.zeros(len(self), dtype=bool)
-        # Signed distances (scaled) of each vertex beyond each boundary: f - max_range, -f, l + a_first*f, -(l + a_last*f).
-        wx = np.array([c, -c, a_first * c - s, s - a_last * c])[:, None, None]
-        wy = np.array([s, -s, a_first * s + c, -c - a_last * s])[:, None, None]
-        b = np.array([-max_range, 0.0, 0.0, 0.0])[:, None, None]
-        beyond = wx * (vx - ox) + wy * (vy - oy) + b  # (4, P, E)
-        return ~np.any(beyond.min(axis=2) > _CULL_MARGIN, axis=0)
+        if len(self) == 0:
+            return np.zeros(0, dtype=bool)
+        # Signed distances (scaled) of each vertex beyond each boundary: f - max_range, -f, l + a_first*f, -(l + a_last*f),
+        # where f = forward and l = leftward camera coordinates.
+        w = np.array([[c, s], [-c, -s], [a_first * c - s, a_first * s + c], [s - a_last * c, -c - a_last * s]])
+        b = np.array([max_range, 0.0, 0.0, 0.0]) + w @ [ox, oy]
+        beyond = (w @ self._vertex_rows).reshape(4, len(self), -1).min(axis=2) - b[:, None]  # (4, P)
+        return ~np.any(beyond > _CULL_MARGIN, axis=0)
 
 
 _CULL_MARGIN = 1e-6
@@ -188,16 +195,22 @@ class Cylinders:
     def people(cls, positions: ArrayLike) -> Cylinders:
         """A body and a head cylinder for each person standing at ``positions`` (N, 2)."""
         p = np.asarray(positions, dtype=float).reshape(-1, 2)
-        n = len(p)
-        return cls(
-            centres=_readonly(np.concatenate([p, p])),
-            radii=_readonly(np.repeat([PERSON_BODY_RADIUS, PERSON_HEAD_RADIUS], n)),
-            bottom=_readonly(np.repeat([0.0, PERSON_BODY_TOP], n)),
-            top=_readonly(np.repeat([PERSON_BODY_TOP, PERSON_HEAD_TOP], n)),
-        )
+        centres = np.concatenate([p, p])
+        centres.setflags(write=False)
+        return cls(centres, *_person_extents(len(p)))
 
     def __len__(self) -> int:
         return len(self.radii)
+
+
+@lru_cache(maxsize=16)
+def _person_extents(n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Radii, bottoms and tops of n body cylinders followed by n head cylinders (shared, read-only)."""
+    return (
+        _readonly(np.repeat([PERSON_BODY_RADIUS, PERSON_HEAD_RADIUS], n)),
+        _readonly(np.repeat([0.0, PERSON_BODY_TOP], n)),
+        _readonly(np.repeat([PERSON_BODY_TOP, PERSON_HEAD_TOP], n)),
+    )
 
 
 _NO_CYLINDERS = Cylinders.people(np.zeros((0, 2)))
@@ -223,51 +236,55 @@ def _signed_area(poly: FloatArray) -> float:
 # --- 2-D ray intervals --------------------------------------------------------------------
 
 
-def _edge_intervals(edges: _EdgeGroups, ox: float, oy: float, dx: FloatArray, dy: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Cyrus-Beck clipping of the rays (ox, oy) + s*(dx, dy) against grouped prisms: (P, R) each, in ``edges.order``."""
+def _edge_intervals(edges: _EdgeGroups, ox: float, oy: float, d: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Cyrus-Beck clipping of the rays (ox, oy) + s*d, d (2, R), against grouped prisms: (P, R) each, in ``edges.order``."""
     ins, outs = [], []
-    for nx, ny, offsets in edges.groups:
-        den = nx[:, :, None] * dx + ny[:, :, None] * dy  # (P_g, E_g, R)
-        num = (offsets - (nx * ox + ny * oy))[:, :, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for normals, nx, ny, offsets in edges.groups:
+            den = np.einsum("pek,kr->per", normals, d)  # (P_g, E_g, R): nx*dx + ny*dy
+            num = (offsets - (nx * ox + ny * oy))[:, :, None]
             s = num / den
-        s_in = np.max(s, axis=1, where=den < 0, initial=-np.inf)
-        s_out = np.min(s, axis=1, where=den > 0, initial=np.inf)
-        if not den.all():  # rays parallel to an edge miss if they run outside it
-            s_in[np.any((den == 0) & (num < 0), axis=1)] = np.inf
-        ins.append(s_in)
-        outs.append(s_out)
+            s_in = np.max(s, axis=1, where=den < 0, initial=-np.inf)
+            s_out = np.min(s, axis=1, where=den > 0, initial=np.inf)
+            if not den.all():  # rays parallel to an edge miss if they run outside it
+                s_in[np.any((den == 0) & (num < 0), axis=1)] = np.inf
+            ins.append(s_in)
+            outs.append(s_out)
     if len(ins) == 1:
         return ins[0], outs[0]
     if not ins:
-        return np.empty((0, len(dx))), np.empty((0, len(dx)))
+        return np.empty((0, d.shape[1])), np.empty((0, d.shape[1]))
     return np.concatenate(ins), np.concatenate(outs)
 
 
-def _in_order(values: FloatArray, order: NDArray[np.intp]) -> FloatArray:
-    """Rows computed in group order put back in prism order."""
-    if len(order) < 2 or bool(np.all(order[1:] > order[:-1])):
+def _in_order(values: FloatArray, edges: _EdgeGroups) -> FloatArray:
+    """Rows computed in group order put back in the order of the prisms the groups were made from."""
+    if edges.in_order:
         return values
     out = np.empty_like(values)
-    out[order] = values
+    out[edges.order] = values
     return out
 
 
-def _circle_intervals(ox: float, oy: float, dx: FloatArray, dy: FloatArray, centres: FloatArray, radii: FloatArray) -> tuple[FloatArray, FloatArray]:
-    ocx, ocy = (ox - centres[:, 0])[:, None], (oy - centres[:, 1])[:, None]
-    a = dx * dx + dy * dy  # (R,)
-    b = ocx * dx + ocy * dy  # (C, R)
-    c = ocx * ocx + ocy * ocy - (radii * radii)[:, None]
-    disc = b * b - a * c
-    hit = disc >= 0
-    root = np.sqrt(np.maximum(disc, 0.0))
-    return np.where(hit, (-b - root) / a, np.inf), np.where(hit, (-b + root) / a, -np.inf)
+def _circle_intervals(ox: float, oy: float, d: FloatArray, centres: FloatArray, radii: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Intervals (C, R) of the rays (ox, oy) + s*d, d (2, R), inside the circles; NaN (which fails every
+    comparison) where a ray misses."""
+    oc = np.array([ox, oy]) - centres  # (C, 2)
+    a = np.einsum("kr,kr->r", d, d)  # dx*dx + dy*dy
+    minus_b = -np.einsum("ck,kr->cr", oc, d)
+    c = (np.einsum("ck,ck->c", oc, oc) - radii * radii)[:, None]
+    with np.errstate(invalid="ignore"):
+        root = np.sqrt(minus_b * minus_b - a * c)  # NaN where the discriminant is negative
+    return (minus_b - root) / a, (minus_b + root) / a
 
 
-def _xy(origin: ArrayLike, directions: ArrayLike) -> tuple[float, float, FloatArray, FloatArray]:
-    o = np.asarray(origin, dtype=float)
-    d = as_points(directions)
-    return float(o[0]), float(o[1]), d[:, 0], d[:, 1]
+def _point(origin: ArrayLike) -> tuple[float, float]:
+    x, y = np.asarray(origin, dtype=float).reshape(2)
+    return float(x), float(y)
+
+
+def _xy(origin: ArrayLike, directions: ArrayLike) -> tuple[float, float, FloatArray]:
+    return (*_point(origin), as_points(directions).T)
 
 
 def ray_prism_intervals(origin: ArrayLike, directions: ArrayLike, prisms: Prisms) -> tuple[FloatArray, FloatArray]:
@@ -276,25 +293,31 @@ def ray_prism_intervals(origin: ArrayLike, directions: ArrayLike, prisms: Prisms
     Returns ``(s_in, s_out)``, each (P, R); ray r misses prism i iff ``s_in > s_out``. The parameter s is in
     units of the direction's length (metres for unit directions). Intervals may start behind the origin.
     """
-    ox, oy, dx, dy = _xy(origin, directions)
+    ox, oy, d = _xy(origin, directions)
     edges = prisms._edges
-    s_in, s_out = _edge_intervals(edges, ox, oy, dx, dy)
-    return _in_order(s_in, edges.order), _in_order(s_out, edges.order)
+    s_in, s_out = _edge_intervals(edges, ox, oy, d)
+    return _in_order(s_in, edges), _in_order(s_out, edges)
 
 
 def ray_circle_intervals(origin: ArrayLike, directions: ArrayLike, centres: ArrayLike, radii: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Intervals of rays o + s*d inside circles; ``(s_in, s_out)`` each (C, R), ``(inf, -inf)`` on a miss."""
-    ox, oy, dx, dy = _xy(origin, directions)
+    ox, oy, d = _xy(origin, directions)
     centres = np.asarray(centres, dtype=float).reshape(-1, 2)
-    return _circle_intervals(ox, oy, dx, dy, centres, np.asarray(radii, dtype=float).reshape(-1))
+    return _misses_as_empty(*_circle_intervals(ox, oy, d, centres, np.asarray(radii, dtype=float).reshape(-1)))
+
+
+def _misses_as_empty(s_in: FloatArray, s_out: FloatArray) -> tuple[FloatArray, FloatArray]:
+    miss = np.isnan(s_in)
+    s_in[miss], s_out[miss] = np.inf, -np.inf
+    return s_in, s_out
 
 
 def scene_intervals(origin: ArrayLike, directions: ArrayLike, scene: Scene) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Ray intervals against every object of a scene: ``(s_in, s_out)`` (N, R) and the objects' bottom, top (N,)."""
     p_in, p_out = ray_prism_intervals(origin, directions, scene.prisms)
-    ox, oy, dx, dy = _xy(origin, directions)
+    ox, oy, d = _xy(origin, directions)
     cyl = scene.cylinders
-    c_in, c_out = _circle_intervals(ox, oy, dx, dy, cyl.centres, cyl.radii)
+    c_in, c_out = _misses_as_empty(*_circle_intervals(ox, oy, d, cyl.centres, cyl.radii))
     return (
         np.concatenate([p_in, c_in]),
         np.concatenate([p_out, c_out]),
@@ -313,15 +336,20 @@ def cast_scan(origin: ArrayLike, heading: float, angles: ArrayLike, height: floa
     ``range_max``. A beam starting inside an object has range 0.
     """
     beam = heading + np.asarray(angles, dtype=float)
-    dx, dy = np.cos(beam), np.sin(beam)
-    ox, oy, _, _ = _xy(origin, np.zeros((0, 2)))
+    d = np.empty((2, len(beam)))
+    np.cos(beam, out=d[0])
+    np.sin(beam, out=d[1])
+    ox, oy = _point(origin)
     ranges = np.full(len(beam), np.inf)
     edges = scene.prisms._covering(height)
     cyl = scene.cylinders
-    covers = (cyl.bottom <= height) & (height <= cyl.top)
-    parts = [_edge_intervals(edges, ox, oy, dx, dy)] if len(edges) else []
-    if covers.any():
-        parts.append(_circle_intervals(ox, oy, dx, dy, cyl.centres[covers], cyl.radii[covers]))
+    parts = [_edge_intervals(edges, ox, oy, d)] if len(edges) else []
+    if len(cyl):
+        covers = (cyl.bottom <= height) & (height <= cyl.top)
+        if covers.all():
+            parts.append(_circle_intervals(ox, oy, d, cyl.centres, cyl.radii))
+        elif covers.any():
+            parts.append(_circle_intervals(ox, oy, d, cyl.centres[covers], cyl.radii[covers]))
     for s_in, s_out in parts:
         hit = (s_in <= s_out) & (s_out >= 0)
         np.minimum(ranges, np.min(np.where(hit, np.maximum(s_in, 0.0), np.inf), axis=0), out=ranges)
@@ -364,17 +392,19 @@ class _CameraModel:
                 floor = np.where(self.k > 0, camera_height / self.k, np.inf)
             floor = np.where(floor <= self.max_range, floor, np.inf).astype(np.float32)
             img = _readonly(np.repeat(floor[:, None], self.width, axis=1), np.float32)
+            if len(self._floors) > 16:
+                self._floors.clear()
             self._floors[camera_height] = img
         return img
 
-    def windows(self, camera_height: float, bottom: FloatArray, top: FloatArray) -> tuple[NDArray[np.float32], ...]:
-        """Float32 (lo, hi) vertical windows (N, H) of objects with these extents, and lo <= hi."""
+    def windows(self, camera_height: float, bottom: FloatArray, top: FloatArray) -> tuple[NDArray[Any], ...]:
+        """Per object and row (N, H): the float32 vertical window (lo, hi) and whether lo <= hi, read-only and cached."""
         key = (camera_height, tuple(bottom.tolist()), tuple(top.tolist()))
         out = self._windows.get(key)
         if out is None:
             lo, hi = _vertical_windows(self.k, camera_height, bottom, top)
             lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
-            out = (_readonly(lo32, np.float32), _readonly(hi32, np.float32), _readonly(lo32 <= hi32, bool))
+            out = tuple(_readonly(x, x.dtype) for x in (lo32, hi32, lo32 <= hi32))
             if len(self._windows) > 64:
                 self._windows.clear()
             self._windows[key] = out
@@ -386,8 +416,28 @@ def _camera_model(intrinsics: CameraIntrinsics, stride: int, max_range: float) -
     return _CameraModel(intrinsics.scaled(stride), max_range)
 
 
+class _Scratch(threading.local):
+    """Per-thread work buffers for rendering, so large temporaries are not allocated afresh for every frame."""
+
+    def __init__(self) -> None:
+        self.size = 0
+        self.f32: tuple[NDArray[np.float32], ...] = ()
+        self.mask = np.empty(0, dtype=bool)
+
+    def get(self, size: int) -> tuple[tuple[NDArray[np.float32], ...], NDArray[np.bool_]]:
+        if size > self.size:
+            self.size = size
+            self.f32 = tuple(np.empty(size + 2, dtype=np.float32) for _ in range(3))
+            self.mask = np.empty(size, dtype=bool)
+        return self.f32, self.mask
+
+
+_SCRATCH = _Scratch()
+
+
 def _bernoulli_positions(rng: np.random.Generator, n: int, p: float) -> NDArray[np.intp]:
-    """Sorted indices of the successes among n independent Bernoulli(p) trials, drawn as geometric gaps."""
+    """Sorted indices of the successes among n independent Bernoulli(p) trials, drawn as geometric gaps
+    (about n*p draws instead of n)."""
     if p >= 1.0:
         return np.arange(n)
     mean = n * p
@@ -422,14 +472,21 @@ def render_depth(
     cam = _camera_model(intrinsics, int(stride), float(max_range))
     camera_height = float(camera_height)
     c, s = math.cos(camera_pose_f0.theta), math.sin(camera_pose_f0.theta)
-    dx, dy = c + cam.a * s, s - cam.a * c  # column rays with unit forward component: the ray parameter is z
+    d = np.empty((2, cam.width))  # column rays with unit forward component: the ray parameter is z
+    np.multiply(cam.a, s, out=d[0])
+    d[0] += c
+    np.multiply(cam.a, -c, out=d[1])
+    d[1] += s
     ox, oy = float(camera_pose_f0.x), float(camera_pose_f0.y)
-    depth = cam.floor(camera_height).copy()
+    size = cam.width * cam.height
+    (buf_a, buf_b, buf_d), mask = _SCRATCH.get(size)
+    depth = buf_d[:size].reshape(cam.height, cam.width)
+    np.copyto(depth, cam.floor(camera_height))
 
     prisms, cyl = scene.prisms, scene.cylinders
     edges = prisms._subset(prisms._in_view(ox, oy, c, s, cam.a_first, cam.a_last, max_range))
-    p_in, p_out = _edge_intervals(edges, ox, oy, dx, dy)
-    c_in, c_out = _circle_intervals(ox, oy, dx, dy, cyl.centres, cyl.radii)
+    p_in, p_out = _edge_intervals(edges, ox, oy, d)
+    c_in, c_out = _circle_intervals(ox, oy, d, cyl.centres, cyl.radii)
     s_in, s_out = np.concatenate([p_in, c_in]), np.concatenate([p_out, c_out])
     np.maximum(s_in, 0.0, out=s_in)
     np.minimum(s_out, max_range, out=s_out)
@@ -442,36 +499,38 @@ def render_depth(
         far_h = np.where(hit, s_out[seen], -np.inf).astype(np.float32)
         # Each object only touches the block of rows and columns it can cover.
         rows = (lo <= far_h.max(axis=1)[:, None]) & (hi >= near_h.min(axis=1)[:, None]) & valid
-        c0s, c1s = hit.argmax(axis=1).tolist(), (cam.width - hit[:, ::-1].argmax(axis=1)).tolist()
-        r0s, r1s = rows.argmax(axis=1).tolist(), (cam.height - rows[:, ::-1].argmax(axis=1)).tolist()
-        inf = np.float32(np.inf)
-        for j in np.flatnonzero(rows.any(axis=1)).tolist():
-            r0, r1, c0, c1 = r0s[j], r1s[j], c0s[j], c1s[j]
-            near = np.maximum(near_h[j, None, c0:c1], lo[j, r0:r1, None])
-            far = np.minimum(far_h[j, None, c0:c1], hi[j, r0:r1, None])
-            block = depth[r0:r1, c0:c1]
-            np.minimum(block, np.where(near <= far, near, inf), out=block)
+        visible = rows.any(axis=1)
+        c0 = hit.argmax(axis=1)
+        c1 = cam.width - hit[:, ::-1].argmax(axis=1)
+        r0 = rows.argmax(axis=1)
+        r1 = cam.height - rows[:, ::-1].argmax(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for j, r0_, r1_, c0_, c1_ in zip(*(x[visible].tolist() for x in (np.arange(len(seen)), r0, r1, c0, c1))):
+                block = depth[r0_:r1_, c0_:c1_]
+                shape, n = block.shape, block.size
+                near, far, ok = buf_a[:n].reshape(shape), buf_b[:n].reshape(shape), mask[:n].reshape(shape)
+                np.maximum(near_h[j, None, c0_:c1_], lo[j, r0_:r1_, None], out=near)
+                np.minimum(far_h[j, None, c0_:c1_], hi[j, r0_:r1_, None], out=far)
+                np.less_equal(near, far, out=ok)  # the ray's window is open: the surface is here
+                # near / 1 = near where it is; near / 0 = inf or nan (near >= 0) elsewhere, which fmin ignores.
+                np.divide(near, ok, out=far)
+                np.fmin(block, far, out=block)
 
     flat = depth.reshape(-1)
-    dropped = _bernoulli_positions(rng, flat.size, dropout) if dropout > 0 and rng is not None else None
+    out = np.full((cam.height, cam.width), np.nan, dtype=np.float32)
+    returns = np.less(flat, np.inf, out=mask[:size])  # the rest (inf) have no return: NaN
+    z = flat[returns]
     if depth_noise_m > 0 and rng is not None:
-        # Only returns within max_range get noise: the rest (inf) are already lost, as are dropped pixels.
-        returns = np.isfinite(flat)
-        if dropped is not None:
-            returns[dropped] = False
-        z = flat[returns]
-        noisy = rng.standard_normal(z.shape, dtype=np.float32)
+        noisy = rng.standard_normal(len(z), dtype=np.float32)
         noisy *= np.float32(depth_noise_m)
         noisy *= z
         noisy *= z
         noisy += z
-        with np.errstate(invalid="ignore"):
-            noisy[(noisy < min_range) | (noisy > max_range)] = np.nan
-        out = np.full_like(depth, np.nan)
-        out.reshape(-1)[returns] = noisy
-        return out
-    if dropped is not None:
-        flat[dropped] = np.nan
+    else:
+        noisy = z
+    if dropout > 0 and rng is not None:
+        noisy[_bernoulli_positions(rng, len(noisy), dropout)] = np.nan
     with np.errstate(invalid="ignore"):
-        flat[~((flat >= min_range) & (flat <= max_range))] = np.nan
-    return depth
+        noisy[(noisy < min_range) | (noisy > max_range)] = np.nan
+    out.reshape(-1)[returns] = noisy
+    return out

@@ -17,13 +17,27 @@ from pfd.config import PfdConfig
 from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry
 from pfd.geometry import FloatArray, Pose2D
 from pfd.sim_drivers.course import Course
-from pfd.sim_drivers.raycast import PERSON_BODY_RADIUS, Prisms, Scene, cast_scan, render_depth
+from pfd.sim_drivers.raycast import (
+    PERSON_BODY_RADIUS,
+    Prisms,
+    Scene,
+    cast_scan,
+    render_depth,
+)
 
 S300_ANGLES = np.deg2rad(np.arange(541) * 0.5 - 135.0)
 """Beam angles of the SICK S300 in its own frame: -135 deg to +135 deg every 0.5 deg."""
 S300_ANGLES.setflags(write=False)
 S300_RANGE_MAX = 29.96
 """Largest range the S300 reports (m); beams with no return are ``inf``."""
+
+_ODOM_NOISE_BATCH = 256
+"""Odometry noise is drawn this many physics steps at a time (the same stream as one draw per step)."""
+_CLEARANCE_LOOKAHEAD = 0.1
+"""Obstacles within this distance (m) of the robot's bounding circle are tested exactly every physics step;
+the others only once the robot has moved far enough to possibly reach them."""
+_SEPARATION_EPS = 1e-9
+"""A shape separation (m) this clear is beyond any rounding error of the exact overlap test."""
 
 
 class Twist(NamedTuple):
@@ -92,17 +106,28 @@ class World:
         self._odom = [self._x, self._y, self._theta]
         self._odom_bias = (self._odom_rng.normal(0.0, cfg.sim.odom_noise_v), self._odom_rng.normal(0.0, cfg.sim.odom_noise_omega))
         self._odom_v = self._odom_omega = 0.0
+        self._odom_noise: list[float] = []  # drawn ahead in batches, consumed from the end
+        self._odom_noise_v, self._odom_noise_omega = float(cfg.sim.odom_noise_v), float(cfg.sim.odom_noise_omega)
 
         self._scene = Scene(static_prisms(course))
         prisms = self._scene.prisms
-        self._prism_lo = prisms.vertices.min(axis=1)  # bounding boxes, to skip far prisms quickly
-        self._prism_hi = prisms.vertices.max(axis=1)
         r = cfg.robot
         self._robot_radius = math.hypot(max(r.front, r.rear), r.width / 2)
         self._corners = np.array([[r.front, r.width / 2], [-r.rear, r.width / 2], [-r.rear, -r.width / 2], [r.front, -r.width / 2]])
-        self._people = self._walker_positions()
-        self._touching_static = np.zeros(len(prisms), dtype=bool)
-        self._touching_people = np.zeros(len(course.walkers), dtype=bool)
+        # Static geometry for the collision pre-checks, as plain floats per prism: edges (nx, ny, offset) and vertices.
+        self._prism_edges = [[e for e in zip(n[:, 0].tolist(), n[:, 1].tolist(), o.tolist()) if math.isfinite(e[2])] for n, o in zip(prisms.normals, prisms.offsets)]
+        self._prism_vertices = [v.tolist() for v in prisms.vertices]
+        self._clear_x = self._clear_y = 0.0
+        self._clear_budget2 = -1.0  # squared distance the robot may move before the clearances are recomputed
+        self._near: list[int] = []  # prisms close enough to be tested every step
+        self._walkers = course.walkers
+        self._step_count = 0
+        self._people_xy = self._walker_positions()
+        self._people_at = -1  # step count at which self._people_array and self._scene_now were made
+        self._people_array = np.zeros((0, 2))
+        self._scene_now = self._scene
+        self._touching_static: frozenset[int] = frozenset()
+        self._touching_people: tuple[bool, ...] = (False,) * len(self._walkers)
         self._collisions = 0
         self._scan_seq = self._frame_seq = 0
 
@@ -142,7 +167,8 @@ class World:
 
     def _substep(self, h: float) -> None:
         self._t += h
-        self._people = self._walker_positions()
+        self._step_count += 1
+        self._people_xy = self._walker_positions()
         self._move_robot(h)
         self._move_pan(h)
         self._detect_collisions()
@@ -154,10 +180,11 @@ class World:
         x, y, th = _arc(self._x, self._y, self._theta, v, w, h)
         self._x, self._y, self._theta = x, y, _wrap(th)
 
-        noise_v, noise_w = self._odom_rng.standard_normal(2)
-        s = self.cfg.sim
-        self._odom_v = v * (1.0 + self._odom_bias[0] + s.odom_noise_v * noise_v)
-        self._odom_omega = w * (1.0 + self._odom_bias[1] + s.odom_noise_omega * noise_w)
+        if not self._odom_noise:
+            self._odom_noise = self._odom_rng.standard_normal(2 * _ODOM_NOISE_BATCH).tolist()[::-1]
+        noise_v, noise_w = self._odom_noise.pop(), self._odom_noise.pop()
+        self._odom_v = v * (1.0 + self._odom_bias[0] + self._odom_noise_v * noise_v)
+        self._odom_omega = w * (1.0 + self._odom_bias[1] + self._odom_noise_omega * noise_w)
         ox, oy, oth = _arc(*self._odom, self._odom_v, self._odom_omega, h)
         self._odom = [ox, oy, _wrap(oth)]
 
@@ -185,23 +212,80 @@ class World:
             angle, self._pan_rate = math.copysign(p.limit, angle), 0.0
         self._pan = angle
 
-    def _walker_positions(self) -> FloatArray:
-        return np.array([w.position(self._t) for w in self.course.walkers])
+    def _walker_positions(self) -> list[tuple[float, float]]:
+        return [w.position_xy(self._t) for w in self._walkers]
+
+    def _people_now(self) -> FloatArray:
+        """Everyone's position now, (N, 2), the target person first (shared: do not modify)."""
+        if self._people_at != self._step_count:
+            self._people_array = np.array(self._people_xy).reshape(-1, 2)
+            self._scene_now = self._scene.with_people(self._people_array)
+            self._people_at = self._step_count
+        return self._people_array
+
+    def _refresh_clearance(self, x: float, y: float) -> None:
+        """Split the prisms into those the robot at (x, y) may touch soon and the rest, with a movement budget.
+
+        max over edges of n.p - offset is at most the distance from p to a convex polygon and changes by at
+        most |dp| when p moves; the robot's footprint lies within its bounding circle. So a prism whose bound
+        exceeds the circle's radius by m cannot be touched before the robot has moved m.
+        """
+        r = self._robot_radius
+        near, budget = [], math.inf
+        for i, edges in enumerate(self._prism_edges):
+            gap = max((nx * x + ny * y - off for nx, ny, off in edges), default=-math.inf) - r
+            if gap <= _CLEARANCE_LOOKAHEAD:
+                near.append(i)
+            else:
+                budget = min(budget, gap)
+        budget -= _SEPARATION_EPS
+        self._near = near
+        self._clear_x, self._clear_y = x, y
+        self._clear_budget2 = budget * budget
+
+    def _clearly_separated(self, i: int, x: float, y: float, c: float, s: float) -> bool:
+        """Whether the robot's footprint is clear of prism i by a margin: then the exact test agrees."""
+        r = self.cfg.robot
+        half, length = r.width / 2, (r.front + r.rear) / 2
+        cx, cy = x + c * (r.front - r.rear) / 2, y + s * (r.front - r.rear) / 2  # centre of the footprint rectangle
+        for nx, ny, off in self._prism_edges[i]:
+            # Smallest n.p over the rectangle's corners, in closed form.
+            if nx * cx + ny * cy - abs(nx * c + ny * s) * length - abs(ny * c - nx * s) * half - off > _SEPARATION_EPS:
+                return True
+        lx = [(vx - x) * c + (vy - y) * s for vx, vy in self._prism_vertices[i]]
+        ly = [(vy - y) * c - (vx - x) * s for vx, vy in self._prism_vertices[i]]
+        eps = _SEPARATION_EPS
+        return min(lx) > r.front + eps or max(lx) < -r.rear - eps or min(ly) > half + eps or max(ly) < -half - eps
 
     def _detect_collisions(self) -> None:
+        x, y, th = self._x, self._y, self._theta
+        dx, dy = x - self._clear_x, y - self._clear_y
+        if dx * dx + dy * dy >= self._clear_budget2:
+            self._refresh_clearance(x, y)
+        pose: Pose2D | None = None
+        touching: frozenset[int] = frozenset()
+        if self._near:
+            c, s = math.cos(th), math.sin(th)
+            unclear = [i for i in self._near if not self._clearly_separated(i, x, y, c, s)]
+            if unclear:
+                pose = self.robot_pose
+                idx = np.array(unclear)
+                touching = frozenset(idx[self._footprint_overlaps(pose, idx)].tolist())
+
         r = self.cfg.robot
-        pose = self.robot_pose
-        centre = pose.position
-        near = np.all((self._prism_lo <= centre + self._robot_radius) & (self._prism_hi >= centre - self._robot_radius), axis=1)
-        touching = np.zeros_like(self._touching_static)
-        if near.any():
-            touching[near] = self._footprint_overlaps(pose, np.flatnonzero(near))
-        rel = pose.inverse_apply(self._people)
-        dx = np.maximum(np.maximum(-r.rear - rel[:, 0], rel[:, 0] - r.front), 0.0)
-        dy = np.maximum(np.abs(rel[:, 1]) - r.width / 2, 0.0)
-        people = dx * dx + dy * dy < PERSON_BODY_RADIUS**2
-        self._collisions += int(np.count_nonzero(touching & ~self._touching_static) + np.count_nonzero(people & ~self._touching_people))
-        self._touching_static, self._touching_people = touching, people
+        reach = self._robot_radius + PERSON_BODY_RADIUS + _SEPARATION_EPS
+        if any((px - x) ** 2 + (py - y) ** 2 <= reach * reach for px, py in self._people_xy):
+            pose = self.robot_pose if pose is None else pose
+            rel = pose.inverse_apply(np.array(self._people_xy))
+            ddx = np.maximum(np.maximum(-r.rear - rel[:, 0], rel[:, 0] - r.front), 0.0)
+            ddy = np.maximum(np.abs(rel[:, 1]) - r.width / 2, 0.0)
+            people = tuple((ddx * ddx + ddy * ddy < PERSON_BODY_RADIUS**2).tolist())
+        else:
+            people = (False,) * len(self._people_xy)
+        if touching or people != self._touching_people or self._touching_static:
+            new_people = sum(1 for now, before in zip(people, self._touching_people) if now and not before)
+            self._collisions += len(touching - self._touching_static) + new_people
+            self._touching_static, self._touching_people = touching, people
 
     def _footprint_overlaps(self, pose: Pose2D, idx: np.ndarray) -> np.ndarray:
         """Separating-axis test of the robot's footprint rectangle against some prisms' footprints."""
@@ -244,24 +328,30 @@ class World:
         """True pan rate (rad/s)."""
         return self._pan_rate
 
+    def _mounted(self, x: float, y: float, theta: float) -> Pose2D:
+        """A pose given in Fm expressed in F0 (``robot_pose.compose``, in plain floats)."""
+        c, s = math.cos(self._theta), math.sin(self._theta)
+        return Pose2D(self._x + (x * c + y * -s), self._y + (x * s + y * c), _wrap(self._theta + theta))
+
     @property
     def camera_pose(self) -> Pose2D:
         """Pose of Fk in F0: the robot pose, then Pk(Fm), then the pan angle."""
-        return self.robot_pose.compose(Pose2D(*self.cfg.robot.kinect_fm, self._pan))
+        kx, ky = self.cfg.robot.kinect_fm
+        return self._mounted(float(kx), float(ky), self._pan)
 
     @property
     def laser_pose(self) -> Pose2D:
         """Pose of the laser scanner in F0."""
-        return self.robot_pose.compose(Pose2D(self.cfg.robot.laser_x, self.cfg.robot.laser_y, 0.0))
+        return self._mounted(self.cfg.robot.laser_x, self.cfg.robot.laser_y, 0.0)
 
     @property
     def person_position(self) -> FloatArray:
         """Where the target person stands now."""
-        return self._people[0].copy()
+        return np.array(self._people_xy[0])
 
     def people_positions(self) -> FloatArray:
         """Where everyone stands now, (N, 2), the target person first."""
-        return self._people.copy()
+        return self._people_now().copy()
 
     @property
     def person_finished(self) -> bool:
@@ -276,7 +366,7 @@ class World:
     @property
     def in_collision(self) -> bool:
         """Whether the robot's footprint touches an obstacle, a wall or a person now."""
-        return bool(self._touching_static.any() or self._touching_people.any())
+        return bool(self._touching_static) or any(self._touching_people)
 
     # --- Sensors ----------------------------------------------------------------------------
 
@@ -286,7 +376,8 @@ class World:
 
     def scene(self) -> Scene:
         """What the sensors can see now: the static prisms and everyone standing where they are."""
-        return self._scene.with_people(self._people)
+        self._people_now()
+        return self._scene_now
 
     def scan(self) -> LaserScan:
         """A scan of the S300 now: only objects covering the scan plane's height are seen."""
