@@ -126,14 +126,10 @@ class FollowPipeline:
         if inp.t - self._last_tracker_update >= self.cfg.tracking.loss_timeout_s:
             self._update_tracker(inp.t, np.zeros((0, 2)), inp.odometry.pose, inp.pan.angle)
 
-    def _gap(self, pose: Pose2D, person: FloatArray | None) -> float | None:
-        """Path distance to the person: buffer left ahead of the robot plus buffer end to the person."""
+    def _beyond_end(self, person: FloatArray | None) -> float | None:
+        """Straight distance from the end of the follower's buffer to the person (None if either is unknown)."""
         end = self.follower.end_point
-        if person is None or end is None:
-            return None
-        # remaining_length is measured from the control point P, l1 ahead of Pm; the follow distance is from Pm.
-        ahead = self.follower.remaining_length(pose) + float(self.cfg.follower.l1)
-        return float(ahead + np.hypot(*(person - end)))
+        return None if person is None or end is None else float(np.hypot(*(person - end)))
 
     def step(self, inp: TickInputs) -> TickOutputs:
         """Run one tick."""
@@ -165,12 +161,11 @@ class FollowPipeline:
             pan_rate = self.pan.step(inp.t, b, inp.odometry.pose.theta, inp.pan.angle)
 
         reason = self.stop_reason(inp)
-        gap = self._gap(inp.odometry.pose, person) if inp.odometry is not None else None
         if reason:
-            return TickOutputs(inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, gap, processed, None, person)
+            return TickOutputs(inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, None, processed, None, person)
 
         assert inp.odometry is not None and inp.scan is not None  # guaranteed by stop_reason
-        cmd = self.follower.step(inp.t, inp.odometry.pose, gap)
+        cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person))
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
-        return TickOutputs(inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, gap, processed, cmd, person)
+        return TickOutputs(inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, cmd.gap, processed, cmd, person)

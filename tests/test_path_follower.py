@@ -37,11 +37,11 @@ def run(
     pose: Pose2D,
     seconds: float,
     dt: float = 0.01,
-    gap: Callable[[Pose2D], float | None] = lambda _: None,
+    beyond_end: Callable[[Pose2D], float | None] = lambda _: None,
 ) -> tuple[list[FollowerCommand], list[Pose2D]]:
     commands, poses = [], [pose]
     for k in range(int(round(seconds / dt))):
-        cmd = follower.step(k * dt, pose, gap(pose))
+        cmd = follower.step(k * dt, pose, beyond_end(pose))
         pose = move(pose, cmd.v, cmd.omega, dt)
         commands.append(cmd)
         poses.append(pose)
@@ -166,11 +166,12 @@ def test_keeps_the_follow_distance_without_overshoot() -> None:
     f.extend(line(0.0, 8.0))
     person = np.array([8.0, 0.0])
 
-    def gap(pose: Pose2D) -> float:
-        return f.remaining_length(pose) + float(np.hypot(*(person - f.path[-1])))
+    def beyond_end(pose: Pose2D) -> float:
+        return float(np.hypot(*(person - f.path[-1])))
 
-    commands, poses = run(f, Pose2D(0.0, 0.0, 0.0), seconds=30.0, dt=1.0 / 30.0, gap=gap)
-    gaps = np.array([gap(p) for p in poses])
+    commands, poses = run(f, Pose2D(0.0, 0.0, 0.0), seconds=30.0, dt=1.0 / 30.0, beyond_end=beyond_end)
+    gaps = np.array([c.gap for c in commands])  # the path distance from Pm to the person at each step
+    assert gaps[0] == pytest.approx(8.0)
     v = np.array([c.v for c in commands])
     assert gaps.min() >= CFG.follow_distance - 1e-3
     assert gaps[-1] == pytest.approx(CFG.follow_distance, abs=0.01)
@@ -206,10 +207,10 @@ def test_saturated_turn_rate_keeps_the_laws_curvature() -> None:
 
 def test_slowing_down_scales_the_turn_rate_with_the_speed() -> None:
     f = PathFollower(CFG, ROBOT)
-    f.extend(line(-1.0, 20.0))
+    f.extend(line(-1.0, 1.0))
     pose = Pose2D(0.0, 0.02, 0.05)
     fast = f.step(0.0, pose, None)
-    slow = f.step(1.0, pose, CFG.follow_distance + 0.05)
+    slow = f.step(1.0, pose, 0.05)  # the person 5 cm past the buffer's end: 1.05 m from Pm
     assert slow.v < fast.v
     assert slow.omega / slow.v == pytest.approx(fast.omega / fast.v)
 

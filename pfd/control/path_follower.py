@@ -24,7 +24,7 @@ buffer, or because of a saturated turn rate) scales u2 with it and leaves the pa
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -53,6 +53,7 @@ class FollowerCommand:
     d: float  # signed distance of P to the path, positive to the left (m)
     theta_e: float  # theta_m - theta_s (rad)
     remaining: float  # buffer length ahead of P's closest point (m)
+    gap: float | None = None  # path distance from Pm to the person, when the person's position is known (m)
 
 
 def morin_samson(u1: float, d: float, theta_e: float, k0: float, l1: float, l2: float = 0.0) -> float:
@@ -159,7 +160,7 @@ class PathFollower:
         return pose.apply([self._cfg.l1, self._cfg.l2])
 
     def remaining_length(self, pose: Pose2D) -> float:
-        """Buffer length ahead of the closest point of P (the buffer part of the distance to the person)."""
+        """Buffer length ahead of the closest point of P (what :meth:`step` reports as ``remaining``)."""
         if len(self._points) < 2:
             return 0.0
         return max(0.0, self.length - self._project(self.control_point(pose), to_end=self._recovering).s)
@@ -189,12 +190,13 @@ class PathFollower:
 
     # --- Control ----------------------------------------------------------------------------
 
-    def step(self, t: float, pose: Pose2D, distance_to_target: float | None) -> FollowerCommand:
+    def step(self, t: float, pose: Pose2D, beyond_end: float | None) -> FollowerCommand:
         """The twist for the robot at ``pose`` (F0) at time ``t``.
 
-        ``distance_to_target`` is the path distance from the robot to the person (the remaining buffer, see
-        :meth:`remaining_length`, plus the straight distance from the buffer's end to the person's
-        estimate), or None when unknown, in which case only the end of the buffer limits the speed.
+        ``beyond_end`` is the distance from the buffer's end to the person's estimate (the path is built a
+        little behind the person), or None when the person's position is unknown, in which case only the
+        end of the buffer limits the speed. The follow distance is kept on the path distance from Pm to
+        the person: the buffer left ahead of P, plus l1 (P is l1 ahead of Pm), plus ``beyond_end``.
         """
         dt = t - self._last_t if self._last_t is not None and t > self._last_t else None
         self._last_t = t
@@ -207,23 +209,24 @@ class PathFollower:
         theta_e = float(wrap_angle(pose.theta - proj.theta_s))
         remaining = max(0.0, self.length - proj.s)
         v_max = cfg.u1
-        if distance_to_target is not None:
-            v_max = min(v_max, self._approach(distance_to_target - cfg.follow_distance, dt))
+        gap = None if beyond_end is None else remaining + cfg.l1 + beyond_end
+        if gap is not None:
+            v_max = min(v_max, self._approach(gap - cfg.follow_distance, dt))
 
         if self._recovering and abs(theta_e) < cfg.theta_e_max and abs(proj.d) <= cfg.recovery_tolerance:
             self._recovering = False
         if self._recovering:
-            return self._recover(pose, p, v_max, dt, proj.d, theta_e, remaining)
+            return replace(self._recover(pose, p, v_max, dt, proj.d, theta_e, remaining), gap=gap)
         if remaining <= _DONE_EPS:
-            return FollowerCommand(0.0, 0.0, "done", proj.d, theta_e, remaining)
+            return FollowerCommand(0.0, 0.0, "done", proj.d, theta_e, remaining, gap)
         if abs(theta_e) > cfg.theta_e_max:
             self._recovering, self._driving = True, False
-            return self._recover(pose, p, v_max, dt, proj.d, theta_e, remaining)
+            return replace(self._recover(pose, p, v_max, dt, proj.d, theta_e, remaining), gap=gap)
 
         u1 = min(v_max, self._approach(remaining, dt))
         u2 = morin_samson(u1, proj.d, theta_e, cfg.k0, cfg.l1, cfg.l2)
         v, omega = clamp_twist(u1, u2, self._robot.max_v, self._robot.max_omega)
-        return FollowerCommand(v, omega, "follow", proj.d, theta_e, remaining)
+        return FollowerCommand(v, omega, "follow", proj.d, theta_e, remaining, gap)
 
     def _recover(
         self, pose: Pose2D, p: FloatArray, v_max: float, dt: float | None, d: float, theta_e: float, remaining: float
