@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     trial.add_argument("--trials", type=int, default=10, metavar="N")
     trial.add_argument("--json", metavar="FILE", help="write the results as JSON")
     trial.add_argument("--plot-dir", metavar="DIR", help="save one plot per trial")
-    trial.add_argument("--jobs", type=int, default=1, metavar="N", help="run trials in N processes")
+    trial.add_argument("--jobs", type=int, default=0, metavar="N", help="run trials in N processes (default: one per CPU core)")
     trial.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     detect = sub.add_parser("detect", help="run the person detector on a recorded depth capture (PCD)")
@@ -150,7 +150,8 @@ def cmd_trial(args: argparse.Namespace) -> int:
     def done(result: object) -> None:
         bar.update(1)
 
-    results = run_trials(course, cfg, args.trials, cfg.sim.seed, jobs=max(1, args.jobs), on_result=done)
+    jobs = args.jobs if args.jobs > 0 else min(args.trials, os.cpu_count() or 1)
+    results = run_trials(course, cfg, args.trials, cfg.sim.seed, jobs=jobs, on_result=done)
     bar.close()
     print(format_table(cfg.algorithm, course, results))
     if args.json:
