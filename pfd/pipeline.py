@@ -56,7 +56,8 @@ class TickOutputs:
     gap: float | None  # path distance from the robot to the person
     frame_processed: bool = False
     follower: FollowerCommand | None = None
-    person_f0: FloatArray | None = field(default=None)
+    person_f0: FloatArray | None = field(default=None)  # the target's estimate at tick time
+    pose: Pose2D | None = None  # the robot's odometry pose at tick time
 
 
 def _laser_pose(cfg: PfdConfig) -> Pose2D:
@@ -161,11 +162,12 @@ class FollowPipeline:
             pan_rate = self.pan.step(inp.t, b, inp.odometry.pose.theta, inp.pan.angle)
 
         reason = self.stop_reason(inp)
+        pose = inp.odometry.pose if inp.odometry is not None else None
         if reason:
-            return TickOutputs(inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, None, processed, None, person)
+            return TickOutputs(inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, None, processed, None, person, pose)
 
         assert inp.odometry is not None and inp.scan is not None  # guaranteed by stop_reason
         cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person))
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
-        return TickOutputs(inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, cmd.gap, processed, cmd, person)
+        return TickOutputs(inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, cmd.gap, processed, cmd, person, pose)

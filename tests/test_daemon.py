@@ -95,3 +95,29 @@ def test_pfd_sim_exits_0_on_sigterm_and_reports():
     assert proc.returncode == 0, err
     assert '"event": "daemon stopped"' in err and '"event": "person acquired"' in err
     assert "completion" in out
+
+
+class FailingPipeline(FollowPipeline):
+    """Raises on ticks 10 to 19, as a bug or an unforeseen input would."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.calls = 0
+
+    def step(self, inp):
+        self.calls += 1
+        if 10 <= self.calls < 20:
+            raise ValueError("unforeseen input")
+        return super().step(inp)
+
+
+def test_a_failing_tick_stops_the_base_and_the_loop_goes_on(cfg, short_course):
+    bench, devices = build_bench(short_course, cfg, 0)
+    clock = SteppedClock()
+    commands = []
+    devices.base.command = lambda v, w: commands.append((v, w))
+    loop = ControlLoop(devices, FailingPipeline(cfg), 30.0, clock, before_tick=lambda t: (setattr(clock, "t", clock.t + 0.001), bench.advance(t - bench.t)))
+    asyncio.run(_run_ticks(loop, asyncio.Event(), 40))
+    assert loop.stats.failures == 10
+    assert loop.stats.ticks == 40
+    assert commands[9:19] == [(0.0, 0.0)] * 10  # each failed tick zeroed the base

@@ -92,6 +92,7 @@ class ScaledClock:
         await asyncio.sleep(max(0.0, (t - self.now()) / self.speed_up))
 
 
+FAILURE_LOG_EVERY = 300  # a failing tick is logged the first time, then once every this many failures
 RECENT_TICKS = 9000  # tick durations kept for percentiles: the last 5 minutes at 30 Hz
 
 
@@ -101,6 +102,7 @@ class LoopStats:
 
     ticks: int = 0
     overruns: int = 0
+    failures: int = 0
     max_lateness: float = 0.0
     total_lateness: float = 0.0
     tick_durations: deque[float] = field(default_factory=lambda: deque(maxlen=RECENT_TICKS))
@@ -165,7 +167,7 @@ class ControlLoop:
             if stop.is_set():
                 break
             started = time.perf_counter()
-            out = self.tick(self.clock.now())
+            out = self._guarded_tick(self.clock.now())
             duration = time.perf_counter() - started
             deadline += self.period
             lateness = self.clock.now() - deadline
@@ -173,5 +175,19 @@ class ControlLoop:
             if lateness > 0:
                 log.warning("loop overrun", lateness_s=round(lateness, 4), tick=self.stats.ticks)
                 deadline += lateness
-            if self.after_tick is not None and not self.after_tick(out):
+            if out is not None and self.after_tick is not None and not self.after_tick(out):
                 break
+
+    def _guarded_tick(self, t: float) -> TickOutputs | None:
+        """A tick that cannot take the daemon down: on any error the base is stopped and the loop goes on."""
+        try:
+            return self.tick(t)
+        except Exception:
+            self.stats.failures += 1
+            if self.stats.failures == 1 or self.stats.failures % FAILURE_LOG_EVERY == 0:
+                log.exception("tick failed; base commanded to zero", failures=self.stats.failures)
+            try:
+                stop_motion(self.devices)
+            except Exception:
+                log.exception("cannot command zero motion")
+            return None

@@ -7,6 +7,7 @@ commanded to zero, the pan axis parked and every device stopped before the corou
 from __future__ import annotations
 
 import asyncio
+import math
 import signal
 from collections.abc import Callable
 
@@ -56,6 +57,8 @@ class TickNarrator:
                 v=round(out.v, 3),
                 omega=round(out.omega, 3),
                 pan_rate=round(out.pan_rate, 3),
+                robot=None if out.pose is None else [round(out.pose.x, 2), round(out.pose.y, 2), round(math.degrees(out.pose.theta))],
+                person=None if out.person_f0 is None else [round(float(c), 2) for c in out.person_f0],
                 gap_m=None if out.gap is None else round(out.gap, 2),
                 safety=round(out.safety_scale, 2),
             )
@@ -99,5 +102,5 @@ async def run_service(
         for sig in signals:
             loop.remove_signal_handler(sig)
         stats = control.stats
-        log.info("daemon stopped", ticks=stats.ticks, overruns=stats.overruns, max_lateness_s=round(stats.max_lateness, 4))
+        log.info("daemon stopped", ticks=stats.ticks, overruns=stats.overruns, failures=stats.failures, max_lateness_s=round(stats.max_lateness, 4))
     return control
