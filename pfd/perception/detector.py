@@ -24,8 +24,7 @@ from scipy import ndimage
 
 from pfd.config import DetectorConfig
 from pfd.drivers.interfaces import CameraIntrinsics, DepthFrame
-
-FloatArray = NDArray[np.float64]
+from pfd.geometry import FloatArray
 
 HEAD_SEPARATION = 0.3
 """Two heads of one merged cluster are at least this far apart on the floor (m), as in PCL's sub-clustering."""

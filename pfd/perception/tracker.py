@@ -15,12 +15,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from pfd.config import TrackingConfig
-from pfd.geometry import Pose2D
-
-FloatArray = NDArray[np.float64]
+from pfd.geometry import FloatArray, Pose2D
 
 MAX_WALKING_SPEED = 1.5
 """The gate grows by this much per second without an associated detection (m/s)."""
