@@ -9,14 +9,18 @@ import numpy as np
 import pytest
 
 from pfd.errors import CourseError
-from pfd.geometry import polyline_length
+from pfd.geometry import closest_point, distances_to_polyline, polyline_length
 from pfd.sim_drivers.course import (
+    GAIT_SPACING,
+    STRIDE_LENGTH,
+    Gait,
     Obstacle,
     Walker,
     Wall,
     builtin_courses,
     load_course,
     polyline_polygon_distance,
+    walker_reach,
 )
 
 GOOD = """
@@ -72,6 +76,14 @@ def test_builtin_paths_suit_the_robot(name: str) -> None:
     assert turn_radii(course.person.path).min() >= 0.8
     start = course.person.path[0]
     assert math.hypot(*(start - course.robot_pose.position)) == pytest.approx(1.2, abs=0.1)
+
+
+def test_builtin_people_walk_like_people() -> None:
+    for name in ("slalom", "corridor"):
+        person = load_course(name).person
+        assert (person.wander, person.sway) == (0.06, 0.025)
+    short = load_course("short")
+    assert all((w.wander, w.sway) == (0.0, 0.0) for w in short.walkers)  # the quick test course stays exact
 
 
 def test_slalom_weaves_around_low_obstacles() -> None:
@@ -147,6 +159,17 @@ BAD_CASES = [
     ("short pose", ("pose = [-1.2, 0.0, 0.0]", "pose = [-1.2, 0.0]"), "robot.pose", "at least 3"),
     ("nan coordinate", ("pose = [-1.2, 0.0, 0.0]", "pose = [-1.2, nan, 0.0]"), "robot.pose[1]", "finite"),
     ("empty name", ('name = "test"', 'name = ""'), "name", "at least 1"),
+    ("negative wander", ("start_after = 1.0\n", "start_after = 1.0\nwander = -0.01\n"), "person.wander", "greater than or equal to 0"),
+    ("too much wander", ("start_after = 1.0\n", "start_after = 1.0\nwander = 0.6\n"), "person.wander", "less than or equal to 0.5"),
+    ("wander of the wrong type", ("start_after = 1.0\n", 'start_after = 1.0\nwander = "some"\n'), "person.wander", "valid number"),
+    ("negative sway", ("start_after = 1.0\n", "start_after = 1.0\nsway = -0.02\n"), "person.sway", "greater than or equal to 0"),
+    ("too much bystander sway", ("speed = 0.8", "speed = 0.8\nsway = 0.51"), "bystander[0].sway", "less than or equal to 0.5"),
+    ("too much bystander wander", ("speed = 0.8", "speed = 0.8\nwander = 1.0"), "bystander[0].wander", "less than or equal to 0.5"),
+    # The obstacle is 0.50 m from the person's path: enough for a robot 0.4 m wide (0.25 m), not with 0.15 m of wander.
+    ("wander too close to obstacle", ("start_after = 1.0\n", "start_after = 1.0\nwander = 0.15\n"), "person.path", "wander and sway"),
+    ("sway too close to obstacle", ("start_after = 1.0\n", "start_after = 1.0\nwander = 0.1\nsway = 0.06\n"), "person.path", "0.51 m clearance"),
+    # The bystander passes 0.95 m from the wall's face: a body (0.18 m) fits, 2 x 0.4 m of wander does not.
+    ("bystander wander into a wall", ("speed = 0.8", "speed = 0.8\nwander = 0.4"), "bystander[0].path", "wall[0]"),
 ]
 
 
@@ -215,3 +238,110 @@ def test_wall_footprints_close_corners() -> None:
     np.testing.assert_allclose(a.max(axis=0), [4.1, 0.1])
     np.testing.assert_allclose(b.min(axis=0), [3.9, -0.1])
     assert polyline_length(np.vstack([a, a[:1]])) == pytest.approx(2 * (4.2 + 0.2))
+
+
+def test_walker_rejects_bad_wander_and_sway() -> None:
+    path = np.array([[0.0, 0.0], [3.0, 0.0]])
+    for kwargs in ({"wander": -0.1}, {"wander": 0.6}, {"sway": -1e-3}, {"sway": 0.51}, {"wander": math.nan}):
+        with pytest.raises(ValueError, match="wander|sway"):
+            Walker(path, 0.5, **kwargs)
+
+
+def test_good_course_with_wander_loads(tmp_path: Path) -> None:
+    text = GOOD.replace("start_after = 1.0\n", "start_after = 1.0\nwander = 0.1\nsway = 0.03\n").replace("speed = 0.8", "speed = 0.8\nwander = 0.05")
+    course = load_course(str(write(tmp_path, text)))
+    assert (course.person.wander, course.person.sway) == (0.1, 0.03)
+    assert (course.bystanders[0].wander, course.bystanders[0].sway) == (0.05, 0.0)
+    assert walker_reach(course.person) == pytest.approx(0.23)
+    assert (load_course(str(write(tmp_path, GOOD))).person.wander, load_course(str(write(tmp_path, GOOD))).person.sway) == (0.0, 0.0)
+
+
+# --- Gaits: how a walker actually walks their marked path -----------------------------------
+
+CORNERED = np.array([[0.0, 0.0], [3.0, 0.1], [3.3, 4.0], [-1.0, 2.0], [-1.0, 8.0]])
+
+
+def gait(path: np.ndarray = CORNERED, seed: int = 0, **kwargs: float) -> Gait:
+    return Gait(Walker(path, speed=0.5, start_after=1.0, **kwargs), np.random.default_rng(seed))
+
+
+def walk(g: Gait, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(0.0, g.walker.end_time + 2.0, dt)
+    return t, np.array([g.position_xy(float(x)) for x in t])
+
+
+def lateral(g: Gait, points: np.ndarray) -> np.ndarray:
+    """Signed distance of each point from the marked path (positive to its left)."""
+    return np.array([closest_point(g.walker.path, p).signed_distance for p in points])
+
+
+def test_without_wander_and_sway_the_marked_path_is_walked_exactly() -> None:
+    w = Walker(CORNERED, speed=0.7, start_after=0.5)
+    g = Gait(w, np.random.default_rng(3))
+    for t in np.linspace(-1.0, 30.0, 997):
+        assert g.position_xy(float(t)) == w.position_xy(float(t))
+        np.testing.assert_array_equal(g.position(float(t)), w.position(float(t)))
+    np.testing.assert_array_equal(g.wander_offset, 0.0)
+    np.testing.assert_array_equal(g.sway_offset, 0.0)
+    assert distances_to_polyline(g.path, w.path).max() < 1e-12
+    assert g.finished(w.end_time) and not g.finished(w.end_time - 1e-6)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_wander_has_about_the_configured_spread(seed: int) -> None:
+    # 300 m of gentle curves: about 120 correlation lengths.
+    x = np.linspace(0.0, 250.0, 1001)
+    g = gait(np.column_stack([x, 6.0 * np.sin(x / 8.0)]), seed, wander=0.06)
+    dev = lateral(g, g.path[::5])
+    assert 0.06 / 1.5 < dev.std() < 0.06 * 1.5
+    assert abs(dev.mean()) < 0.03
+    assert np.abs(dev).max() <= walker_reach(g.walker) + 1e-9
+    np.testing.assert_allclose(dev, g.wander_offset[::5], atol=2e-3)  # the offset is the lateral deviation
+
+
+@pytest.mark.parametrize("name", ["sharp corners", "slalom", "corridor"])
+def test_wander_is_smooth_and_starts_and_stops_on_the_marks(name: str) -> None:
+    path = CORNERED if name == "sharp corners" else load_course(name).person.path
+    g = gait(path, wander=0.1)
+    w = g.walker
+    for t in (0.0, 0.5, w.start_after, w.end_time, w.end_time + 10.0):
+        np.testing.assert_array_equal(g.position(t), w.position(t))
+    assert g.wander_offset[0] == 0.0 and g.wander_offset[-1] == 0.0
+    assert np.abs(g.wander_offset).max() > 0.05
+    assert np.diff(g.s).max() <= GAIT_SPACING + 1e-12
+    # No jumps between 2 cm samples. (Which side of a sharp corner a point is on is ambiguous: unsigned there.)
+    dev = distances_to_polyline(g.path, path) if name == "sharp corners" else lateral(g, g.path)
+    assert np.abs(np.diff(dev)).max() < 0.01
+    steps = np.hypot(*np.diff(g.path, axis=0).T)
+    assert steps.max() < GAIT_SPACING + 0.01
+    # Walking it: the body moves continuously, at about the walking speed.
+    t, p = walk(g)
+    speed = np.hypot(*np.diff(p, axis=0).T) / np.diff(t)
+    assert speed.max() < 0.5 * 1.5
+
+
+def test_sway_oscillates_at_the_step_frequency_while_walking() -> None:
+    w = Walker(np.array([[0.0, 0.0], [20.0, 0.0]]), speed=0.5, start_after=1.0, sway=0.025)
+    g = Gait(w, np.random.default_rng(1))
+    t, p = walk(g, 0.005)
+    y = p[:, 1]
+    np.testing.assert_allclose(p[:, 0], [w.position_xy(float(x))[0] for x in t], atol=1e-12)  # sideways only
+    walking = (t > w.start_after + 2.0) & (t < w.end_time - 2.0)
+    assert np.abs(y[walking]).max() == pytest.approx(0.025, abs=5e-4)
+    assert np.sqrt(np.mean(y[walking] ** 2)) == pytest.approx(0.025 / math.sqrt(2), rel=0.03)
+    crossings = t[walking][1:][np.diff(np.sign(y[walking])) != 0]
+    period = 2.0 * np.mean(np.diff(crossings))
+    assert period == pytest.approx(STRIDE_LENGTH / w.speed, rel=0.01)  # 2.4 s: a step every 1.2 s at 0.5 m/s
+    standing = (t <= w.start_after) | (t >= w.end_time)
+    np.testing.assert_array_equal(y[standing], 0.0)
+    assert np.abs(np.diff(y)).max() < 1e-3
+
+
+def test_a_gait_is_the_same_for_a_seed_and_differs_between_seeds() -> None:
+    a, b, c = gait(seed=5, wander=0.06, sway=0.025), gait(seed=5, wander=0.06, sway=0.025), gait(seed=6, wander=0.06, sway=0.025)
+    _, pa = walk(a, 0.1)
+    _, pb = walk(b, 0.1)
+    _, pc = walk(c, 0.1)
+    np.testing.assert_array_equal(pa, pb)
+    assert np.abs(pa - pc).max() > 0.02
+    assert not np.array_equal(a.sway_offset, c.sway_offset)

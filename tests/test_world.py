@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from pfd.config import PfdConfig, with_overrides
-from pfd.sim_drivers.course import Course, course_from_dict, load_course
+from pfd.sim_drivers.course import Course, Gait, course_from_dict, load_course, walker_reach
 from pfd.sim_drivers.raycast import PERSON_BODY_RADIUS
 from pfd.sim_drivers.world import S300_RANGE_MAX, World
 
@@ -240,8 +241,14 @@ def test_collisions_match_brute_force_every_step() -> None:
     assert events >= 5 and 300 < contacts < 2700 and people > 0  # the drive bumps into things and people, and gets free again
 
 
+def on_the_marks(course: Course) -> Course:
+    """The course with everyone walking exactly their marked paths (no wander, no sway)."""
+    calm = [dataclasses.replace(w, wander=0.0, sway=0.0) for w in course.walkers]
+    return dataclasses.replace(course, person=calm[0], bystanders=tuple(calm[1:]))
+
+
 def test_people_walk_their_paths() -> None:
-    course = load_course("corridor")
+    course = on_the_marks(load_course("corridor"))
     world = World(course, CFG, 0)
     np.testing.assert_allclose(world.person_position, course.person.path[0])
     world.step(3.0)
@@ -252,6 +259,78 @@ def test_people_walk_their_paths() -> None:
     assert not world.person_finished
     world.step(course.person.end_time - 3.0 + 0.1)
     assert world.person_finished
+
+
+def test_people_walk_their_gaits() -> None:
+    course = load_course("corridor")
+    world = World(course, CFG, 0)
+    assert [g.walker for g in world.gaits] == list(course.walkers)
+    np.testing.assert_array_equal(world.person_position, course.person.path[0])  # starting on the marks
+    off = []
+    for _ in range(45):
+        world.step(0.5)
+        np.testing.assert_array_equal(world.person_position, world.gaits[0].position(world.t))
+        np.testing.assert_array_equal(world.people_positions(), [g.position(world.t) for g in world.gaits])
+        for p, w in zip(world.people_positions(), course.walkers):
+            off.append(math.hypot(*(p - w.position(world.t))))
+            assert off[-1] <= walker_reach(w) + 1e-9
+    assert max(off) > 0.02  # not on the marks
+    assert world.person_finished == course.person.finished(world.t)
+    world.step(course.person.end_time - world.t + 0.1)
+    np.testing.assert_array_equal(world.person_position, course.person.path[-1])  # stopping on the marks
+    ground = world.person_ground_path()
+    np.testing.assert_array_equal(ground, world.gaits[0].path)
+    assert ground.shape[1] == 2 and len(ground) > course.person.length / 0.03
+
+
+def test_walks_are_seeded_from_their_own_stream() -> None:
+    course = load_course("corridor")
+    a, b, c = World(course, CFG, 4), World(course, CFG, 4), World(course, CFG, 5)
+    walk_seed = np.random.SeedSequence(4).spawn(4)[3]
+    for gait, walker, seed in zip(a.gaits, course.walkers, walk_seed.spawn(len(course.walkers))):
+        np.testing.assert_array_equal(gait.path, Gait(walker, np.random.default_rng(seed)).path)
+    for g, h, k in zip(a.gaits, b.gaits, c.gaits):
+        np.testing.assert_array_equal(g.path, h.path)
+        np.testing.assert_array_equal(g.sway_offset, h.sway_offset)
+        assert np.abs(g.path - k.path).max() > 0.02
+    np.testing.assert_array_equal(a.gaits[0].wander_offset, b.gaits[0].wander_offset)
+    assert not np.array_equal(a.gaits[0].wander_offset, a.gaits[1].wander_offset[: len(a.gaits[0].wander_offset)])
+    # The walks do not take from the robot's noise streams: odometry is the same as with people on the marks.
+    calm = World(on_the_marks(course), CFG, 4)
+    for w in (a, calm):
+        run(w, 3.0, 0.5, 0.2)
+    assert a.odometry() == calm.odometry()
+    assert a.person_position.tolist() != calm.person_position.tolist()
+
+
+def test_collisions_use_where_people_really_walk() -> None:
+    """A robot standing 0.55 m beside a marked path: only a wandering person can bump into it."""
+    course = course_from_dict(
+        {
+            "name": "beside",
+            "person": {"path": [[10.0, 0.0], [20.0, 0.0]], "speed": 0.5, "wander": 0.3},
+            "robot": {"pose": [15.0, -0.55, 0.0]},
+        }
+    )
+    reach = CFG.robot.width / 2 + PERSON_BODY_RADIUS
+    hit = 0
+    for seed in range(6):
+        world = World(course, CFG, seed)
+        world.step(8.0)
+        touching = []
+        for _ in range(6 * 60):
+            world.step(1 / 60)
+            x, y = world.person_position
+            touching.append(world.in_collision)
+            assert world.in_collision == bool(reference_contacts(world)[1])
+            if abs(x - 15.0) < CFG.robot.front:
+                assert world.in_collision == (y + 0.55 < reach)
+        hit += any(touching)
+        assert world.collisions == sum(1 for now, before in zip(touching, [False, *touching]) if now and not before)
+    assert 0 < hit < 6
+    calm = World(on_the_marks(course), CFG, 0)
+    calm.step(14.0)
+    assert calm.collisions == 0
 
 
 def test_scan_sees_what_covers_its_plane() -> None:

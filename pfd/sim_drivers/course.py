@@ -1,5 +1,8 @@
 """Courses for the simulated world: obstacles, walls, the person's marked path, bystanders, robot start.
 
+A :class:`Walker` is the description of someone walking a marked path; a :class:`Gait` is one seeded
+realisation of how they actually walk it (wandering a little off the marks, swaying with their steps).
+
 A course is read from a TOML file (see docs/courses.md) and validated strictly, because a course that is
 physically impossible (a path through a box, a robot starting inside a wall, a concave obstacle the
 renderer cannot draw) would make every trial on it meaningless. Every problem raises a
@@ -8,6 +11,7 @@ renderer cannot draw) would make every trial on it meaningless. Every problem ra
 
 from __future__ import annotations
 
+import math
 import sys
 from bisect import bisect_right
 from dataclasses import dataclass, field
@@ -27,6 +31,7 @@ from pfd.geometry import (
     as_points,
     cumulative_length,
     distances_to_polyline,
+    point_at_length,
     point_in_polygon,
     segments_intersect,
 )
@@ -38,13 +43,41 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 PERSON_PATH_MARGIN = 0.05
-"""The person's path must keep half the robot's width plus this margin from every obstacle and wall (m)."""
+"""The person's path must keep half the robot's width plus this margin from every obstacle and wall (m),
+on top of the room the person's wander and sway take (see :func:`walker_reach`)."""
+
+MAX_WANDER = 0.5
+"""Largest ``wander`` and ``sway`` a course may give a walker (m)."""
+WANDER_LIMIT = 2.0
+"""A walker's wander offset is soft-limited to this many times ``wander`` (so never reaches it)."""
+WANDER_CORRELATION = 2.5
+"""Correlation length of the wander (m): offsets this far apart along the path are correlated by 1/e."""
+WANDER_TAPER = 1.0
+"""The wander grows from 0 over this much of the path's start and dies down over as much of its end (m)."""
+STRIDE_LENGTH = 1.2
+"""Distance walked in one full left-right sway cycle, two steps (m)."""
+SWAY_TAPER = 0.6
+"""The sway builds up over the first step and dies down over the last (m)."""
+GAIT_SPACING = 0.02
+"""A gait is tabulated about this often along the marked path (m), and interpolated in between."""
+_HEADING_SMOOTHING = 0.25
+"""Standard deviation (m) of the Gaussian that smooths the marked path's direction for the lateral offsets,
+so that they turn smoothly at the path's corners."""
+_WANDER_GAIN = 1.3132
+"""The underlying Gaussian process has this many times ``wander`` as standard deviation, so that after the
+soft limit at WANDER_LIMIT * ``wander`` (for a WANDER_LIMIT of 2) the offset has standard deviation ``wander``."""
 
 
 def _frozen(points: ArrayLike) -> FloatArray:
     p = as_points(points).copy()
     p.setflags(write=False)
     return p
+
+
+def _frozen_1d(values: ArrayLike) -> FloatArray:
+    v = np.array(values, dtype=float)
+    v.setflags(write=False)
+    return v
 
 
 def _signed_area(poly: FloatArray) -> float:
@@ -136,11 +169,17 @@ class Wall:
 
 @dataclass(frozen=True, eq=False)
 class Walker:
-    """Someone walking a polyline at constant speed, starting after ``start_after`` and then standing at its end."""
+    """Someone walking a polyline at constant speed, starting after ``start_after`` and then standing at its end.
+
+    ``wander`` and ``sway`` (m) describe how far off the marks they actually walk (see :class:`Gait`); the
+    methods here give the marked path itself.
+    """
 
     path: FloatArray
     speed: float
     start_after: float = 0.0
+    wander: float = 0.0
+    sway: float = 0.0
     _cum: FloatArray = field(init=False, repr=False)
     # The same as Python floats, for the scalar lookups the simulation makes every physics step.
     _cum_list: list[float] = field(init=False, repr=False)
@@ -155,6 +194,10 @@ class Walker:
             raise ValueError(f"speed must be positive, got {self.speed}")
         if self.start_after < 0:
             raise ValueError(f"start_after must not be negative, got {self.start_after}")
+        for key in ("wander", "sway"):
+            value = getattr(self, key)
+            if not 0.0 <= value <= MAX_WANDER:
+                raise ValueError(f"{key} must be between 0 and {MAX_WANDER} m, got {value}")
         object.__setattr__(self, "path", _frozen(self.path))
         object.__setattr__(self, "_cum", cumulative_length(self.path))
         object.__setattr__(self, "_cum_list", self._cum.tolist())
@@ -179,7 +222,7 @@ class Walker:
         return min(bisect_right(self._cum_list, s) - 1, len(self._cum_list) - 2)
 
     def position_xy(self, t: float) -> tuple[float, float]:
-        """Where the walker stands at time ``t``, as plain floats (the same values as :meth:`position`)."""
+        """Where the walker stands at time ``t`` on the marked path, as plain floats (the same values as :meth:`position`)."""
         s = self.distance_walked(t)
         i = self._segment(s)
         cum, xs, ys = self._cum_list, self._xs, self._ys
@@ -187,7 +230,7 @@ class Walker:
         return xs[i] + f * (xs[i + 1] - xs[i]), ys[i] + f * (ys[i + 1] - ys[i])
 
     def position(self, t: float) -> FloatArray:
-        """Where the walker stands at time ``t``."""
+        """Where the walker stands at time ``t`` on the marked path."""
         return np.array(self.position_xy(t))
 
     def heading(self, t: float) -> float:
@@ -199,6 +242,110 @@ class Walker:
     def finished(self, t: float) -> bool:
         """Whether the walker has reached the end of the path."""
         return t >= self.end_time
+
+
+def walker_reach(walker: Walker) -> float:
+    """How far (m) a walker's body centre can get from their marked path: the wander's limit plus the sway."""
+    return WANDER_LIMIT * walker.wander + walker.sway
+
+
+def _taper(s: FloatArray, length: float, ramp: float) -> FloatArray:
+    """0 at both ends of [0, length], rising as sin^2 to 1 over ``ramp`` (at most half the length) from each."""
+    ramp = min(ramp, length / 2)
+    d = np.minimum(s, length - s)
+    return np.sin(0.5 * np.pi * np.clip(d / ramp, 0.0, 1.0)) ** 2
+
+
+def _gaussian_kernel(sigma: float, spacing: float) -> FloatArray:
+    half = max(1, math.ceil(4.0 * sigma / spacing))
+    j = np.arange(-half, half + 1) * spacing
+    return np.exp(-0.5 * (j / sigma) ** 2)
+
+
+class Gait:
+    """How one walker actually walks their marked path, for one random draw: position by time.
+
+    The walker progresses along the marked path at its speed (so they start, finish and stand when the
+    :class:`Walker` says), but their body centre is offset sideways from the marks by
+
+    - the *wander*: a smooth random offset (white noise smoothed along the path, correlation length
+      WANDER_CORRELATION), standard deviation ``walker.wander``, soft-limited to WANDER_LIMIT times that,
+      and tapered to 0 over the first and last WANDER_TAPER of the path so that they start and stop on
+      the marks;
+    - the *sway* of the gait: ``walker.sway * sin(2 pi s / STRIDE_LENGTH + phase)`` at distance walked s,
+      one left-right cycle every two steps while walking, building up over the first step, dying down
+      over the last and absent while standing.
+
+    "Sideways" is the marked path's direction smoothed over a few decimetres, turned left, so the offsets
+    turn smoothly at corners (and fade out at a hairpin). A walker with no wander and no sway walks
+    exactly the marked path (:meth:`Walker.position_xy`). Everything is tabulated every GAIT_SPACING
+    (about) of marked arc length and interpolated.
+    """
+
+    def __init__(self, walker: Walker, rng: np.random.Generator) -> None:
+        self.walker = walker
+        length = walker.length
+        n = max(1, math.ceil(length / GAIT_SPACING - 1e-9))
+        ds = length / n
+        s = np.linspace(0.0, length, n + 1)
+        marked = point_at_length(walker.path, s)
+        marked[0], marked[-1] = walker.path[0], walker.path[-1]
+
+        # Direction of the marked path, smoothed (edge-padded) so that it turns gradually at the vertices.
+        tangent = np.gradient(marked, ds, axis=0)
+        kernel = _gaussian_kernel(_HEADING_SMOOTHING, ds)
+        kernel /= kernel.sum()
+        pad = len(kernel) // 2
+        padded = np.pad(tangent, ((pad, pad), (0, 0)), mode="edge")
+        tangent = np.column_stack([np.convolve(padded[:, k], kernel, mode="valid") for k in range(2)])
+        normals = np.column_stack([-tangent[:, 1], tangent[:, 0]])  # |normal| <= 1: shorter where the path turns sharply
+
+        wander = np.zeros(n + 1)
+        if walker.wander > 0:
+            kernel = _gaussian_kernel(WANDER_CORRELATION / 2, ds)  # white noise * this: correlation exp(-(d / 2 sigma)^2)
+            kernel /= np.sqrt(np.sum(kernel**2))  # unit variance
+            white = rng.standard_normal(n + len(kernel))
+            process = np.convolve(white, kernel, mode="valid")
+            limit = WANDER_LIMIT * walker.wander
+            wander = limit * np.tanh(_WANDER_GAIN * walker.wander * process / limit) * _taper(s, length, WANDER_TAPER)
+        sway = np.zeros(n + 1)
+        if walker.sway > 0:
+            phase = rng.uniform(0.0, 2.0 * np.pi)
+            sway = walker.sway * np.sin(2.0 * np.pi * s / STRIDE_LENGTH + phase) * _taper(s, length, SWAY_TAPER)
+
+        self.s = _frozen_1d(s)
+        """Marked arc length of each table row (m), uniformly spaced from 0 to the path's length."""
+        self.normals = _frozen(normals)
+        """The offsets' direction at each row (left of the smoothed path direction; length <= 1)."""
+        self.wander_offset = _frozen_1d(wander)
+        """Signed wander offset at each row (m, positive to the left)."""
+        self.sway_offset = _frozen_1d(sway)
+        """Signed sway offset at each row (m, positive to the left)."""
+        self.path = _frozen(marked + wander[:, None] * normals)
+        """The path walked, without the sway, at each row."""
+        walked = marked + (wander + sway)[:, None] * normals
+        self._exact = walker.wander == 0 and walker.sway == 0
+        self._n = n
+        self._inv_ds = n / length
+        self._xs, self._ys = walked[:, 0].tolist(), walked[:, 1].tolist()
+
+    def position_xy(self, t: float) -> tuple[float, float]:
+        """Where the walker's body centre is at time ``t``, as plain floats."""
+        if self._exact:
+            return self.walker.position_xy(t)
+        u = self.walker.distance_walked(t) * self._inv_ds
+        i = min(int(u), self._n - 1)
+        f = min(u - i, 1.0)
+        xs, ys = self._xs, self._ys
+        return xs[i] + f * (xs[i + 1] - xs[i]), ys[i] + f * (ys[i + 1] - ys[i])
+
+    def position(self, t: float) -> FloatArray:
+        """Where the walker's body centre is at time ``t``."""
+        return np.array(self.position_xy(t))
+
+    def finished(self, t: float) -> bool:
+        """Whether the walker has reached the end of the path (the same as :meth:`Walker.finished`)."""
+        return self.walker.finished(t)
 
 
 @dataclass(frozen=True, eq=False)
@@ -251,6 +398,8 @@ class _WalkerModel(_Strict):
     path: list[_Point]
     speed: float = Field(gt=0, le=5)
     start_after: float = Field(0.0, ge=0, le=3600)
+    wander: float = Field(0.0, ge=0, le=MAX_WANDER)
+    sway: float = Field(0.0, ge=0, le=MAX_WANDER)
 
 
 class _RobotModel(_Strict):
@@ -298,18 +447,26 @@ def _closest_footprint(path: FloatArray, course_parts: list[tuple[str, FloatArra
 
 def _check_clearances(source: str, course: Course, robot_width: float) -> None:
     parts = course.footprints()
-    need = robot_width / 2 + PERSON_PATH_MARGIN
+    reach = walker_reach(course.person)
+    need = robot_width / 2 + PERSON_PATH_MARGIN + reach
     label, d = _closest_footprint(course.person.path, parts)
     if d < need:
         what = "crosses" if d == 0 else f"passes {d:.2f} m from"
-        raise CourseError(source, "person.path", f"{what} {label}; the robot following it needs {need:.2f} m clearance")
+        why = f" (with {reach:.2f} m for the person's wander and sway)" if reach > 0 else ""
+        raise CourseError(source, "person.path", f"{what} {label}; the robot following it needs {need:.2f} m clearance{why}")
     for i, walker in enumerate(course.bystanders):
         label, d = _closest_footprint(walker.path, parts)
-        if d < PERSON_BODY_RADIUS:
-            raise CourseError(source, f"bystander[{i}].path", f"walks through {label} (passes {d:.2f} m from it)")
+        reach = walker_reach(walker)
+        if d < PERSON_BODY_RADIUS + reach:
+            why = f", and {reach:.2f} m more for their wander and sway" if reach > 0 else ""
+            raise CourseError(source, f"bystander[{i}].path", f"walks through {label} (passes {d:.2f} m from it{why})")
     label, d = _closest_footprint(course.robot_pose.position[None, :], parts)
     if d < robot_width / 2:
         raise CourseError(source, "robot.pose", f"the robot starts inside (or within half its width of) {label}")
+
+
+def _walker(m: _WalkerModel) -> Walker:
+    return Walker(np.array(m.path), m.speed, m.start_after, m.wander, m.sway)
 
 
 def course_from_dict(data: dict[str, Any], source: str = "<course>", robot_width: float = RobotConfig().width) -> Course:
@@ -331,9 +488,9 @@ def course_from_dict(data: dict[str, Any], source: str = "<course>", robot_width
         name=m.name,
         obstacles=tuple(Obstacle(np.array(o.polygon), o.height) for o in m.obstacle),
         walls=tuple(Wall(np.array(w.points), w.height, w.thickness) for w in m.wall),
-        person=Walker(np.array(m.person.path), m.person.speed, m.person.start_after),
+        person=_walker(m.person),
         robot_pose=Pose2D(*m.robot.pose),
-        bystanders=tuple(Walker(np.array(b.path), b.speed, b.start_after) for b in m.bystander),
+        bystanders=tuple(_walker(b) for b in m.bystander),
         source=source,
     )
     _check_clearances(source, course, robot_width)

@@ -3,7 +3,8 @@
 Ground truth (robot pose, pan angle, people) lives here next to what the robot's own devices would report
 (drifting odometry, noisy scans and depth frames), so an evaluation can compare the two. Everything is
 deterministic for a seed; each noise source draws from its own stream so that, for example, rendering at a
-different stride does not change the odometry.
+different stride does not change the odometry. The people walk their seeded gaits (wandering off their
+marked paths and swaying as the course says), drawn from a stream of their own, one per walker.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 from pfd.config import PfdConfig
 from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry
 from pfd.geometry import FloatArray, Pose2D
-from pfd.sim_drivers.course import Course
+from pfd.sim_drivers.course import Course, Gait
 from pfd.sim_drivers.raycast import (
     PERSON_BODY_RADIUS,
     Prisms,
@@ -89,10 +90,12 @@ class World:
     def __init__(self, course: Course, cfg: PfdConfig, seed: int) -> None:
         self.course = course
         self.cfg = cfg
-        odom_seed, laser_seed, depth_seed = np.random.SeedSequence(seed).spawn(3)
+        odom_seed, laser_seed, depth_seed, walk_seed = np.random.SeedSequence(seed).spawn(4)
         self._odom_rng = np.random.default_rng(odom_seed)
         self._laser_rng = np.random.default_rng(laser_seed)
         self._depth_rng = np.random.default_rng(depth_seed)
+        walkers = course.walkers
+        self._gaits = tuple(Gait(w, np.random.default_rng(s)) for w, s in zip(walkers, walk_seed.spawn(len(walkers))))
         self._max_dt = 1.0 / cfg.sim.physics_hz
         self._t = 0.0
 
@@ -120,14 +123,13 @@ class World:
         self._clear_x = self._clear_y = 0.0
         self._clear_budget2 = -1.0  # squared distance the robot may move before the clearances are recomputed
         self._near: list[int] = []  # prisms close enough to be tested every step
-        self._walkers = course.walkers
         self._step_count = 0
         self._people_xy = self._walker_positions()
         self._people_at = -1  # step count at which self._people_array and self._scene_now were made
         self._people_array = np.zeros((0, 2))
         self._scene_now = self._scene
         self._touching_static: frozenset[int] = frozenset()
-        self._touching_people: tuple[bool, ...] = (False,) * len(self._walkers)
+        self._touching_people: tuple[bool, ...] = (False,) * len(self._gaits)
         self._collisions = 0
         self._scan_seq = self._frame_seq = 0
 
@@ -213,7 +215,7 @@ class World:
         self._pan = angle
 
     def _walker_positions(self) -> list[tuple[float, float]]:
-        return [w.position_xy(self._t) for w in self._walkers]
+        return [g.position_xy(self._t) for g in self._gaits]
 
     def _people_now(self) -> FloatArray:
         """Everyone's position now, (N, 2), the target person first (shared: do not modify)."""
@@ -345,8 +347,17 @@ class World:
         return self._mounted(self.cfg.robot.laser_x, self.cfg.robot.laser_y, 0.0)
 
     @property
+    def gaits(self) -> tuple[Gait, ...]:
+        """How everyone walks in this world, the target person first."""
+        return self._gaits
+
+    def person_ground_path(self) -> FloatArray:
+        """The path the target person walks in this world (their marked path with its wander, without the sway)."""
+        return self._gaits[0].path
+
+    @property
     def person_position(self) -> FloatArray:
-        """Where the target person stands now."""
+        """Where the target person stands now (on their gait, not necessarily on the marked path)."""
         return np.array(self._people_xy[0])
 
     def people_positions(self) -> FloatArray:
