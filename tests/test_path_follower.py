@@ -179,7 +179,7 @@ def test_keeps_the_follow_distance_without_overshoot() -> None:
     # One smooth deceleration: once the speed starts dropping it never rises again (no stop-and-go).
     first_drop = int(np.flatnonzero(v < CFG.u1 - 1e-9)[0])
     assert np.all(np.diff(v[first_drop:]) <= 1e-12)
-    assert commands[-1].mode == "follow"
+    assert commands[-1].mode == "hold"  # stopped for the person, not at the end of the buffer
 
 
 def test_stops_at_the_end_of_the_buffer_and_resumes_with_new_points() -> None:
@@ -252,3 +252,18 @@ def test_long_run_keeps_a_bounded_buffer_and_still_follows() -> None:
         sizes.append(len(follower.path))
     assert pose.x > 59.0 and abs(pose.y) < 0.01
     assert max(sizes) < 1000  # 60 m of 2 cm points would be 3000
+
+
+def test_holds_at_the_follow_distance_until_the_person_walks_on() -> None:
+    """No creeping after estimate noise: stopped at the follow distance, it resumes only 5 cm beyond it."""
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(0.0, 8.0))
+    person = np.array([8.0, 0.0])
+    commands, poses = run(f, Pose2D(0.0, 0.0, 0.0), seconds=25.0, dt=1.0 / 30.0, beyond_end=lambda _: float(np.hypot(*(person - f.path[-1]))))
+    assert commands[-1].mode == "hold" and commands[-1].gap == pytest.approx(CFG.follow_distance, abs=0.006)
+    pose, t = poses[-1], 25.0
+    for wobble in (0.01, 0.03, 0.045):  # the person's estimate moves by less than the resume margin
+        cmd = f.step(t, pose, wobble)
+        t += 1.0 / 30.0
+        assert cmd.v == 0.0 and cmd.mode == "hold"
+    assert f.step(t, pose, 0.06).v > 0.0  # the person walked on

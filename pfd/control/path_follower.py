@@ -34,11 +34,13 @@ from pfd.config import FollowerConfig, RobotConfig
 from pfd.errors import ConfigError
 from pfd.geometry import FloatArray, Pose2D, as_points, closest_point, wrap_angle
 
-Mode = Literal["idle", "follow", "recovery", "done"]
+Mode = Literal["idle", "follow", "hold", "recovery", "done"]
 
 _KEEP_BEHIND = 1.0  # buffer kept behind the search window (m)
 _TRIM_BATCH = 500  # consumed points are dropped in batches of at least this many
 _DONE_EPS = 0.01  # the buffer counts as used up when less than this remains ahead of P (m)
+_HOLD_WITHIN = 0.005  # closer than this to the follow distance, the robot holds still (m)
+_RESUME_BEYOND = 0.05  # ... until the person is this much farther than the follow distance (m)
 _ALIGNED = math.radians(5.0)  # recovery drives at its target once the heading error to it is below this
 _DUPLICATE = 1e-9  # consecutive buffer points closer than this are dropped (no heading) (m)
 
@@ -150,6 +152,7 @@ class PathFollower:
         self._s = 0.0
         self._recovering = False
         self._driving = False
+        self._holding = False
         self._last_t: float | None = None
         self.extend(points)
 
@@ -211,7 +214,11 @@ class PathFollower:
         v_max = cfg.u1
         gap = None if beyond_end is None else remaining + cfg.l1 + beyond_end
         if gap is not None:
-            v_max = min(v_max, self._approach(gap - cfg.follow_distance, dt))
+            # Hysteresis: once at the follow distance, wait for the person to walk on rather than creep
+            # after every centimetre of estimate noise.
+            excess = gap - cfg.follow_distance
+            self._holding = excess < _RESUME_BEYOND if self._holding else excess <= _HOLD_WITHIN
+            v_max = 0.0 if self._holding else min(v_max, self._approach(excess, dt))
 
         if self._recovering and abs(theta_e) < cfg.theta_e_max and abs(proj.d) <= cfg.recovery_tolerance:
             self._recovering = False
@@ -223,6 +230,8 @@ class PathFollower:
             self._recovering, self._driving = True, False
             return replace(self._recover(pose, p, v_max, dt, proj.d, theta_e, remaining), gap=gap)
 
+        if self._holding:
+            return FollowerCommand(0.0, 0.0, "hold", proj.d, theta_e, remaining, gap)
         u1 = min(v_max, self._approach(remaining, dt))
         u2 = morin_samson(u1, proj.d, theta_e, cfg.k0, cfg.l1, cfg.l2)
         v, omega = clamp_twist(u1, u2, self._robot.max_v, self._robot.max_omega)
