@@ -159,7 +159,8 @@ class FollowPipeline:
             if tracking:
                 fk = world_to_kinect(person, inp.pan.angle, self.cfg.robot.kinect_fm, inp.odometry.pose)
                 b = float(bearing(fk))
-            pan_rate = self.pan.step(inp.t, b, inp.odometry.pose.theta, inp.pan.angle)
+            # Equation 8 differentiates the heading over the odometry's own timestamps.
+            pan_rate = self.pan.step(inp.odometry.t, b, inp.odometry.pose.theta, inp.pan.angle)
 
         reason = self.stop_reason(inp)
         pose = inp.odometry.pose if inp.odometry is not None else None

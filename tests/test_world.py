@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from pfd.config import PfdConfig, with_overrides
-from pfd.sim_drivers.course import Course, Gait, course_from_dict, load_course, walker_reach
+from pfd.sim_drivers.course import (
+    Course,
+    Gait,
+    course_from_dict,
+    load_course,
+    walker_reach,
+)
 from pfd.sim_drivers.raycast import PERSON_BODY_RADIUS
 from pfd.sim_drivers.world import S300_RANGE_MAX, World
 
