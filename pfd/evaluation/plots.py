@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")  # headless: trials run on robots and CI machines without a display
 
@@ -19,7 +20,9 @@ def plot_trial(course: Course, result: TrialResult, path: str | Path, title: str
     """Save one trial's plot as PNG (or any format matplotlib infers from the suffix)."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(9, 6), dpi=110)
+    pts = [course.person.path, result.robot_path, *(fp for w in course.walls for fp in w.footprints())]
+    span = np.ptp(np.vstack(pts), axis=0) + 1.0
+    fig, ax = plt.subplots(figsize=(10, float(np.clip(10 * span[1] / span[0], 3.5, 10)) + 1.0), dpi=110)
     for wall in course.walls:
         for fp in wall.footprints():
             ax.add_patch(Polygon(fp, closed=True, facecolor="0.35", edgecolor="0.2", lw=0.5))
