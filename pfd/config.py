@@ -158,6 +158,7 @@ class LoopConfig(Section):
     scan_stale_s: float = _float(0.2, "a scan older than this stops the base (s)", gt=0, le=5)
     odom_stale_s: float = _float(0.2, "odometry older than this stops the base (s)", gt=0, le=5)
     depth_stale_s: float = _float(0.5, "a depth frame older than this is not used (s)", gt=0, le=5)
+    pan_stale_s: float = _float(0.2, "a frame is not used unless a pan reading this close to its time exists (s)", gt=0, le=5)
 
 
 class SimConfig(Section):

@@ -96,11 +96,18 @@ class FollowPipeline:
         return ""
 
     def _process_frame(self, frame: DepthFrame) -> tuple[int, FloatArray]:
-        """Detect, place in F0 at the frame's time, track, extend the path. Returns (#people, new path)."""
+        """Detect, place in F0 at the frame's time, track, extend the path.
+
+        Returns the number of people seen (-1 when the frame could not be placed) and the new path points.
+        """
+        # Placing people needs the pose and pan angle of the frame's instant: a frame outside what the
+        # odometry and pan readings cover (a stalled pan unit, a late base) would put them in the wrong place.
+        loop = self.cfg.loop
+        if not (self._poses.covers(frame.t, loop.odom_stale_s) and self._pans.covers(frame.t, loop.pan_stale_s)):
+            return -1, np.zeros((0, 2))
         pose = self._poses.pose_at(frame.t)
         pan = self._pans.at(frame.t)
-        if pose is None or pan is None:
-            return 0, np.zeros((0, 2))
+        assert pose is not None and pan is not None  # covered timelines are not empty
         pan_angle = float(pan[0])
         kinect_fm = self.cfg.robot.kinect_fm
         people = detect_people(frame, float(self.cfg.robot.camera_height), self.cfg.detector)
@@ -146,7 +153,7 @@ class FollowPipeline:
             self._last_frame_seq = frame.sequence
             if inp.t - frame.t <= self.cfg.loop.depth_stale_s:
                 n_det, new = self._process_frame(frame)
-                processed = True
+                processed = n_det >= 0
         if not processed:
             self._notice_silent_camera(inp)
 

@@ -34,6 +34,10 @@ class Timeline:
             self._times.popleft()
             self._values.popleft()
 
+    def covers(self, t: float, tolerance: float) -> bool:
+        """Whether ``t`` lies within the samples, or at most ``tolerance`` beyond either end."""
+        return bool(self._times) and self._times[0] - tolerance <= t <= self._times[-1] + tolerance
+
     def at(self, t: float) -> FloatArray | None:
         """The reading at time ``t``, clamped to the oldest and newest samples; None when empty."""
         if not self._times:

@@ -103,3 +103,25 @@ def test_bad_depth_pixels_never_crash(cfg, bad):
     inp = dataclasses.replace(_inputs(), frame=DepthFrame(10.0, depth, KINECT_V2_DEPTH, sequence=1))
     out = pipeline.step(inp)
     assert out.frame_processed and out.n_detections == 0
+
+
+def test_frames_are_not_placed_with_a_stalled_pan_reading(cfg, short_course):
+    """A pan unit that stops reporting: frames are no longer placed in F0 (they would land in the wrong place)."""
+    bench, devices = build_bench(short_course, cfg, 0)
+    pipeline = FollowPipeline(cfg)
+    frozen = None
+    processed_after = []
+    for k in range(int(7.0 * cfg.loop.rate_hz)):
+        t = k / cfg.loop.rate_hz
+        bench.advance(t - bench.t)
+        inp = read_inputs(devices, t)
+        if t >= 4.0:
+            frozen = frozen or inp.pan
+            inp = dataclasses.replace(inp, pan=frozen)
+        out = pipeline.step(inp)
+        devices.base.command(out.v, out.omega)
+        devices.pan.command_rate(out.pan_rate)
+        if t >= 4.0 + cfg.loop.pan_stale_s + 0.05:
+            processed_after.append(out.frame_processed)
+    assert processed_after and not any(processed_after)
+    assert pipeline.tracker.loss_events == 1  # no placed frames: the target is declared lost once
