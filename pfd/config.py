@@ -117,7 +117,7 @@ class TrackingConfig(Section):
 class DetectorConfig(Section):
     """Depth-only person detector."""
 
-    stride: int = Field(2, description="use every stride-th pixel in each direction", ge=1, le=16)
+    stride: int = Field(2, description="use every stride-th sensor pixel in each direction", ge=1, le=16)
     cell: float = _float(0.06, "ground-plane grid cell (m)", gt=0.01, le=0.5)
     min_point_height: float = _float(0.15, "ignore points lower than this (floor) (m)", ge=0, le=1)
     max_point_height: float = _float(2.4, "ignore points higher than this (m)", gt=0.5, le=4)
@@ -170,7 +170,7 @@ class SimConfig(Section):
     laser_noise_m: float = _float(0.01, "laser range noise, standard deviation (m)", ge=0, le=1)
     depth_noise_m: float = _float(0.0015, "depth noise at 1 m; grows with range squared (m)", ge=0, le=0.5)
     depth_dropout: float = _float(0.02, "fraction of depth pixels missing", ge=0, le=0.9)
-    render_stride: int = Field(2, description="render every stride-th pixel of the 512x424 image in trials", ge=1, le=8)
+    render_stride: int = Field(2, description="render every stride-th pixel of the 512x424 image (equal to detector.stride: the pixels the detector reads)", ge=1, le=8)
     camera_rate_hz: float = _float(30.0, "depth frame rate (Hz)", gt=0, le=120)
     laser_rate_hz: float = _float(25.0, "scan rate (Hz)", gt=0, le=100)
     physics_hz: float = _float(120.0, "world integration rate (Hz)", ge=30, le=2000)

@@ -78,13 +78,19 @@ KINECT_V1_REGISTERED = CameraIntrinsics(640, 480, 525.0, 525.0, 319.5, 239.5, pi
 
 @dataclass(frozen=True)
 class DepthFrame:
-    """A depth image in metres (float32, H x W, NaN where invalid) with its intrinsics and time."""
+    """A depth image in metres (float32, H x W, NaN where invalid) with its intrinsics and time.
+
+    ``decimation`` > 1 says the image already holds only every decimation-th sensor pixel in each
+    direction (a simulated camera renders just the pixels the detector reads); strides that are
+    configured in sensor pixels take it into account.
+    """
 
     t: float
     depth_m: NDArray[np.float32]
     intrinsics: CameraIntrinsics
     sequence: int = 0
     source: str = ""
+    decimation: int = 1
 
 
 @dataclass(frozen=True)

@@ -142,6 +142,12 @@ _RAY_CACHE: dict[tuple[CameraIntrinsics, int, int, int], _Rays] = {}
 _RAY_CACHE_SIZE = 16
 
 
+def _strides(frame: DepthFrame, sensor_stride: int) -> tuple[int, int]:
+    """(step over the frame's pixels, total step over sensor pixels) for a stride given in sensor pixels."""
+    step = max(1, round(sensor_stride / frame.decimation))
+    return step, step * frame.decimation
+
+
 def _rays(intrinsics: CameraIntrinsics, stride: int, rows: int, cols: int) -> _Rays:
     """The (cached, read-only) back-projection factors of the image subsampled by ``stride`` to rows x cols."""
     key = (intrinsics, stride, rows, cols)
@@ -327,7 +333,7 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
     ``camera_height`` is the optical centre above the floor (m) and ``tilt`` the camera's pitch, positive
     looking down (rad). Invalid depth (NaN, 0, negative, inf) is ignored; the result may be empty.
     """
-    stride = cfg.stride
+    stride, sensor_stride = _strides(frame, cfg.stride)
     cell = cfg.cell
     n_fwd = int(math.ceil(cfg.max_range / cell))
     n_left = 2 * n_fwd
@@ -360,7 +366,7 @@ def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, 
     headed = np.zeros(n_labels + 1, dtype=bool)
     headed[occupied_label[head_cell]] = True
     points = np.bincount(occupied_label, weights=counts[occupied], minlength=n_labels + 1)
-    min_points = max(1, int(math.ceil(cfg.min_points / stride**2)))
+    min_points = max(1, int(math.ceil(cfg.min_points / sensor_stride**2)))
     candidates = np.flatnonzero(hopeful & headed & (points >= min_points))
     if len(candidates) == 0:
         return []
@@ -539,7 +545,7 @@ def nearest_blob(frame: DepthFrame, cfg: DetectorConfig, box: BlobBox = BlobBox(
     (scaled by 1/stride^2) the one with the smallest median depth wins. Its ground position needs only
     the tilt, not the camera height. Returns None when no blob is big enough.
     """
-    stride = cfg.stride
+    stride, sensor_stride = _strides(frame, cfg.stride)
     lev = _level(frame, stride, 0.0, tilt, box.z_max)
     keep = (
         lev.valid
@@ -549,7 +555,7 @@ def nearest_blob(frame: DepthFrame, cfg: DetectorConfig, box: BlobBox = BlobBox(
         & (lev.y <= box.y_max)
     )
     flat = np.flatnonzero(keep)
-    min_points = max(1, int(math.ceil(box.min_points / stride**2)))
+    min_points = max(1, int(math.ceil(box.min_points / sensor_stride**2)))
     if len(flat) < min_points:
         return None
     x, y, z = lev.x.ravel()[flat], lev.y.ravel()[flat], lev.z.ravel()[flat]

@@ -418,4 +418,4 @@ class World:
         )
         depth.setflags(write=False)
         self._frame_seq += 1
-        return DepthFrame(self._t, depth, KINECT_V2_DEPTH.scaled(stride), self._frame_seq, source="sim")
+        return DepthFrame(self._t, depth, KINECT_V2_DEPTH.scaled(stride), self._frame_seq, source="sim", decimation=stride)
