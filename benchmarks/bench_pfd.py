@@ -17,7 +17,7 @@ import numpy as np
 
 from pfd.config import PfdConfig, load_config
 from pfd.daemon.loop import read_inputs
-from pfd.drivers.interfaces import DepthFrame
+from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame
 from pfd.evaluation.trials import build_bench, run_trial, run_trials
 from pfd.perception.detector import detect_people
 from pfd.pipeline import FollowPipeline, TickInputs
@@ -88,11 +88,13 @@ def bench_detector(cfg: PfdConfig, frames: list[DepthFrame]) -> None:
 
 def bench_trial(cfg: PfdConfig, course: str) -> None:
     c = load_course(course)
-    t0 = time.perf_counter()
-    r = run_trial(c, cfg, seed=0)
-    wall = time.perf_counter() - t0
-    print(f"trial speed, {course}, rendering on (stride {cfg.sim.render_stride}): {r.sim_time_s / wall:.1f} simulated s per wall s "
-          f"({r.sim_time_s:.1f} s in {wall:.2f} s, one process; target >= 20)")
+    for stride in (cfg.sim.render_stride, 2 * cfg.sim.render_stride):
+        t0 = time.perf_counter()
+        r = run_trial(c, cfg, seed=0, render_stride=stride)
+        wall = time.perf_counter() - t0
+        w, h = KINECT_V2_DEPTH.scaled(stride).width, KINECT_V2_DEPTH.scaled(stride).height
+        print(f"trial speed, {course}, rendering {w}x{h} (stride {stride}): {r.sim_time_s / wall:.1f} simulated s per wall s "
+              f"({r.sim_time_s:.1f} s in {wall:.2f} s, one process; target >= 20)")
     t0 = time.perf_counter()
     with ProcessPoolExecutor(2) as pool:
         rs = list(pool.map(run_trial, [c, c], [cfg, cfg], [1, 2]))
