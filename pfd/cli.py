@@ -102,7 +102,7 @@ def _print_result(result: object) -> None:
 
     assert isinstance(result, TrialResult)
     print(
-        f"completion {result.completion_ratio * 100:.1f} %  loss-of-track {result.loss_of_track_events}  "
+        f"completion {result.completion_ratio * 100:.2f} %  loss-of-track {result.loss_of_track_events}  "
         f"length ratio {result.length_ratio * 100:.1f} %  path error mean {result.path_error_mean_m * 100:.2f} cm "
         f"max {result.path_error_max_m * 100:.2f} cm  collisions {result.collisions}  "
         f"simulated {result.sim_time_s:.1f} s in {result.wall_time_s:.1f} s"

@@ -1,6 +1,7 @@
 """The `pfd` command line: config show/check, trial, sim, detect; exit codes and one-line errors."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -72,7 +73,8 @@ def test_sim_runs_the_daemon_and_prints_metrics(capsys, tmp_path):
     plot = tmp_path / "sim.png"
     assert main(["sim", "--course", "short", "--speed-up", "4", "--plot", str(plot)]) == 0
     out = capsys.readouterr().out
-    assert "completion 100.0 %" in out or "completion 99." in out
+    completion = float(re.search(r"completion ([0-9.]+) %", out).group(1))
+    assert 99.0 <= completion <= 100.0
     assert "collisions 0" in out and plot.stat().st_size > 10_000
 
 
