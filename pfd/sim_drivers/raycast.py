@@ -239,7 +239,8 @@ def _signed_area(poly: FloatArray) -> float:
 def _edge_intervals(edges: _EdgeGroups, ox: float, oy: float, d: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Cyrus-Beck clipping of the rays (ox, oy) + s*d, d (2, R), against grouped prisms: (P, R) each, in ``edges.order``."""
     ins, outs = [], []
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # Parallel edges divide by zero and tiny denominators overflow: both give the right +/-inf or are masked.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for normals, nx, ny, offsets in edges.groups:
             den = np.einsum("pek,kr->per", normals, d)  # (P_g, E_g, R): nx*dx + ny*dy
             num = (offsets - (nx * ox + ny * oy))[:, :, None]
