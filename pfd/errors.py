@@ -23,11 +23,3 @@ class CourseError(ConfigError):
 
 class DataFormatError(PfdError):
     """A recorded data file (PCD capture, recording) cannot be decoded."""
-
-
-class DeviceError(PfdError):
-    """A device cannot be reached or misbehaves."""
-
-
-class StaleInputError(PfdError):
-    """A safety-relevant input is older than its staleness limit."""

@@ -102,5 +102,12 @@ async def run_service(
         for sig in signals:
             loop.remove_signal_handler(sig)
         stats = control.stats
-        log.info("daemon stopped", ticks=stats.ticks, overruns=stats.overruns, failures=stats.failures, max_lateness_s=round(stats.max_lateness, 4))
+        log.info(
+            "daemon stopped",
+            ticks=stats.ticks,
+            overruns=stats.overruns,
+            failures=stats.failures,
+            total_lateness_s=round(stats.total_lateness, 4),
+            max_lateness_s=round(stats.max_lateness, 4),
+        )
     return control
