@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from pfd.errors import ConfigError
 
@@ -178,6 +178,76 @@ class SimConfig(Section):
     settle_s: float = _float(3.0, "a trial ends this long after the robot stops past the person's end (s)", ge=0, le=60)
 
 
+class BiclopsConfig(Section):
+    """TRACLabs Biclops pan-tilt unit (PMD protocol over USB-serial); defaults from the vendor's BiclopsDefault.cfg."""
+
+    port: str = Field("/dev/ttyUSB0", description="serial port (a pyserial URL is accepted)")
+    power_on_baud: int = Field(9600, description="baud rate the unit starts at after power-on")
+    target_baud: int = Field(416667, description="baud rate to switch to after connecting (equal to power_on_baud: stay)")
+    baud_search: list[int] = Field(
+        [9600, 19200, 57600, 115200, 250000, 416667], description="rates tried in turn when the unit does not answer"
+    )
+    reply_timeout_s: float = _float(0.1, "time allowed for one reply (s)", gt=0, le=5)
+    attempts: int = Field(4, description="tries per command, with a resync between tries", ge=1, le=10)
+    pan_counts_per_rev: int = Field(
+        0, description="pan encoder counts per revolution: 12000 or 20000 on known units; 0 = not set (required)", ge=0
+    )
+    tilt_counts_per_rev: int = Field(0, description="tilt encoder counts per revolution; 0 = same as pan", ge=0)
+    pan_sign: Literal[-1, 1] = Field(1, description="+1 if positive pan counts turn the camera counter-clockwise seen from above, else -1")
+    pan_hard_limit_deg: float = _float(180.0, "pan hard stops at +/- this angle (deg)", gt=0, le=360)
+    tilt_hard_limit_deg: float = _float(60.0, "tilt hard stops at +/- this angle (deg)", gt=0, le=180)
+    soft_limit_pad_deg: float = _float(2.0, "soft limits sit this far inside the hard stops (deg)", ge=0, le=30)
+    homing: Literal["sensor", "stored"] = Field(
+        "sensor", description="find home on the home sensors, or load offsets stored by the last homing"
+    )
+    home_file: str = Field("/var/lib/pfd/biclops.home", description="where homing stores its offsets")
+    pan_home_active_low: bool = Field(True, description="pan home sensor polarity")
+    tilt_home_active_low: bool = Field(False, description="tilt home sensor polarity")
+    pan_home_width_counts: int = Field(50, description="pan home sensor width (counts)", ge=1)
+    tilt_home_width_counts: int = Field(860, description="tilt home sensor width (counts)", ge=1)
+    pan_home_offset_counts: int = Field(0, description="pan zero relative to the home sensor centre (counts)")
+    tilt_home_offset_counts: int = Field(0, description="tilt zero relative to the home sensor centre (counts)")
+    pan_home_speed_deg: float = _float(50.0, "pan homing speed (deg/s)", gt=0, le=500)
+    pan_home_accel_deg: float = _float(10.0, "pan homing acceleration (deg/s^2)", gt=0, le=5000)
+    tilt_home_speed_deg: float = _float(15.0, "tilt homing speed (deg/s)", gt=0, le=500)
+    tilt_home_accel_deg: float = _float(20.0, "tilt homing acceleration (deg/s^2)", gt=0, le=5000)
+    tilt_run_speed_deg: float = _float(200.0, "tilt speed for moves (deg/s); pan uses pan.max_rate_deg", gt=0, le=500)
+    tilt_run_accel_deg: float = _float(80.0, "tilt acceleration for moves (deg/s^2)", gt=0, le=5000)
+    pan_home_filter: list[int] = Field([100, 50, 150, 1000, 20000], min_length=5, max_length=5, description="pan homing servo filter: kp, kd, ki, integration limit, motor limit")
+    pan_run_filter: list[int] = Field([100, 60, 150, 2000, 32767], min_length=5, max_length=5, description="pan running servo filter: kp, kd, ki, integration limit, motor limit")
+    tilt_home_filter: list[int] = Field([200, 50, 100, 1000, 20000], min_length=5, max_length=5, description="tilt homing servo filter")
+    tilt_run_filter: list[int] = Field([200, 50, 250, 2000, 32767], min_length=5, max_length=5, description="tilt running servo filter")
+    home_error_limit_deg: float = _float(10.0, "position error that stops an axis while homing (deg)", gt=0, le=90)
+    run_error_limit_deg: float = _float(10.0, "position error that stops an axis while running (deg)", gt=0, le=90)
+    home_timeout_s: float = _float(30.0, "homing of one axis gives up after this long (s)", gt=0, le=300)
+    command_horizon_s: float = _float(
+        0.0, "pan-rate moves aim this far ahead (s); 0 = at the soft limit, so a dead host leaves the axis there", ge=0, le=10
+    )
+    poll_hz: float = _float(50.0, "rate of the command and position-read cycle (Hz)", gt=1, le=500)
+
+
+class S300Config(Section):
+    """SICK S300 laser scanner in continuous data output over RS-422."""
+
+    port: str = Field("/dev/ttyUSB1", description="serial port (a pyserial URL is accepted)")
+    baud: int = Field(500000, description="baud rate configured in the scanner (CDS)")
+    allowed_bauds: list[int] = Field([38400, 115200, 230400, 500000], description="rates the adapter and scanner support")
+    inverted: bool = Field(False, description="scanner mounted upside down (beams mirrored)")
+    angle_min_deg: float = _float(-135.0, "angle of the first beam, REP-103 (deg)", ge=-180, le=0)
+    angle_increment_deg: float = _float(0.5, "angle between beams (deg)", gt=0, le=5)
+    range_max: float = _float(29.5, "longest range reported as valid (m)", gt=0, le=100)
+    latency_s: float = _float(0.045, "scan start to last byte received (s)", ge=0, le=1)
+    sweep_time_s: float = _float(0.025, "time the mirror takes over the 270 deg (s)", gt=0, le=0.1)
+    timeout_s: float = _float(0.2, "no valid telegram for this long is a timeout (s)", gt=0, le=10)
+    strict: bool = Field(False, description="refuse telegrams with other block or field IDs instead of skipping them")
+
+    @model_validator(mode="after")
+    def _baud_supported(self) -> S300Config:
+        if self.baud not in self.allowed_bauds:
+            raise ValueError(f"baud {self.baud} is not one of allowed_bauds {self.allowed_bauds}")
+        return self
+
+
 class PfdConfig(Section):
     """The whole configuration."""
 
@@ -191,6 +261,8 @@ class PfdConfig(Section):
     robot: RobotConfig = RobotConfig()
     loop: LoopConfig = LoopConfig()
     sim: SimConfig = SimConfig()
+    biclops: BiclopsConfig = BiclopsConfig()
+    s300: S300Config = S300Config()
 
 
 def _dotted_key(loc: tuple[Any, ...]) -> str:

@@ -23,3 +23,48 @@ class CourseError(ConfigError):
 
 class DataFormatError(PfdError):
     """A recorded data file (PCD capture, recording) cannot be decoded."""
+
+
+class DeviceError(PfdError):
+    """A device cannot be used as asked; the message names the device, the port and what to check."""
+
+
+class DeviceTimeoutError(DeviceError, TimeoutError):
+    """A device did not answer (or sent nothing valid) within its timeout, after every retry."""
+
+
+class DeviceConnectionError(DeviceError, ConnectionError):
+    """A device's port is missing or vanished, or no line setting reaches the device."""
+
+
+class ChecksumError(DeviceError):
+    """Replies kept failing their checksum after every retry."""
+
+
+class DeviceStatusError(DeviceError):
+    """A device answered with a non-zero status code (carried with its name)."""
+
+    def __init__(self, message: str, code: int, name: str) -> None:
+        self.code = code
+        self.name = name
+        super().__init__(message)
+
+
+class DeviceInitError(DeviceError):
+    """A device is not the one expected (version, axis count) or its configuration failed."""
+
+
+class MotionError(DeviceError):
+    """An axis stopped itself on a position error (stall, hard stop); carries the axis name."""
+
+    def __init__(self, message: str, axis: str) -> None:
+        self.axis = axis
+        super().__init__(message)
+
+
+class NotHomedError(DeviceError):
+    """A motion command before homing, or after the device lost its zero (a chip reset)."""
+
+
+class EStopError(DeviceError):
+    """The device reports its emergency stop engaged."""
