@@ -11,7 +11,7 @@ and pan angle at the frame's time (equations 3 and 5) -> tracked target -> filte
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -141,6 +141,8 @@ class FollowPipeline:
 
     def step(self, inp: TickInputs) -> TickOutputs:
         """Run one tick."""
+        if inp.pan is not None and not inp.pan.homed:
+            inp = replace(inp, pan=None)  # an unhomed angle would place people wrongly
         if inp.odometry is not None:
             self._poses.add_pose(inp.odometry.t, inp.odometry.pose)
         if inp.pan is not None:

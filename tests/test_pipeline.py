@@ -125,3 +125,21 @@ def test_frames_are_not_placed_with_a_stalled_pan_reading(cfg, short_course):
             processed_after.append(out.frame_processed)
     assert processed_after and not any(processed_after)
     assert pipeline.tracker.loss_events == 1  # no placed frames: the target is declared lost once
+
+
+def test_unhomed_pan_readings_are_not_used(cfg, short_course):
+    """Before homing the pan angle means nothing: frames must not be placed with it."""
+
+    def frames_with_people(homed: bool) -> int:
+        bench, devices = build_bench(short_course, cfg, seed=0)
+        pipe = FollowPipeline(cfg)
+        seen = 0
+        for _ in range(45):
+            bench.advance(1 / 30)
+            inp = read_inputs(devices, bench.t)
+            out = pipe.step(dataclasses.replace(inp, pan=dataclasses.replace(inp.pan, homed=homed)))
+            seen += out.n_detections > 0
+        return seen
+
+    assert frames_with_people(True) > 10
+    assert frames_with_people(False) == 0

@@ -88,6 +88,17 @@ def test_pan_rate_is_limited() -> None:
     assert world.pan_rate == pytest.approx(CFG.pan.max_rate)
 
 
+def test_an_external_pan_unit_overrides_the_pan_dynamics() -> None:
+    """An emulated pan unit drives the axis: the world extrapolates its angle and ignores pan commands."""
+    world = World(open_floor(), CFG, 0)
+    world.set_pan_state(0.5, 0.2)
+    world.command_pan_rate(-1.0)
+    world.step(0.25)
+    assert world.pan_angle == pytest.approx(0.55)
+    assert world.pan_rate == pytest.approx(0.2)
+    assert world.camera_pose.theta == pytest.approx(0.55)
+
+
 def test_pan_stops_at_its_limit() -> None:
     cfg = with_overrides(CFG, pan={"limit_deg": 90.0})
     world = World(open_floor(), cfg, 0)

@@ -105,6 +105,7 @@ class World:
 
         self._pan = self._pan_rate = self._pan_cmd = 0.0
         self._pan_target: float | None = None
+        self._pan_external = False
 
         self._odom = [self._x, self._y, self._theta]
         self._odom_bias = (self._odom_rng.normal(0.0, cfg.sim.odom_noise_v), self._odom_rng.normal(0.0, cfg.sim.odom_noise_omega))
@@ -154,6 +155,12 @@ class World:
         self._pan = self._pan_rate = self._pan_cmd = 0.0
         self._pan_target = None
 
+    def set_pan_state(self, angle: float, rate: float) -> None:
+        """Take the pan axis from outside (an emulated pan unit): from now on the world only extrapolates
+        the last angle given at its rate, and the pan commands above no longer apply."""
+        self._pan_external = True
+        self._pan, self._pan_rate = float(angle), float(rate)
+
     # --- Simulation ---------------------------------------------------------------------------
 
     def step(self, dt: float) -> None:
@@ -192,6 +199,9 @@ class World:
 
     def _move_pan(self, h: float) -> None:
         p = self.cfg.pan
+        if self._pan_external:
+            self._pan = _clamp(self._pan + self._pan_rate * h, p.limit)
+            return
         target = self._pan_target
         if target is None:
             wanted = self._pan_cmd
