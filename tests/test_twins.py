@@ -115,3 +115,15 @@ def test_a_trial_runs_much_faster_than_real_time() -> None:
     assert bench.t == pytest.approx(60.0)
     assert time.perf_counter() - start < 60.0 / 5
     assert math.isfinite(world.robot_pose.x)
+
+
+def test_a_world_started_late_on_its_clock_runs_the_same_course(cfg, short_course):
+    """A world whose clock starts at t0 (devices came up first) stamps readings on that clock, while the
+    course runs from its own start: the same walk, the same scans, no burst of catch-up readings."""
+    early, late = SimBench(World(short_course, cfg, 3), cfg), SimBench(World(short_course, cfg, 3, t0=12.34), cfg)
+    for bench in (early, late):
+        bench.advance(2.0)
+    assert late.t == pytest.approx(14.34) and late.world.elapsed == pytest.approx(2.0)
+    np.testing.assert_allclose(late.world.person_position, early.world.person_position)
+    assert late.laser.latest().t == pytest.approx(14.32)  # 25 Hz slots of the clock, not of the course
+    assert late.laser.latest().sequence == 50  # the slots 12.36 ... 14.32 s, none before the start

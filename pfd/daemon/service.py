@@ -91,7 +91,9 @@ async def run_service(
         for device in devices.all():
             await device.start()
             started.append(device)
-        devices.pan.home()
+        pan = devices.pan.state()
+        if pan is None or not pan.homed:
+            devices.pan.home()
         log.info("daemon running", rate_hz=cfg.loop.rate_hz, algorithm=cfg.algorithm)
         await control.run(stop)
     finally:

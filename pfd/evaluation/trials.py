@@ -88,7 +88,7 @@ class TrialRecorder:
         pose = world.robot_pose
         self._robot.append((pose.x, pose.y))
         self._person.append(tuple(world.person_position))  # type: ignore[arg-type]
-        if world.t >= self.cfg.sim.max_time_s:
+        if world.elapsed >= self.cfg.sim.max_time_s:
             return False
         if world.person_finished and abs(world.robot_twist.v) < STANDSTILL_V and abs(out.v) < STANDSTILL_V:
             self._still_since = world.t if self._still_since is None else self._still_since
@@ -110,7 +110,7 @@ class TrialRecorder:
             path_error_mean_m=float(errors.mean()) if len(errors) else 0.0,
             path_error_max_m=float(errors.max()) if len(errors) else 0.0,
             collisions=int(world.collisions),
-            sim_time_s=float(world.t),
+            sim_time_s=float(world.elapsed),
             wall_time_s=time.perf_counter() - self._wall_start,
             robot_path=robot,
             person_path=person,

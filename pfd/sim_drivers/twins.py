@@ -128,8 +128,9 @@ class SimBench:
         self.laser = SimLaserScanner(world)
         self.camera = SimDepthCamera(world, cfg.sim.render_stride if render_stride is None else render_stride)
         self.base = SimMobileBase(world, cfg.robot)
-        self._scans = 0
-        self._frames = 0
+        # Readings fall at n / rate on the world's clock, the first at or after the world's start.
+        self._scans = math.ceil(world.t * cfg.sim.laser_rate_hz - _EPS)
+        self._frames = math.ceil(world.t * cfg.sim.camera_rate_hz - _EPS)
 
     @property
     def t(self) -> float:

@@ -87,7 +87,8 @@ def static_prisms(course: Course) -> Prisms:
 class World:
     """A course with its people moving, a commanded differential-drive robot and its sensors."""
 
-    def __init__(self, course: Course, cfg: PfdConfig, seed: int) -> None:
+    def __init__(self, course: Course, cfg: PfdConfig, seed: int, t0: float = 0.0) -> None:
+        """``t0`` is the world's start time on the clock its readings are stamped with (the course starts there)."""
         self.course = course
         self.cfg = cfg
         odom_seed, laser_seed, depth_seed, walk_seed = np.random.SeedSequence(seed).spawn(4)
@@ -97,7 +98,7 @@ class World:
         walkers = course.walkers
         self._gaits = tuple(Gait(w, np.random.default_rng(s)) for w, s in zip(walkers, walk_seed.spawn(len(walkers))))
         self._max_dt = 1.0 / cfg.sim.physics_hz
-        self._t = 0.0
+        self._t = self._t0 = float(t0)
 
         self._x, self._y, self._theta = course.robot_pose.as_tuple()
         self._v = self._omega = 0.0
@@ -225,7 +226,7 @@ class World:
         self._pan = angle
 
     def _walker_positions(self) -> list[tuple[float, float]]:
-        return [g.position_xy(self._t) for g in self._gaits]
+        return [g.position_xy(self._t - self._t0) for g in self._gaits]
 
     def _people_now(self) -> FloatArray:
         """Everyone's position now, (N, 2), the target person first (shared: do not modify)."""
@@ -317,8 +318,13 @@ class World:
 
     @property
     def t(self) -> float:
-        """Simulated time since the start (s)."""
+        """The world's clock (s): ``t0`` at the start."""
         return self._t
+
+    @property
+    def elapsed(self) -> float:
+        """Time since the course started (s)."""
+        return self._t - self._t0
 
     @property
     def robot_pose(self) -> Pose2D:
@@ -377,7 +383,7 @@ class World:
     @property
     def person_finished(self) -> bool:
         """Whether the target person has reached the end of their path."""
-        return self.course.person.finished(self._t)
+        return self.course.person.finished(self._t - self._t0)
 
     @property
     def collisions(self) -> int:
