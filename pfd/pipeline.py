@@ -91,6 +91,8 @@ class FollowPipeline:
             return "no laser scan"
         if inp.t - inp.scan.t > loop.scan_stale_s:
             return f"laser scan stale ({inp.t - inp.scan.t:.3f} s)"
+        if inp.scan.fault:
+            return f"laser {inp.scan.fault}"
         if inp.base is not None and (inp.base.estop or not inp.base.enabled or inp.base.error):
             return "base " + ("e-stop" if inp.base.estop else inp.base.error or "disabled")
         return ""

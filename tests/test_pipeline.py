@@ -63,6 +63,8 @@ def _inputs(t=10.0, odom_t=10.0, scan_t=10.0, base=None):
         (dataclasses.replace(_inputs(), odometry=None), "no odometry"),
         (_inputs(base=BaseStatus(10.0, True, True)), "e-stop"),
         (_inputs(base=BaseStatus(10.0, False, False)), "disabled"),
+        (dataclasses.replace(_inputs(), scan=dataclasses.replace(_inputs().scan, fault="standby")), "laser standby"),
+        (dataclasses.replace(_inputs(), scan=dataclasses.replace(_inputs().scan, fault="lockout")), "laser lockout"),
     ],
 )
 def test_unsafe_inputs_hold_the_base_at_zero(cfg, inp, reason):

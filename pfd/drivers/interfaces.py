@@ -29,13 +29,18 @@ class PanState:
 
 @dataclass(frozen=True)
 class LaserScan:
-    """One planar scan in the scanner's own frame (REP-103 angles). Invalid beams are ``inf``."""
+    """One planar scan in the scanner's own frame (REP-103 angles). Invalid beams are ``inf``.
+
+    ``fault`` is non-empty when the scanner says it is not measuring (standby, lockout): the ranges then
+    mean nothing, and the robot must not move on them.
+    """
 
     t: float
     angles: NDArray[np.float64]
     ranges: NDArray[np.float64]
     range_max: float
     sequence: int = 0
+    fault: str = ""
 
 
 @dataclass(frozen=True)
