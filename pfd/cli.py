@@ -55,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_world(sim)
     sim.add_argument("--speed-up", type=float, default=1.0, metavar="X", help="run X times faster than real time")
     sim.add_argument("--plot", metavar="FILE", help="save a plot of the run (PNG)")
+    sim.add_argument(
+        "--devices",
+        choices=("twins", "emulated"),
+        default="twins",
+        help="twins: in-process simulated devices; emulated: the real Biclops and S300 drivers against their emulators",
+    )
 
     trial = sub.add_parser("trial", help="run headless trials on the simulated clock and print the paper's table")
     _add_common(trial)
@@ -70,6 +76,22 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("file", metavar="FILE.pcd")
     detect.add_argument("--camera-height", type=float, default=None, metavar="M", help="camera height above the floor (default: from the config)")
     detect.add_argument("--json", action="store_true", help="print one JSON object")
+    diag = sub.add_parser("diag", help="diagnose a device: connect, report what it says, run a short test")
+    diag_sub = diag.add_subparsers(dest="device", required=True, metavar="DEVICE")
+    biclops = diag_sub.add_parser("biclops", help="TRACLabs Biclops pan-tilt unit")
+    s300 = diag_sub.add_parser("s300", help="SICK S300 laser scanner")
+    for p in (biclops, s300):
+        _add_common(p)
+        p.add_argument("--port", metavar="PORT", help="serial port or pyserial URL (default: from the config)")
+        p.add_argument("--baud", type=int, metavar="B", help="baud rate the device is at now (default: from the config)")
+        p.add_argument("--emulate", action="store_true", help="start the device's emulator and diagnose it instead")
+        p.add_argument("--json", action="store_true", help="print one JSON object")
+    biclops.add_argument("--counts-per-rev", type=int, metavar="N", help="encoder counts per revolution (12000 or 20000 on known units)")
+    biclops.add_argument("--scan-baud", action="store_true", help="if the unit does not answer at --baud, try every rate in biclops.baud_search")
+    biclops.add_argument("--home", action="store_true", help="home both axes on their sensors (the axes move)")
+    biclops.add_argument("--sweep", action="store_true", help="sweep the pan axis +/- 30 deg and back (the axis moves)")
+    s300.add_argument("--count", type=int, default=50, metavar="N", help="scans to read")
+    s300.add_argument("--plot", metavar="FILE", help="save the last scan as an image")
     return parser
 
 
@@ -109,6 +131,23 @@ def _print_result(result: object) -> None:
     )
 
 
+async def _sim_emulated(course, cfg: PfdConfig, pipeline, clock):  # type: ignore[no-untyped-def]
+    """The daemon with the real serial drivers against their emulators; returns the run's metrics."""
+    from pfd.daemon.service import run_service
+    from pfd.evaluation.emulated import EmulatedBench
+    from pfd.evaluation.trials import TrialRecorder
+
+    bench = EmulatedBench(course, cfg, cfg.sim.seed, clock)
+    try:
+        await bench.start()
+        assert bench.sim is not None
+        recorder = TrialRecorder(course, bench.cfg, bench.sim, pipeline, cfg.sim.seed)
+        await run_service(bench.devices, pipeline, bench.cfg, clock, before_tick=bench.before_tick, after_tick=recorder.record)
+    finally:
+        await bench.stop()
+    return recorder.result()
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from pfd.daemon.loop import ScaledClock
     from pfd.daemon.service import run_service
@@ -120,13 +159,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise ConfigError("--speed-up", "", "must be positive")
     cfg = _config(args)
     course = load_course(args.course)
-    bench, devices = build_bench(course, cfg, cfg.sim.seed)
     pipeline = FollowPipeline(cfg)
-    recorder = TrialRecorder(course, cfg, bench, pipeline, cfg.sim.seed)
-    asyncio.run(
-        run_service(devices, pipeline, cfg, ScaledClock(args.speed_up), before_tick=lambda t: bench.advance(t - bench.t), after_tick=recorder.record)
-    )
-    result = recorder.result()
+    if args.devices == "emulated":
+        result = asyncio.run(_sim_emulated(course, cfg, pipeline, ScaledClock(args.speed_up)))
+    else:
+        bench, devices = build_bench(course, cfg, cfg.sim.seed)
+        recorder = TrialRecorder(course, cfg, bench, pipeline, cfg.sim.seed)
+        asyncio.run(
+            run_service(devices, pipeline, cfg, ScaledClock(args.speed_up), before_tick=lambda t: bench.advance(t - bench.t), after_tick=recorder.record)
+        )
+        result = recorder.result()
     _print_result(result)
     if args.plot:
         from pfd.evaluation.plots import plot_trial
@@ -196,7 +238,83 @@ def cmd_detect(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"config": cmd_config, "sim": cmd_sim, "trial": cmd_trial, "detect": cmd_detect}
+def _diag_config(args: argparse.Namespace) -> PfdConfig:
+    cfg = load_config(args.config)
+    section: dict[str, object] = {}
+    if args.port:
+        section["port"] = args.port
+    if args.device == "biclops":
+        if args.baud:
+            section["power_on_baud"] = args.baud
+        if args.counts_per_rev:
+            section["pan_counts_per_rev"] = args.counts_per_rev
+        elif args.emulate and not cfg.biclops.pan_counts_per_rev:
+            from pfd.evaluation.emulated import EMULATED_COUNTS_PER_REV
+
+            section["pan_counts_per_rev"] = EMULATED_COUNTS_PER_REV
+        if not args.scan_baud:
+            section["baud_search"] = [section.get("power_on_baud", cfg.biclops.power_on_baud)]
+    elif args.baud:
+        section["baud"] = args.baud
+        if args.baud not in cfg.s300.allowed_bauds:
+            raise ConfigError("--baud", "", f"{args.baud} is not one of s300.allowed_bauds {cfg.s300.allowed_bauds}")
+    return with_overrides(cfg, **{args.device: section}) if section else cfg
+
+
+def _emulator(args: argparse.Namespace, cfg: PfdConfig):  # type: ignore[no-untyped-def]
+    """The device's emulator, not yet started, with the port it serves."""
+    if args.device == "biclops":
+        from pfd.evaluation.emulated import biclops_emulator
+
+        return biclops_emulator(cfg)
+    from pfd.sim_drivers.s300_emulator import PtyS300Emulator, room_scene
+
+    return PtyS300Emulator(room_scene(6.0, 4.0, x=-1.0, y=0.5), baud=cfg.s300.baud)
+
+
+def _print_report(report: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(report))
+        return
+    for key, value in report.items():
+        if isinstance(value, dict):
+            value = "  ".join(f"{k} {v}" for k, v in value.items())
+        print(f"{key.replace('_', ' ')}: {value}")
+
+
+def cmd_diag(args: argparse.Namespace) -> int:
+    cfg = _diag_config(args)
+    emulator = None
+    if args.emulate:
+        emulator = _emulator(args, cfg)
+        emulator.start()
+        cfg = with_overrides(cfg, **{args.device: {"port": emulator.port}})
+    section = getattr(cfg, args.device)
+    try:
+        if args.device == "biclops":
+            from pfd.diag.biclops import diagnose_biclops
+
+            report = diagnose_biclops(cfg, home=args.home, sweep=args.sweep)
+        else:
+            from pfd.diag.s300 import diagnose_s300
+
+            report = diagnose_s300(cfg, count=max(1, args.count), plot=args.plot)
+    except PfdError as exc:
+        if not args.json:
+            raise
+        baud = section.power_on_baud if args.device == "biclops" else section.baud
+        _print_report({"ok": False, "port": section.port, "baud": baud, "error": str(exc)}, True)
+        return 2 if isinstance(exc, ConfigError) else 1
+    finally:
+        if emulator is not None:
+            emulator.stop()
+    if emulator is not None:
+        report["port"] = f"{report['port']} (emulated)"
+    _print_report(report, args.json)
+    return 0 if report["ok"] else 1
+
+
+COMMANDS = {"config": cmd_config, "sim": cmd_sim, "trial": cmd_trial, "detect": cmd_detect, "diag": cmd_diag}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

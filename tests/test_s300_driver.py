@@ -166,7 +166,7 @@ def test_a_baud_mismatch_times_out_and_says_bytes_came() -> None:
 
 
 def test_missing_or_busy_port() -> None:
-    with pytest.raises(DeviceConnectionError, match="is the USB-RS422 adapter plugged in"):
+    with pytest.raises(DeviceConnectionError, match="cannot open the S300 laser scanner on .*adapter plugged in"):
         S300Laser(S300Config(), port="/nonexistent/ttyUSB9").open()
     with PtyLink("busy") as link, S300Laser(S300Config(), port=link.port), pytest.raises(DeviceConnectionError):
         S300Laser(S300Config(), port=link.port).open()  # opened exclusively

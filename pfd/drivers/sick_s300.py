@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from pfd.config import PfdConfig, S300Config
 from pfd.drivers.interfaces import LaserScan, LaserScanner
 from pfd.drivers.s300_telegram import SCAN_NUMBER_MODULO, S300Parser, S300Telegram
+from pfd.drivers.serial_port import open_serial
 from pfd.errors import DeviceConnectionError, DeviceTimeoutError
 from pfd.log import get_logger
 
@@ -322,21 +323,9 @@ class S300Laser:
     # -- reader thread ----------------------------------------------------------------------------
 
     def _open_port(self) -> serial.SerialBase:
-        try:
-            return serial.serial_for_url(
-                self.port,
-                baudrate=self.cfg.baud,
-                bytesize=serial.EIGHTBITS,
-                parity=serial.PARITY_NONE,
-                stopbits=serial.STOPBITS_ONE,
-                timeout=READ_POLL_S,
-                exclusive=True,
-            )
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise DeviceConnectionError(
-                f"cannot open S300 port {self.port} at {self.cfg.baud} baud ({exc}); is the USB-RS422 adapter "
-                "plugged in, and is no other program using it? (set s300.port)"
-            ) from exc
+        return open_serial(
+            self.port, self.cfg.baud, timeout=READ_POLL_S, device="the S300 laser scanner", key="s300.port"
+        )
 
     def _run(self) -> None:
         backoff = REOPEN_BACKOFF_S[0]

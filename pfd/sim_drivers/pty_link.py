@@ -25,8 +25,12 @@ from pathlib import Path
 
 _TCGETS2 = 0x802C542A
 """ioctl reading ``struct termios2`` (Linux, asm-generic layout); it carries the exact speed."""
+_TCSETS2 = 0x402C542B
+_TERMIOS2_CFLAG = 2
 _TERMIOS2_ISPEED = 9
 """Index of c_ispeed in termios2 read as 32-bit ints (4 flag words, c_line + 19 c_cc bytes = 5 ints)."""
+_BOTHER = 0o010000
+"""c_cflag speed code meaning "the exact rate is in c_ispeed / c_ospeed"."""
 
 
 @dataclass(frozen=True)
@@ -40,20 +44,36 @@ class LineSettings:
 class PtyLink:
     """One pseudo-terminal pair; the emulator owns the master side."""
 
-    def __init__(self, name: str = "tty") -> None:
+    def __init__(self, name: str = "tty", baud: int = 9600) -> None:
+        """``baud`` is the line's setting until the host sets its own (a standard rate)."""
         self._dir = tempfile.TemporaryDirectory(prefix="pfd-pty-")
         self.port = str(Path(self._dir.name) / name)
         self.master = -1
         self._slave = -1
+        self._baud = baud
         self._open()
 
     def _open(self) -> None:
         self.master, self._slave = pty.openpty()
         tty.setraw(self.master)
+        self._set_speed(self._baud)
         os.set_blocking(self.master, False)
         tmp = self.port + ".new"
         os.symlink(os.ttyname(self._slave), tmp)
         os.replace(tmp, self.port)
+
+    def _set_speed(self, baud: int) -> None:
+        speed = getattr(termios, f"B{baud}", None)
+        if speed is not None:
+            attrs = termios.tcgetattr(self.master)
+            attrs[4] = attrs[5] = speed
+            termios.tcsetattr(self.master, termios.TCSANOW, attrs)
+        elif sys.platform.startswith("linux"):  # a non-standard rate: termios2 with BOTHER
+            buf = array.array("i", [0] * 64)
+            fcntl.ioctl(self.master, _TCGETS2, buf)
+            buf[_TERMIOS2_CFLAG] = (buf[_TERMIOS2_CFLAG] & ~termios.CBAUD) | _BOTHER
+            buf[_TERMIOS2_ISPEED] = buf[_TERMIOS2_ISPEED + 1] = baud
+            fcntl.ioctl(self.master, _TCSETS2, buf)
 
     @property
     def connected(self) -> bool:
@@ -61,7 +81,7 @@ class PtyLink:
         return self.master >= 0
 
     def line_settings(self) -> LineSettings:
-        """The baud rate and stop bits currently set on the line (by the host, or the initial 9600 8N1)."""
+        """The baud rate and stop bits currently set on the line (by the host, or the initial setting)."""
         if sys.platform.startswith("linux"):
             buf = array.array("i", [0] * 64)
             fcntl.ioctl(self.master, _TCGETS2, buf)

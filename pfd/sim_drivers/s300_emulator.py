@@ -497,7 +497,7 @@ class PtyS300Emulator:
         self.host_bytes_written = 0
         self._clock = clock
         self._rng = np.random.default_rng([seed, 1])  # its own stream: pacing never changes the telegrams
-        self._link = PtyLink(name)
+        self._link = PtyLink(name, baud=baud)
         self.port = self._link.port
         self._link_lock = threading.Lock()  # the writer thread and unplug()/replug() share the link
         self._stop = threading.Event()

@@ -1,0 +1,1523 @@
+"""TRACLabs Biclops pan-tilt unit: the PMD serial transport, the device API and pfd's pan-unit adapter.
+
+Three layers over the sans-IO :mod:`pfd.drivers.pmd_codec`:
+
+- :class:`BiclopsTransport` owns the serial port. One transaction at a time: flush input, write, read the
+  2-byte head, then the data of an OK reply; resync and retry on lost or corrupt replies, but never
+  replay a command with side effects once the unit may have executed it.
+- :class:`Biclops` is the device: connect (baud search and switch), configure, home, pseudo-velocity and
+  point-to-point moves, read-back. Radians at the API; every unit conversion sits in :class:`AxisUnits`.
+  It sends nothing outside calls, so the caller owns the bandwidth.
+- :class:`BiclopsPanUnit` is the :class:`~pfd.drivers.interfaces.PanUnit` the daemon uses: a worker
+  thread that streams the requested pan rate, publishes readings and recovers from faults.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import math
+import os
+import termios
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, NamedTuple, TypeVar
+
+import serial
+
+from pfd.config import BiclopsConfig, PanConfig, PfdConfig
+from pfd.drivers.interfaces import PanState, PanUnit
+from pfd.drivers.pmd_codec import (
+    Reply,
+    Version,
+    decode_reply,
+    decode_serial_mode,
+    decode_version,
+    encode_command,
+    encode_serial_mode,
+    join_s32,
+    reply_length,
+    split32,
+)
+from pfd.drivers.pmd_tables import (
+    BAUD_CODES,
+    MOVE_DONE_EVENTS,
+    NAVIGATOR_FAMILY,
+    RESYNC_STATUSES,
+    TWO_STOP_BIT_BAUDS,
+    USER_IO_ADDRESS,
+    USER_IO_BRUSHLESS,
+    USER_IO_ESTOP_CLEAR,
+    WORDS,
+    Activity,
+    BreakpointAction,
+    BreakpointTrigger,
+    Event,
+    Op,
+    ProfileMode,
+    Signal,
+    Status,
+)
+from pfd.drivers.serial_port import open_serial
+from pfd.errors import (
+    ChecksumError,
+    ConfigError,
+    DeviceConnectionError,
+    DeviceError,
+    DeviceInitError,
+    DeviceStatusError,
+    DeviceTimeoutError,
+    EStopError,
+    MotionError,
+    NotHomedError,
+)
+from pfd.log import get_logger
+
+log = get_logger("biclops")
+
+TAU = 2.0 * math.pi
+PAN, TILT = 0, 1
+AXIS_NAMES = ("pan", "tilt")
+BOTH_AXES = 0x0003
+"""MultiUpdate mask of pan and tilt."""
+
+RESYNC_TRIES = 4
+"""Zero bytes sent by a resync: four make a NoOp out of an empty command buffer."""
+RESYNC_ROUNDS = 3
+"""Resyncs tried before a retry gives up on getting the link back in step."""
+BAUD_SWITCH_SETTLE_S = 0.01
+"""Wait after SetSerialPortMode before the host changes its own rate."""
+POLL_S = 0.01
+"""Polling period of the event status while waiting for a move."""
+HALT_SPEED_WORD = 1
+"""Rate 0 in pseudo-velocity is a move to where the axis is at the smallest speed the Navigator accepts."""
+STOP_MODE_SMOOTH = 2
+MIN_ACCEL_WORD = 2
+"""The Navigator refuses accelerations below 2 (16.16 counts/cycle^2)."""
+CAPTURE_INDEX, CAPTURE_HOME = 0, 1
+"""Capture sources; on a unit without buffer memory, source 1 doubles as the "homed" flag."""
+HOME_PASSES = 3
+KOUT_FULL = 0xFFFF
+SIDE_EFFECT_OPS = frozenset({Op.SET_SERIAL_PORT_MODE, Op.RESET, Op.ADJUST_ACTUAL_POSITION})
+"""Commands whose replay would do harm (a relative offset applied twice, a second reset)."""
+
+_PORT_ERRORS = (serial.SerialException, OSError, termios.error)
+"""What a vanished adapter raises from pyserial's calls."""
+_NO_REPLY, _SHORT_REPLY, _BAD_CHECKSUM = "no reply", "short reply", "bad reply checksum"
+_CORRUPT_COMMAND, _OUT_OF_STEP = "the unit reported a corrupt command", "out of step"
+_CHECKSUM_FAILURES = frozenset({_BAD_CHECKSUM, _CORRUPT_COMMAND})
+
+TraceFn = Callable[[float, str, bytes], None]
+"""Receives (monotonic time, "tx" or "rx", bytes) for every write and read on the line."""
+
+_STATUS_HINTS: dict[int, str] = {
+    Status.CHIPSET_RESET: "the unit was reset (power glitch?) and lost its zero; home it again",
+    Status.INVALID_PARAMETER: "a value is out of range; check the biclops section of the config",
+    Status.INVALID_MOVE_INTO_LIMIT: "the move points into a limit; check the soft limits",
+}
+
+
+_HEADER_STATUSES = frozenset({Status.INVALID_INSTRUCTION, Status.INVALID_AXIS})
+"""Statuses the chip sends on a bad header. For a command pfd knows is valid they mean the link was out
+of step (a late reply was taken for a resync's answer): the command was not executed, so it is retried."""
+_OPCODES = frozenset(int(op) for op in WORDS)
+
+
+def _stop_bits(baud: int) -> int:
+    return 2 if baud in TWO_STOP_BIT_BAUDS else 1
+
+
+def _op_name(opcode: int) -> str:
+    try:
+        return Op(opcode).name
+    except ValueError:
+        return f"opcode 0x{opcode:02X}"
+
+
+def _status_name(code: int) -> str:
+    try:
+        return Status(code).name
+    except ValueError:
+        return f"UNKNOWN_0x{code:02X}"
+
+
+# --- transport ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class LinkStats:
+    """Counters of the serial link, for diagnostics and health reports."""
+
+    transactions: int = 0
+    retries: int = 0
+    resyncs: int = 0
+    timeouts: int = 0
+    checksum_errors: int = 0
+    device_errors: int = 0
+    last_call_s: float = 0.0
+    """Duration of the latest transaction, retries included."""
+
+
+class BiclopsTransport:
+    """The serial link to one Biclops: framing, flushing, resync and retries, under one lock."""
+
+    def __init__(
+        self,
+        port: str,
+        *,
+        timeout: float,
+        attempts: int,
+        address: int = 0,
+        trace: TraceFn | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.port = port
+        self.timeout = timeout
+        self.attempts = attempts
+        self.address = address
+        self.trace = trace
+        self.stats = LinkStats()
+        self._clock = clock
+        self._ser: serial.SerialBase | None = None
+        self._lock = threading.Lock()
+        self._resync_due = False
+        self._version_packet = encode_command(0, Op.GET_VERSION, address=address)
+
+    @property
+    def is_open(self) -> bool:
+        return self._ser is not None
+
+    @property
+    def baud(self) -> int | None:
+        return None if self._ser is None else int(self._ser.baudrate)
+
+    def open(self, baud: int) -> None:
+        """Open the port at ``baud`` (8N1, or 8N2 at 57600/115200), no flow control, exclusively."""
+        self.close()
+        self._ser = open_serial(
+            self.port,
+            baud,
+            timeout=self.timeout,
+            stop_bits=_stop_bits(baud),
+            device="the Biclops pan-tilt unit",
+            key="biclops.port",
+        )
+        self._resync_due = False
+
+    def set_baud(self, baud: int) -> None:
+        """Change the host's line rate (and stop bits) without closing the port."""
+        ser = self._port()
+        try:
+            ser.stopbits = _stop_bits(baud)
+            ser.baudrate = baud
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DeviceConnectionError(
+                f"cannot set {baud} baud on {self.port}: {exc}; the USB adapter may not support this rate "
+                "(set biclops.target_baud to 115200)"
+            ) from None
+
+    def close(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            try:
+                ser.close()
+            except _PORT_ERRORS:
+                pass
+
+    # Low-level I/O: any OS failure means the adapter went away.
+
+    def _port(self) -> serial.SerialBase:
+        if self._ser is None:
+            raise DeviceConnectionError(f"the Biclops port {self.port} is not open")
+        return self._ser
+
+    def _lost(self, exc: Exception) -> DeviceConnectionError:
+        return DeviceConnectionError(
+            f"the Biclops port {self.port} failed ({exc}); was the USB adapter unplugged? check the cable and `dmesg`"
+        )
+
+    def _flush_input(self) -> None:
+        try:
+            self._port().reset_input_buffer()
+        except _PORT_ERRORS as exc:
+            raise self._lost(exc) from None
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self._port().write(data)
+        except _PORT_ERRORS as exc:
+            raise self._lost(exc) from None
+        if self.trace is not None:
+            self.trace(self._clock(), "tx", data)
+
+    def _read(self, n: int) -> bytes:
+        if n <= 0:
+            return b""
+        try:
+            data = bytes(self._port().read(n))
+        except _PORT_ERRORS as exc:
+            raise self._lost(exc) from None
+        if data and self.trace is not None:
+            self.trace(self._clock(), "rx", data)
+        return data
+
+    # Protocol.
+
+    def _no_reply(self, what: str) -> DeviceTimeoutError:
+        return DeviceTimeoutError(
+            f"no reply from Biclops on {self.port} at {self.baud} baud {what}; is it powered? "
+            "try `pfd diag biclops --scan-baud`"
+        )
+
+    def _zero_probe(self) -> bool:
+        """Send single zero bytes until the unit answers: they complete whatever partial packet it holds."""
+        self.stats.resyncs += 1
+        self._flush_input()
+        for _ in range(RESYNC_TRIES):
+            self._write(b"\x00")
+            if self._read(1):
+                self._read(1)  # a reply is at least two bytes
+                time.sleep(0.001)
+                self._flush_input()
+                return True
+        return False
+
+    def _resync(self) -> str:
+        """A zero probe, then GetVersion to prove the link is in step.
+
+        A reply that comes in late can answer the probe's first zero byte and leave the unit holding the
+        others, so the next command would be parsed shifted (and may even pass as another valid command).
+        Shifted by 1-3 zero bytes, GetVersion is refused or answered short, so the probe is repeated.
+        Returns "" once in step, else why not.
+        """
+        failure = ""
+        for _ in range(RESYNC_ROUNDS):
+            if not self._zero_probe():
+                return f"no reply to {RESYNC_TRIES} sync bytes"
+            reply = self._attempt(self._version_packet, WORDS[Op.GET_VERSION].rx)
+            if isinstance(reply, Reply) and reply.status == Status.OK:
+                self._resync_due = False
+                return ""
+            failure = reply if isinstance(reply, str) else _OUT_OF_STEP
+        return failure
+
+    def _attempt(self, packet: bytes, n_rx: int) -> Reply | str:
+        """One write-then-read; a decoded reply, or why it failed (the failure is counted)."""
+        self._flush_input()
+        self._write(packet)
+        head = self._read(2)
+        if len(head) < 2:
+            self.stats.timeouts += 1
+            return _SHORT_REPLY if head else _NO_REPLY
+        try:
+            return decode_reply(head + self._read(reply_length(head[0], n_rx) - 2), n_rx)
+        except ChecksumError:
+            self.stats.checksum_errors += 1
+            return _BAD_CHECKSUM
+        except ValueError:
+            self.stats.timeouts += 1
+            return _SHORT_REPLY
+
+    def sync(self) -> None:
+        """Resync, then require a NoOp to be answered ``00 00``."""
+        with self._lock:
+            if not self._zero_probe():
+                raise self._no_reply(f"after {RESYNC_TRIES} sync bytes")
+            reply = self._attempt(encode_command(0, Op.NO_OPERATION, address=self.address), 0)
+            if reply != Reply(Status.OK, ()):
+                raise self._no_reply(f"to a NoOp after a resync ({reply})")
+            self._resync_due = False
+
+    def send(self, axis: int, opcode: int, words: Sequence[int] = ()) -> None:
+        """Write a command whose reply cannot be read (SetSerialPortMode answers at the new rate)."""
+        packet = encode_command(axis, opcode, words, self.address)
+        with self._lock:
+            self.stats.transactions += 1
+            self._flush_input()
+            self._write(packet)
+            self._resync_due = True
+
+    def transact(
+        self, axis: int, opcode: int, words: Sequence[int] = (), rx_words: int | None = None
+    ) -> tuple[int, ...]:
+        """Send one command and return the data words of its OK reply.
+
+        Raises DeviceStatusError on a non-zero status (not retried: the unit has answered), and
+        DeviceTimeoutError / ChecksumError when every attempt failed. Status 0x09 (the unit saw a corrupt
+        command and did not execute it) is retried like a corrupt reply, and so are 0x02/0x03 for a
+        command that is valid (the link was out of step).
+        """
+        if rx_words is None:
+            try:
+                rx_words = WORDS[Op(opcode)].rx
+            except ValueError:
+                rx_words = 0
+        packet = encode_command(axis, opcode, words, self.address)
+        with self._lock:
+            start = self._clock()
+            try:
+                return self._exchange(packet, axis, opcode, rx_words)
+            finally:
+                self.stats.last_call_s = self._clock() - start
+
+    def _exchange(self, packet: bytes, axis: int, opcode: int, n_rx: int) -> tuple[int, ...]:
+        self.stats.transactions += 1
+        name = _op_name(opcode)
+        failure = ""
+        for attempt in range(self.attempts):
+            if attempt:
+                self.stats.retries += 1
+            if self._resync_due:
+                failure = self._resync()
+                if failure:
+                    continue
+            result = self._attempt(packet, n_rx)
+            if isinstance(result, str):
+                failure = result
+                self._resync_due = True
+                if opcode in SIDE_EFFECT_OPS:
+                    raise self._no_reply(f"to {name} ({failure}); not retried, since the unit may have executed it")
+                continue
+            if result.status == Status.OK:
+                return result.words
+            if result.status == Status.BAD_CHECKSUM:
+                self.stats.checksum_errors += 1
+                failure = _CORRUPT_COMMAND
+                self._resync_due = True
+                continue
+            self.stats.device_errors += 1
+            if result.status in RESYNC_STATUSES:
+                self._resync_due = True
+            if result.status in _HEADER_STATUSES and opcode in _OPCODES and axis < 2 and attempt + 1 < self.attempts:
+                failure = _OUT_OF_STEP
+                continue
+            hint = _STATUS_HINTS.get(result.status, "see the PMD status codes")
+            raise DeviceStatusError(
+                f"Biclops refused {name} on axis {axis}: status 0x{result.status:02X} "
+                f"{_status_name(result.status)}; {hint}",
+                result.status,
+                _status_name(result.status),
+            )
+        detail = f"to {name} on axis {axis} after {self.attempts} attempts ({failure})"
+        if failure in _CHECKSUM_FAILURES:
+            raise ChecksumError(
+                f"Biclops on {self.port} at {self.baud} baud: corrupt replies {detail}; check the cable, "
+                "its shielding and the baud rate (try a lower biclops.target_baud)"
+            )
+        raise self._no_reply(detail)
+
+
+# --- units and axis set-up -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AxisUnits:
+    """The one place where pfd units (rad, rad/s, rad/s^2, pfd sign) meet an axis' chip units.
+
+    Positions are encoder counts; speeds and accelerations are 16.16 fixed point per chip cycle T (read
+    from the unit with GetSampleTime), as the PMD profile registers hold them.
+    """
+
+    counts_per_rev: int
+    sample_time_s: float
+    sign: int = 1
+
+    def _counts_f(self, angle: float) -> float:
+        return abs(angle) / TAU * self.counts_per_rev
+
+    def counts(self, angle: float) -> int:
+        """Encoder counts of an angle in the pfd frame, truncated toward zero (as the vendor library does)."""
+        return self.direction(angle) * int(round(self._counts_f(angle), 6))
+
+    def direction(self, value: float) -> int:
+        """+1 or -1: the way encoder counts go for a positive or negative pfd-frame angle or rate."""
+        return self.sign if value > 0 else -self.sign
+
+    def angle(self, counts: int) -> float:
+        """The pfd-frame angle (rad) of an encoder reading."""
+        return self.sign * counts * TAU / self.counts_per_rev
+
+    def velocity_word(self, speed: float) -> int:
+        """A trapezoidal speed |speed| (rad/s); never below 1, which the Navigator requires."""
+        return max(HALT_SPEED_WORD, int(self._counts_f(speed) * self.sample_time_s * 65536))
+
+    def acceleration_word(self, accel: float) -> int:
+        """An acceleration |accel| (rad/s^2); never below 2, which the Navigator requires."""
+        return max(MIN_ACCEL_WORD, int(self._counts_f(accel) * self.sample_time_s**2 * 65536))
+
+
+@dataclass(frozen=True)
+class _Axis:
+    """One axis' settings in chip units, derived from the config once T is known."""
+
+    name: str
+    index: int
+    units: AxisUnits
+    soft_limit: int
+    travel: int
+    home_active_low: bool
+    home_width: int
+    home_offset: int
+    home_speed: float
+    home_accel: float
+    run_speed: float
+    run_accel: float
+    home_filter: tuple[int, ...]
+    run_filter: tuple[int, ...]
+    home_error_limit: int
+    run_error_limit: int
+
+
+def _counts_per_rev(cfg: BiclopsConfig) -> tuple[int, int]:
+    if cfg.pan_counts_per_rev == 0:
+        raise ConfigError(
+            "biclops",
+            "pan_counts_per_rev",
+            "not set: give this unit's encoder resolution (12000 or 20000 counts/rev on known units; "
+            "see the unit's BiclopsDefault.cfg, counts/encodercycle x encodercycles/axiscycle)",
+        )
+    return cfg.pan_counts_per_rev, cfg.tilt_counts_per_rev or cfg.pan_counts_per_rev
+
+
+def _check_config(cfg: BiclopsConfig) -> None:
+    """Refuse, with the key to fix, what the unit could not take."""
+    _counts_per_rev(cfg)
+    for key in ("power_on_baud", "target_baud"):
+        if getattr(cfg, key) not in BAUD_CODES:
+            raise ConfigError("biclops", key, f"{getattr(cfg, key)} is not a Navigator rate ({sorted(BAUD_CODES)})")
+    for rate in cfg.baud_search:
+        if rate not in BAUD_CODES:
+            raise ConfigError("biclops", "baud_search", f"{rate} is not a Navigator rate ({sorted(BAUD_CODES)})")
+    for key in ("pan_home_filter", "pan_run_filter", "tilt_home_filter", "tilt_run_filter"):
+        kp, kd, ki, il, ol = getattr(cfg, key)
+        if not all(0 <= g <= 0xFFFF for g in (kp, kd, ki, ol)) or not 0 <= il <= 0xFFFF_FFFF:
+            raise ConfigError("biclops", key, "gains and motor limit are 0..65535, the integration limit 0..2^32-1")
+
+
+def _soft_limit_deg(hard_deg: float, pad_deg: float) -> float:
+    """Soft limits sit ``pad`` inside the hard stops; a zero pad means 2 % of the half range."""
+    return hard_deg - (pad_deg if pad_deg > 0 else 0.02 * hard_deg)
+
+
+def _axis(
+    cfg: BiclopsConfig, index: int, units: AxisUnits, soft_deg: float, run_speed: float, run_accel: float
+) -> _Axis:
+    name = AXIS_NAMES[index]
+
+    def key(suffix: str) -> Any:
+        return getattr(cfg, f"{name}_{suffix}")
+
+    def counts(deg: float) -> int:
+        return abs(units.counts(math.radians(deg)))
+
+    return _Axis(
+        name=name,
+        index=index,
+        units=units,
+        soft_limit=counts(soft_deg),
+        travel=counts(2 * key("hard_limit_deg")),
+        home_active_low=key("home_active_low"),
+        home_width=key("home_width_counts"),
+        home_offset=key("home_offset_counts"),
+        home_speed=math.radians(key("home_speed_deg")),
+        home_accel=math.radians(key("home_accel_deg")),
+        run_speed=run_speed,
+        run_accel=run_accel,
+        home_filter=tuple(key("home_filter")),
+        run_filter=tuple(key("run_filter")),
+        home_error_limit=counts(cfg.home_error_limit_deg),
+        run_error_limit=counts(cfg.run_error_limit_deg),
+    )
+
+
+def _axes(cfg: BiclopsConfig, pan: PanConfig, sample_time_s: float) -> tuple[_Axis, _Axis]:
+    """Both axes' settings; pan runs at the pan section's rate and acceleration limits and range."""
+    pan_cpr, tilt_cpr = _counts_per_rev(cfg)
+    pan_soft = min(_soft_limit_deg(cfg.pan_hard_limit_deg, cfg.soft_limit_pad_deg), pan.limit_deg)
+    tilt_soft = _soft_limit_deg(cfg.tilt_hard_limit_deg, cfg.soft_limit_pad_deg)
+    return (
+        _axis(cfg, PAN, AxisUnits(pan_cpr, sample_time_s, cfg.pan_sign), pan_soft, pan.max_rate, pan.max_accel),
+        _axis(
+            cfg,
+            TILT,
+            AxisUnits(tilt_cpr, sample_time_s),
+            tilt_soft,
+            math.radians(cfg.tilt_run_speed_deg),
+            math.radians(cfg.tilt_run_accel_deg),
+        ),
+    )
+
+
+def _clamp(value: float, limit: float) -> float:
+    return max(-limit, min(limit, value))
+
+
+# --- readings ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PanTiltSample:
+    """Both axes' measured positions; ``t`` is the midpoint of the read-back on the driver's clock."""
+
+    pan: float
+    tilt: float
+    pan_counts: int
+    tilt_counts: int
+    t: float
+
+
+@dataclass(frozen=True)
+class AxisStatus:
+    """What one axis reports about itself."""
+
+    events: Event
+    motion_error: bool
+    at_limit: bool
+    motion_complete: bool
+    motor_on: bool
+    amp_enabled: bool
+    homed: bool
+
+
+class UserIO(NamedTuple):
+    """The TRACLabs user-I/O register; the E-stop bit reads 0 while the E-stop is engaged."""
+
+    raw: int
+    estop: bool
+
+
+# --- home state file ---------------------------------------------------------------------------------------
+
+
+def write_home_file(path: Path, positions: dict[str, tuple[int, int]]) -> None:
+    """Store each axis' position (counts) and counts/rev, atomically."""
+    lines = ["# pfd Biclops home state: axis, position (counts), counts per revolution"]
+    lines += [f"{name} {counts} {cpr}" for name, (counts, cpr) in positions.items()]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+
+
+def read_home_file(path: Path) -> dict[str, tuple[int, int]]:
+    """The positions stored by :func:`write_home_file`; ConfigError if missing or malformed."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(
+            "biclops", "home_file", f"cannot read {path} ({exc.strerror}); home on the sensors once"
+        ) from None
+    out: dict[str, tuple[int, int]] = {}
+    for line in text.splitlines():
+        fields = line.split("#", 1)[0].split()
+        if not fields:
+            continue
+        if len(fields) != 3 or fields[0] not in AXIS_NAMES:
+            raise ConfigError("biclops", "home_file", f"{path}: malformed line {line!r}")
+        try:
+            out[fields[0]] = (int(fields[1]), int(fields[2]))
+        except ValueError:
+            raise ConfigError("biclops", "home_file", f"{path}: malformed line {line!r}") from None
+    if set(out) != set(AXIS_NAMES):
+        raise ConfigError("biclops", "home_file", f"{path} does not hold both axes")
+    return out
+
+
+# --- the device ----------------------------------------------------------------------------------------------
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _device_call(method: _F) -> _F:
+    """Run a public method under the device lock and record its duration (for the loop's budget)."""
+
+    @functools.wraps(method)
+    def wrapper(self: Biclops, *args: Any, **kwargs: Any) -> Any:
+        with self._lock:
+            start = self._clock()
+            try:
+                return method(self, *args, **kwargs)
+            finally:
+                self.call_times[method.__name__] = self._clock() - start
+
+    return wrapper  # type: ignore[return-value]
+
+
+class Biclops:
+    """One Biclops unit: axis 0 is pan, axis 1 tilt. Synchronous and thread-safe; radians at the API."""
+
+    def __init__(
+        self,
+        cfg: BiclopsConfig,
+        pan: PanConfig,
+        *,
+        port: str | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        trace: TraceFn | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self._pan_cfg = pan
+        self._clock = clock
+        self.link = BiclopsTransport(
+            port or cfg.port, timeout=cfg.reply_timeout_s, attempts=cfg.attempts, trace=trace, clock=clock
+        )
+        self.version: Version | None = None
+        self.sample_time_s: float | None = None
+        self.call_times: dict[str, float] = {}
+        self._lock = threading.RLock()
+        self._axes: tuple[_Axis, _Axis] | None = None
+        self._homed = [False, False]
+        self._sent: dict[tuple[int, int], tuple[int, ...]] = {}
+
+    # Lifecycle.
+
+    @property
+    def is_open(self) -> bool:
+        return self.link.is_open
+
+    @property
+    def homed(self) -> tuple[bool, bool]:
+        """The driver's view of (pan, tilt) homing; cleared as soon as the unit reports a reset."""
+        return self._homed[PAN], self._homed[TILT]
+
+    def __enter__(self) -> Biclops:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @_device_call
+    def open(self) -> None:
+        """Connect: sync, baud search and switch, version check, sample time, homed flags."""
+        cfg = self.cfg
+        _check_config(cfg)
+        self.link.open(cfg.power_on_baud)
+        try:
+            self._connect()
+            chip, software = self._tx(0, Op.GET_VERSION)
+            self.version = decode_version(chip, software)
+            if self.version.family != NAVIGATOR_FAMILY or self.version.axes != 2:
+                raise DeviceInitError(
+                    f"the unit on {self.link.port} is not a Biclops controller pfd can drive: GetVersion "
+                    f"0x{chip:04X} 0x{software:04X} ({self.version}); pfd needs a PMD Navigator (family 2) "
+                    "with 2 axes. Is biclops.port the right device?"
+                )
+            (cycle_us,) = self._tx(0, Op.GET_SAMPLE_TIME)
+            if cycle_us == 0:
+                raise DeviceInitError(f"the Biclops on {self.link.port} reports a sample time of 0")
+            self.sample_time_s = cycle_us / 1e6
+            (host_io_error,) = self._tx(0, Op.GET_HOST_IO_ERROR)
+            self._axes = _axes(cfg, self._pan_cfg, self.sample_time_s)
+            self._sent.clear()
+            self._homed = [self._tx(i, Op.GET_CAPTURE_SOURCE)[0] == CAPTURE_HOME for i in (PAN, TILT)]
+        except BaseException:
+            self.link.close()
+            raise
+        log.info(
+            "biclops_connected",
+            port=self.link.port,
+            baud=self.link.baud,
+            version=str(self.version),
+            sample_time_us=cycle_us,
+            host_io_error=host_io_error,
+            homed=self.homed,
+        )
+
+    def _search_order(self) -> list[int]:
+        """The power-on rate, then the target rate (a unit not power-cycled since pfd last ran is there),
+        then the rest of the search list onward from the power-on rate, cyclically."""
+        rates = list(self.cfg.baud_search)
+        start = self.cfg.power_on_baud
+        k = rates.index(start) if start in rates else 0
+        return list(dict.fromkeys([start, self.cfg.target_baud, *rates[k:], *rates[:k]]))
+
+    def _connect(self) -> None:
+        link, target = self.link, self.cfg.target_baud
+        for baud in self._search_order():
+            if baud != link.baud:
+                link.set_baud(baud)
+            try:
+                link.sync()
+                break
+            except DeviceTimeoutError:
+                continue
+        else:
+            rates = ", ".join(str(b) for b in self._search_order())
+            raise DeviceConnectionError(
+                f"no reply from Biclops on {link.port} at any of {rates} baud after {RESYNC_TRIES} sync bytes "
+                "each; is it powered and the cable plugged in? try `pfd diag biclops --scan-baud`"
+            )
+        if baud != target:
+            (word,) = self._tx(0, Op.GET_SERIAL_PORT_MODE)
+            try:
+                mode = encode_serial_mode(replace(decode_serial_mode(word), baud=target))
+            except ValueError as exc:
+                raise DeviceInitError(f"the Biclops on {link.port} reports serial mode 0x{word:04X}: {exc}") from None
+            link.send(0, Op.SET_SERIAL_PORT_MODE, (mode,))
+            time.sleep(BAUD_SWITCH_SETTLE_S)
+            link.set_baud(target)
+        try:
+            link.sync()
+        except DeviceTimeoutError:
+            if baud == target:
+                raise
+            raise DeviceConnectionError(
+                f"the Biclops on {link.port} was told to switch from {baud} to {target} baud but does not answer "
+                f"at {target}; the USB adapter may not support that rate: set biclops.target_baud to 115200 "
+                "(or to power_on_baud) and power-cycle the unit"
+            ) from None
+
+    @_device_call
+    def close(self) -> None:
+        """Release the port (sends nothing: halting is the caller's decision)."""
+        self.link.close()
+
+    # Transactions.
+
+    def _require_axes(self) -> tuple[_Axis, _Axis]:
+        if self._axes is None or not self.link.is_open:
+            raise DeviceConnectionError(f"the Biclops on {self.link.port} is not connected; open() it first")
+        return self._axes
+
+    def _tx(self, axis: int, op: Op, words: Sequence[int] = ()) -> tuple[int, ...]:
+        try:
+            return self.link.transact(axis, op, words)
+        except DeviceStatusError as exc:
+            if exc.code != Status.CHIPSET_RESET:
+                raise
+            raise self._lost_zero() from exc
+
+    def _set(self, axis: int, op: Op, words: Sequence[int]) -> None:
+        """Send a profile or filter value unless the unit already holds it (only pfd changes these)."""
+        key, value = (axis, int(op)), tuple(words)
+        if self._sent.get(key) != value:
+            self._tx(axis, op, value)
+            self._sent[key] = value
+
+    def _forget_motion(self, axis: int) -> None:
+        """The unit re-planned on its own (motor mode change): make the next motion command go out whole."""
+        for op in (Op.SET_POSITION, Op.SET_VELOCITY):
+            self._sent.pop((axis, int(op)), None)
+
+    def _actual(self, axis: int) -> int:
+        return join_s32(*self._tx(axis, Op.GET_ACTUAL_POSITION))
+
+    def _events(self, axis: int) -> Event:
+        return Event(self._tx(axis, Op.GET_EVENT_STATUS)[0])
+
+    @_device_call
+    def transact(
+        self, axis: int, opcode: int, words: Sequence[int] = (), rx_words: int | None = None
+    ) -> tuple[int, ...]:
+        """A raw command for diagnostics; forgets what the driver believes the unit holds."""
+        self._sent.clear()
+        return self.link.transact(axis, opcode, words, rx_words)
+
+    # Configuration and homing.
+
+    @_device_call
+    def configure(self) -> None:
+        """Per-axis initialisation after a reset; leaves both motors off and the amplifiers disabled."""
+        axes = self._require_axes()
+        (io,) = self._tx(0, Op.READ_IO, (USER_IO_ADDRESS,))
+        self._tx(0, Op.WRITE_IO, (USER_IO_ADDRESS, io & ~USER_IO_BRUSHLESS))
+        for ax in axes:
+            i = ax.index
+            # Detach AxisOut from every register: the amplifier enable is then driven by its sense bit.
+            self._set(i, Op.SET_AXIS_OUT_SOURCE, (i,))
+            self._tx(i, Op.SET_MOTOR_MODE, (0,))
+            (sense,) = self._tx(i, Op.GET_SIGNAL_SENSE)
+            sense &= ~(
+                Signal.AXIS_OUT | Signal.MOTOR_DIRECTION | Signal.POSITIVE_LIMIT | Signal.NEGATIVE_LIMIT | Signal.HOME
+            )
+            if ax.home_active_low:
+                sense |= Signal.HOME
+            self._tx(i, Op.SET_SIGNAL_SENSE, (sense,))
+            self._set(i, Op.SET_LIMIT_SWITCH_MODE, (0,))
+            self._tx(i, Op.RESET_EVENT_STATUS, (0,))
+            self._set(i, Op.SET_OUTPUT_MODE, (1,))  # PWM sign/magnitude
+            self._set(i, Op.SET_PROFILE_MODE, (ProfileMode.TRAPEZOIDAL,))
+            self._set(i, Op.SET_DECELERATION, split32(0))  # 0: decelerate at the acceleration
+            self._set(i, Op.SET_AXIS_MODE, (1,))
+
+    def _set_amp(self, axis: int, on: bool) -> None:
+        (sense,) = self._tx(axis, Op.GET_SIGNAL_SENSE)
+        sense = sense | Signal.AXIS_OUT if on else sense & ~Signal.AXIS_OUT
+        self._tx(axis, Op.SET_SIGNAL_SENSE, (sense,))
+
+    def _load_filter(self, ax: _Axis, gains: tuple[int, ...], error_limit: int) -> None:
+        """Servo gains (kp, kd, ki, integration limit, motor limit) and the error limit, active at the next Update."""
+        kp, kd, ki, il, ol = gains
+        i = ax.index
+        for op, words in (
+            (Op.SET_KP, (kp,)),
+            (Op.SET_KD, (kd,)),
+            (Op.SET_KI, (ki,)),
+            (Op.SET_KVFF, (0,)),
+            (Op.SET_KAFF, (0,)),
+            (Op.SET_KOUT, (KOUT_FULL,)),
+            (Op.SET_INTEGRATION_LIMIT, split32(il)),
+            (Op.SET_MOTOR_LIMIT, (ol,)),
+            (Op.SET_MOTOR_BIAS, (0,)),
+            (Op.SET_POSITION_ERROR_LIMIT, split32(error_limit)),
+        ):
+            self._set(i, op, words)
+
+    def _set_profile(self, ax: _Axis, target: int, speed: float, accel: float) -> None:
+        i = ax.index
+        self._set(i, Op.SET_VELOCITY, split32(ax.units.velocity_word(speed)))
+        self._set(i, Op.SET_ACCELERATION, split32(ax.units.acceleration_word(accel)))
+        self._set(i, Op.SET_POSITION, split32(target))
+
+    def _estop_error(self) -> EStopError:
+        return EStopError(
+            f"the Biclops on {self.link.port} reports its E-stop engaged; release it, then enable the unit"
+        )
+
+    def _pre_move(self, ax: _Axis, reenable: bool) -> None:
+        """Clear latched events before a move; after an auto-stop re-enable only if the caller allows it."""
+        i = ax.index
+        events = self._events(i)
+        if not events:
+            return
+        if events & Event.MOTION_ERROR:
+            if self._read_user_io().estop:
+                raise self._estop_error()
+            if not reenable:
+                raise MotionError(
+                    f"Biclops {ax.name} axis stopped on a position error (stall, obstruction or hard stop); "
+                    "clear it, then enable the axis again",
+                    ax.name,
+                )
+            self._tx(i, Op.RESET_EVENT_STATUS, (0,))
+            self._tx(i, Op.SET_MOTOR_MODE, (1,))
+            self._forget_motion(i)
+        else:
+            self._tx(i, Op.RESET_EVENT_STATUS, (0,))
+
+    def _wait_move(self, ax: _Axis, deadline: float, what: str) -> Event:
+        """Poll the event status until the move ends (complete, motion error or limit)."""
+        while True:
+            events = self._events(ax.index)
+            if events & MOVE_DONE_EVENTS:
+                return events
+            if self._clock() > deadline:
+                raise DeviceTimeoutError(f"Biclops {ax.name} {what} did not finish in time; is the axis free to move?")
+            time.sleep(POLL_S)
+
+    def _move_and_wait(self, ax: _Axis, target: int, speed: float, accel: float, deadline: float, what: str) -> Event:
+        self._pre_move(ax, reenable=True)
+        self._set_profile(ax, target, speed, accel)
+        self._tx(ax.index, Op.UPDATE)
+        return self._wait_move(ax, deadline, what)
+
+    def _home_asserted(self, axis: int) -> bool:
+        return bool(self._tx(axis, Op.GET_SIGNAL_STATUS)[0] & Signal.HOME)
+
+    @_device_call
+    def home(self, axes: Sequence[str] = ("tilt", "pan")) -> None:
+        """Find each axis' zero on its home sensor, then hold it at 0 with the run filter and auto-stop on."""
+        all_axes = self._require_axes()
+        self._check_estop()
+        for name in axes:
+            ax = all_axes[AXIS_NAMES.index(name)]
+            try:
+                self._home_axis(ax, self._clock() + self.cfg.home_timeout_s)
+            except BaseException:
+                self._abandon_homing(ax)
+                raise
+        self._save_home()
+
+    def _abandon_homing(self, ax: _Axis) -> None:
+        """After a failed homing: the axis is not homed (capture source 0) and comes to rest."""
+        self._homed[ax.index] = False
+        try:
+            self._tx(ax.index, Op.SET_CAPTURE_SOURCE, (CAPTURE_INDEX,))
+            self._smooth_stop((ax,))
+        except DeviceError:
+            pass
+
+    def _home_axis(self, ax: _Axis, deadline: float) -> None:
+        i = ax.index
+        self._homed[i] = False
+        self._tx(i, Op.SET_CAPTURE_SOURCE, (CAPTURE_INDEX,))
+        self._tx(i, Op.SET_AUTO_STOP_MODE, (0,))  # hard stops end search moves with a motion error
+        self._load_filter(ax, ax.home_filter, ax.home_error_limit)
+        if self._actual(i) != 0:
+            self._tx(i, Op.SET_ACTUAL_POSITION, split32(0))
+        self._set_profile(ax, 0, ax.home_speed, ax.home_accel)
+        self._set_amp(i, on=True)
+        self._set(i, Op.SET_PROFILE_MODE, (ProfileMode.TRAPEZOIDAL,))
+        self._tx(i, Op.SET_MOTOR_MODE, (1,))
+        self._forget_motion(i)
+        self._tx(i, Op.UPDATE)
+        centre = self._find_home_centre(ax, deadline)
+        self._tx(i, Op.ADJUST_ACTUAL_POSITION, split32(-(centre + ax.home_offset)))
+        self._tx(i, Op.SET_CAPTURE_SOURCE, (CAPTURE_HOME,))
+        self._homed[i] = True
+        self._tx(i, Op.SET_AUTO_STOP_MODE, (1,))
+        self._load_filter(ax, ax.run_filter, ax.run_error_limit)
+        events = self._move_and_wait(ax, 0, ax.run_speed, ax.run_accel, deadline, "move to zero after homing")
+        if events & Event.MOTION_ERROR:
+            raise MotionError(
+                f"Biclops {ax.name} axis stalled on its way to zero after homing; is it free to move?", ax.name
+            )
+        log.info("biclops_homed", axis=ax.name, centre_counts=centre)
+
+    def _find_home_centre(self, ax: _Axis, deadline: float) -> int:
+        """Capture both edges of the home sensor (the first search goes negative) and return their mean."""
+        self._tx(ax.index, Op.SET_CAPTURE_SOURCE, (CAPTURE_HOME,))
+        start = self._actual(ax.index)
+        reach = ax.home_width if self._home_asserted(ax.index) else ax.travel
+        for _ in range(HOME_PASSES):
+            window = (start - reach, start + reach)
+            edges: list[int] = []
+            direction = -1
+            for _ in range(2):
+                edge, direction = self._find_edge(ax, direction, window, deadline)
+                edges.append(edge)
+                direction = -direction
+            if abs(edges[0] - edges[1]) > ax.home_width / 2:
+                return round((edges[0] + edges[1]) / 2)
+            reach += ax.home_width
+        raise DeviceInitError(
+            f"Biclops {ax.name} homing failed: the home sensor edges lie closer than half its width "
+            f"(biclops.{ax.name}_home_width_counts = {ax.home_width}); check that value and the sensor"
+        )
+
+    def _find_edge(self, ax: _Axis, direction: int, window: tuple[int, int], deadline: float) -> tuple[int, int]:
+        """The captured position of one sensor edge, searching ``direction`` first, then the other way."""
+        for d in (direction, -direction):
+            edge = self._capture_toward(ax, d, window, deadline)
+            if edge is not None:
+                return edge, d
+        raise DeviceInitError(
+            f"Biclops {ax.name} homing failed: the home sensor never triggered between {window[0]} and "
+            f"{window[1]} counts; check the sensor and its cable, and biclops.{ax.name}_home_active_low"
+        )
+
+    def _capture_toward(self, ax: _Axis, d: int, window: tuple[int, int], deadline: float) -> int | None:
+        """Move toward one end of the window, stopping smoothly where the home sensor becomes active."""
+        i = ax.index
+        end, other_end = (window[0], window[1]) if d < 0 else (window[1], window[0])
+        if self._home_asserted(i):
+            self._move_off_sensor(ax, other_end, deadline)
+        self._pre_move(ax, reenable=True)
+        self._tx(i, Op.GET_CAPTURE_VALUE)  # reading the capture re-arms it
+        self._tx(i, Op.SET_BREAKPOINT_VALUE, (0, *split32(Event.CAPTURE << 16 | Event.CAPTURE)))
+        trigger = i | BreakpointAction.SMOOTH_STOP << 4 | BreakpointTrigger.EVENT_STATUS << 8
+        self._tx(i, Op.SET_BREAKPOINT, (0, trigger))
+        self._set_profile(ax, end, ax.home_speed, ax.home_accel)
+        self._tx(i, Op.UPDATE)
+        try:
+            events = self._wait_move(ax, deadline, "homing")
+        finally:
+            self._tx(i, Op.SET_BREAKPOINT, (0, i))
+        if events & Event.CAPTURE:
+            return join_s32(*self._tx(i, Op.GET_CAPTURE_VALUE))
+        return None
+
+    def _move_off_sensor(self, ax: _Axis, end: int, deadline: float) -> None:
+        """Leave the active sensor toward ``end``, and settle half a sensor width clear of its edge."""
+        i = ax.index
+        step = (ax.home_width // 2 + 1) * (1 if end > self._actual(i) else -1)
+        self._pre_move(ax, reenable=True)
+        self._set_profile(ax, end, ax.home_speed, ax.home_accel)
+        self._tx(i, Op.UPDATE)
+        while self._home_asserted(i):
+            if self._events(i) & MOVE_DONE_EVENTS:
+                raise DeviceInitError(
+                    f"Biclops {ax.name} homing failed: the home sensor stays active over the whole window (stuck?); "
+                    f"check the sensor and biclops.{ax.name}_home_active_low"
+                )
+            if self._clock() > deadline:
+                raise DeviceTimeoutError(f"Biclops {ax.name} homing did not finish in time; is the axis free to move?")
+            time.sleep(POLL_S)
+        self._move_and_wait(ax, self._actual(i) + step, ax.home_speed, ax.home_accel, deadline, "homing")
+
+    @_device_call
+    def restore_home(self) -> None:
+        """Take the zero from the home file, for a unit whose axes have not moved since it was written."""
+        axes = self._require_axes()
+        stored = read_home_file(Path(self.cfg.home_file))
+        for ax in axes:
+            counts, cpr = stored[ax.name]
+            if cpr != ax.units.counts_per_rev:
+                raise ConfigError(
+                    "biclops",
+                    "home_file",
+                    f"{self.cfg.home_file} was written for {cpr} counts/rev on {ax.name}, "
+                    f"the config says {ax.units.counts_per_rev}; home on the sensors",
+                )
+        for ax in axes:
+            i = ax.index
+            counts, _ = stored[ax.name]
+            self._tx(i, Op.SET_ACTUAL_POSITION, split32(counts))
+            self._tx(i, Op.SET_CAPTURE_SOURCE, (CAPTURE_HOME,))
+            self._tx(i, Op.SET_AUTO_STOP_MODE, (1,))
+            self._load_filter(ax, ax.run_filter, ax.run_error_limit)
+            self._set_profile(ax, counts, ax.run_speed, ax.run_accel)
+            self._homed[i] = True
+        log.info("biclops_home_restored", file=self.cfg.home_file)
+
+    def _save_home(self) -> None:
+        axes = self._require_axes()
+        positions = {ax.name: (self._actual(ax.index), ax.units.counts_per_rev) for ax in axes}
+        try:
+            write_home_file(Path(self.cfg.home_file), positions)
+        except OSError as exc:
+            log.warning("biclops_home_file_not_written", file=self.cfg.home_file, error=str(exc))
+
+    @_device_call
+    def save_home(self) -> None:
+        """Store the axes' positions, so a later start with homing = "stored" can take them over."""
+        self._save_home()
+
+    @_device_call
+    def is_homed(self, axis: str) -> bool:
+        """Ask the unit: capture source 1 means homed since its last reset."""
+        i = AXIS_NAMES.index(axis)
+        self._require_axes()
+        self._homed[i] = self._tx(i, Op.GET_CAPTURE_SOURCE)[0] == CAPTURE_HOME
+        return self._homed[i]
+
+    @_device_call
+    def prepare(self, *, stored: bool | None = None) -> bool:
+        """Make the unit ready for motion: connect, home it if it lost its zero, enable both axes.
+
+        ``stored`` (default: biclops.homing == "stored") takes the zero from the home file instead of the
+        sensors; that is only right for a unit whose axes have not moved since the file was written.
+        Returns True if it had to home or restore.
+        """
+        if not self.is_open:
+            self.open()
+        self._check_estop()
+        homed_now = not all(self._homed)
+        if homed_now:
+            self.configure()
+            if self.cfg.homing == "stored" if stored is None else stored:
+                try:
+                    self.restore_home()
+                except ConfigError as exc:
+                    log.warning("biclops_stored_home_unusable", error=str(exc), action="homing on the sensors")
+                    self.home()
+            else:
+                self.home()
+        self.enable()
+        return homed_now
+
+    # Motion.
+
+    @_device_call
+    def enable(self, axes: Sequence[str] = AXIS_NAMES) -> None:
+        """Clear latched events, enable the amplifier and close the servo loop; each axis holds where it is."""
+        all_axes = self._require_axes()
+        self._check_estop()
+        for name in axes:
+            i = all_axes[AXIS_NAMES.index(name)].index
+            self._tx(i, Op.RESET_EVENT_STATUS, (0,))
+            self._set_amp(i, on=True)
+            self._tx(i, Op.SET_MOTOR_MODE, (1,))
+            self._forget_motion(i)
+
+    @_device_call
+    def disable(self, axes: Sequence[str] = AXIS_NAMES) -> None:
+        """Open the servo loop and disable the amplifier."""
+        all_axes = self._require_axes()
+        for name in axes:
+            i = all_axes[AXIS_NAMES.index(name)].index
+            self._tx(i, Op.SET_MOTOR_MODE, (0,))
+            self._set_amp(i, on=False)
+            self._forget_motion(i)
+
+    def _require_homed(self) -> tuple[_Axis, _Axis]:
+        axes = self._require_axes()
+        for ax in axes:
+            if not self._homed[ax.index]:
+                raise NotHomedError(
+                    f"Biclops {ax.name} axis is not homed (never homed, or the unit was reset); "
+                    "home it first (`pfd diag biclops --home`)"
+                )
+        return axes
+
+    def _lost_zero(self) -> NotHomedError:
+        self._homed = [False, False]
+        self._sent.clear()
+        return NotHomedError(
+            f"the Biclops on {self.link.port} was reset (power glitch?) and lost its zero; "
+            "it must be homed again (`pfd diag biclops --home`)"
+        )
+
+    def _check_zero(self) -> None:
+        """A chip reset clears the capture source (pfd's homed flag) and leaves the motors off: catch it."""
+        if self._tx(PAN, Op.GET_CAPTURE_SOURCE)[0] != CAPTURE_HOME:
+            raise self._lost_zero()
+
+    def _clamp_counts(self, ax: _Axis, counts: int) -> int:
+        return max(-ax.soft_limit, min(ax.soft_limit, counts))
+
+    @_device_call
+    def set_velocity(self, pan_rate: float, tilt_rate: float = 0.0, *, reenable: bool = False, checked: bool = False) -> None:
+        """Pseudo-velocity: move at |rate| toward the soft limit ahead (or a bounded horizon), or hold at rate 0.
+
+        Rates are clamped to the run limits. Only changed values are sent, then one MultiUpdate. After an
+        auto-stop the axis is re-enabled only with ``reenable``; otherwise MotionError is raised.
+        ``checked`` says the caller runs :meth:`check_faults` often enough itself (a streaming loop): the
+        per-command checks for a lost zero and latched events are then skipped, which halves the
+        transactions per command. A unit that was reset has its motors off, so nothing moves meanwhile.
+        """
+        axes = self._require_homed()
+        horizon = self.cfg.command_horizon_s
+        commands: list[tuple[_Axis, tuple[int, int], tuple[int, int]]] = []
+        for ax, rate in zip(axes, (pan_rate, tilt_rate), strict=True):
+            i = ax.index
+            rate = _clamp(rate, ax.run_speed) if math.isfinite(rate) else 0.0
+            speed = ax.units.velocity_word(rate)
+            if rate == 0.0 or speed == HALT_SPEED_WORD:
+                if self._sent.get((i, int(Op.SET_VELOCITY))) == split32(HALT_SPEED_WORD):
+                    continue  # already holding
+                speed, target = HALT_SPEED_WORD, self._actual(i)
+            elif horizon > 0:
+                target = self._clamp_counts(ax, self._actual(i) + ax.units.counts(rate * horizon))
+            else:
+                target = ax.units.direction(rate) * ax.soft_limit
+            words = split32(speed), split32(target)
+            if (self._sent.get((i, int(Op.SET_VELOCITY))), self._sent.get((i, int(Op.SET_POSITION)))) != words:
+                commands.append((ax, *words))
+        if not commands:
+            return
+        if not checked:
+            self._check_zero()
+        for ax, speed_words, target_words in commands:
+            if not checked:
+                self._pre_move(ax, reenable)
+            self._set(ax.index, Op.SET_VELOCITY, speed_words)
+            self._set(ax.index, Op.SET_ACCELERATION, split32(ax.units.acceleration_word(ax.run_accel)))
+            self._set(ax.index, Op.SET_POSITION, target_words)
+        self._tx(0, Op.MULTI_UPDATE, (BOTH_AXES,))
+
+    @_device_call
+    def move_to(
+        self, pan: float, tilt: float, *, speed: float | None = None, wait: bool = False, timeout: float | None = None
+    ) -> None:
+        """A point-to-point move of both axes (rad, clamped to the soft limits) at ``speed`` or the run speed."""
+        axes = self._require_homed()
+        self._check_estop()
+        self._check_zero()
+        for ax, angle in zip(axes, (pan, tilt), strict=True):
+            self._pre_move(ax, reenable=False)
+            v = ax.run_speed if speed is None else min(abs(speed), ax.run_speed)
+            self._set_profile(ax, self._clamp_counts(ax, ax.units.counts(angle)), v, ax.run_accel)
+        self._tx(0, Op.MULTI_UPDATE, (BOTH_AXES,))
+        if wait:
+            deadline = self._clock() + (self.cfg.home_timeout_s if timeout is None else timeout)
+            for ax in axes:
+                if self._wait_move(ax, deadline, "move") & Event.MOTION_ERROR:
+                    raise MotionError(f"Biclops {ax.name} axis stopped on a position error during a move", ax.name)
+
+    def _smooth_stop(self, axes: Sequence[_Axis]) -> None:
+        """Decelerate to rest at the run deceleration; needs no read-back, so it works while reads fail."""
+        mask = 0
+        for ax in axes:
+            self._tx(ax.index, Op.SET_STOP_MODE, (STOP_MODE_SMOOTH,))
+            self._forget_motion(ax.index)  # the old target stays buffered: the next command must replace it
+            mask |= 1 << ax.index
+        self._tx(0, Op.MULTI_UPDATE, (mask,))
+
+    @_device_call
+    def halt(self) -> None:
+        """Bring both axes to rest (a smooth stop); allowed in any state."""
+        self._smooth_stop(self._require_axes())
+
+    @_device_call
+    def wait_stopped(self, timeout: float = 2.0, period: float = 0.02) -> bool:
+        """Poll positions until two readings in a row agree within a count on both axes; False on timeout."""
+        deadline = self._clock() + timeout
+        before = self.read_position()
+        while self._clock() < deadline:
+            time.sleep(period)
+            now = self.read_position()
+            if abs(now.pan_counts - before.pan_counts) <= 1 and abs(now.tilt_counts - before.tilt_counts) <= 1:
+                return True
+            before = now
+        return False
+
+    # Read-back.
+
+    @_device_call
+    def read_position(self) -> PanTiltSample:
+        """Measured positions (GetActualPosition); ``t`` is the midpoint of the two transactions."""
+        pan, tilt = self._require_axes()
+        start = self._clock()
+        p, q = self._actual(PAN), self._actual(TILT)
+        return PanTiltSample(pan.units.angle(p), tilt.units.angle(q), p, q, (start + self._clock()) / 2)
+
+    @_device_call
+    def read_pan(self) -> tuple[float, float]:
+        """The pan axis alone (tilt is held): measured angle (rad) and the transaction's midpoint time."""
+        pan = self._require_axes()[PAN]
+        start = self._clock()
+        counts = self._actual(PAN)
+        return pan.units.angle(counts), (start + self._clock()) / 2
+
+    @_device_call
+    def read_status(self) -> dict[str, AxisStatus]:
+        """Each axis' events, motor, amplifier and homing state."""
+        out = {}
+        for ax in self._require_axes():
+            i = ax.index
+            events = self._events(i)
+            (activity,) = self._tx(i, Op.GET_ACTIVITY_STATUS)
+            (sense,) = self._tx(i, Op.GET_SIGNAL_SENSE)
+            self._homed[i] = self._tx(i, Op.GET_CAPTURE_SOURCE)[0] == CAPTURE_HOME
+            out[ax.name] = AxisStatus(
+                events=events,
+                motion_error=bool(events & Event.MOTION_ERROR),
+                at_limit=bool(events & (Event.POSITIVE_LIMIT | Event.NEGATIVE_LIMIT)),
+                motion_complete=bool(events & Event.MOTION_COMPLETE),
+                motor_on=bool(activity & Activity.MOTOR_ON),
+                amp_enabled=bool(sense & Signal.AXIS_OUT),
+                homed=self._homed[i],
+            )
+        return out
+
+    @_device_call
+    def clear_events(self) -> None:
+        for ax in self._require_axes():
+            self._tx(ax.index, Op.RESET_EVENT_STATUS, (0,))
+
+    def _read_user_io(self) -> UserIO:
+        (raw,) = self._tx(0, Op.READ_IO, (USER_IO_ADDRESS,))
+        return UserIO(raw, estop=not raw & USER_IO_ESTOP_CLEAR)
+
+    def _check_estop(self) -> None:
+        if self._read_user_io().estop:
+            raise self._estop_error()
+
+    @_device_call
+    def read_user_io(self) -> UserIO:
+        """The user-I/O register and its E-stop flag."""
+        self._require_axes()
+        return self._read_user_io()
+
+    @_device_call
+    def check_faults(self) -> None:
+        """Raise what keeps the unit from following commands: E-stop, an auto-stopped axis, a lost zero."""
+        axes = self._require_axes()
+        self._check_estop()
+        for ax in axes:
+            if self._events(ax.index) & Event.MOTION_ERROR:
+                raise MotionError(f"Biclops {ax.name} axis stopped on a position error (stall or obstruction)", ax.name)
+            if self._homed[ax.index] and self._tx(ax.index, Op.GET_CAPTURE_SOURCE)[0] != CAPTURE_HOME:
+                raise self._lost_zero()
+
+
+# --- the daemon's pan unit ------------------------------------------------------------------------------------
+
+_BACKOFF_MIN_S = 0.1
+_BACKOFF_MAX_S = 2.0
+FAULT_CHECK_PERIOD_S = 0.2
+"""The pan worker checks the unit for E-stop, auto-stop and a lost zero this often (s), not at every command."""
+_LINK_ERRORS = (DeviceTimeoutError, DeviceConnectionError, ChecksumError)
+
+
+@dataclass
+class _Health:
+    errors: Counter[str] = field(default_factory=Counter)
+    recoveries: int = 0
+    rehomes: int = 0
+    last_error: str = ""
+    connected: bool = False
+
+
+class BiclopsPanUnit(PanUnit):
+    """The Biclops as pfd's pan unit: a worker thread streams the requested rate and reads the angle back.
+
+    Tilt is held at 0. Requests never block: :meth:`command_rate` stores the rate, :meth:`home` and
+    :meth:`park` queue work for the worker. On a fault the worker halts the axes if it can, stops
+    publishing (readings go stale, which stops the robot), and reconnects and re-homes with backoff.
+    """
+
+    def __init__(self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, port: str | None = None) -> None:
+        self.device = Biclops(cfg.biclops, cfg.pan, port=port, clock=clock)
+        self._poll_s = 1.0 / cfg.biclops.poll_hz
+        self._refresh = cfg.biclops.command_horizon_s > 0
+        self._max_rate = cfg.pan.max_rate
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._rate = 0.0
+        self._parked = False
+        self._requests: deque[str] = deque()
+        self._latest: PanState | None = None
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._health = _Health()
+        self._outage: set[str] = set()
+
+    def state(self) -> PanState | None:
+        return self._latest
+
+    def command_rate(self, rate: float) -> None:
+        rate = _clamp(rate, self._max_rate) if math.isfinite(rate) else 0.0
+        with self._lock:
+            self._rate = rate
+            self._parked = False
+
+    def home(self) -> None:
+        self._requests.append("home")
+
+    def park(self) -> None:
+        self._requests.append("park")
+
+    def health(self) -> dict[str, Any]:
+        """Link counters, error counts by kind, recoveries and the last error, for diagnostics."""
+        stats = self.device.link.stats
+        return {
+            "connected": self._health.connected,
+            "transactions": stats.transactions,
+            "retries": stats.retries,
+            "resyncs": stats.resyncs,
+            "timeouts": stats.timeouts,
+            "checksum_errors": stats.checksum_errors,
+            "device_errors": stats.device_errors,
+            "last_transaction_s": stats.last_call_s,
+            "call_times_s": dict(self.device.call_times),
+            "errors": dict(self._health.errors),
+            "recoveries": self._health.recoveries,
+            "rehomes": self._health.rehomes,
+            "last_error": self._health.last_error,
+        }
+
+    async def start(self) -> None:
+        """Connect, configure and home (or restore) in a thread, then start the worker."""
+        if self._thread is not None:
+            return
+        try:
+            await asyncio.to_thread(self.device.prepare)
+        except BaseException:
+            await asyncio.to_thread(self.device.close)
+            raise
+        self._health.connected = True
+        self._stopping.clear()
+        self._thread = threading.Thread(target=self._run, name="biclops-pan", daemon=True)
+        self._thread.start()
+
+    async def stop(self) -> None:
+        """Stop the worker, halt both axes, store the home state and close."""
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._stopping.set()
+            await asyncio.to_thread(thread.join)
+        await asyncio.to_thread(self._shutdown)
+
+    def _shutdown(self) -> None:
+        dev = self.device
+        try:
+            if not dev.is_open:
+                dev.open()
+            dev.halt()
+            dev.wait_stopped()
+            if all(dev.homed):
+                dev.save_home()
+        except DeviceError as exc:
+            log.warning("biclops_stop_incomplete", error=str(exc))
+        finally:
+            dev.close()
+            self._health.connected = False
+
+    # The worker.
+
+    def _run(self) -> None:
+        backoff = _BACKOFF_MIN_S
+        up = True
+        sent: float | None = None
+        prev: PanState | None = None
+        next_check = next_tick = self._clock()
+        while not self._stopping.is_set():
+            try:
+                if not up:
+                    if self.device.prepare(stored=False):  # the home file is stale once the pan has moved
+                        self._health.rehomes += 1
+                    self._recovered()
+                    up, sent, prev, backoff = True, None, None, _BACKOFF_MIN_S
+                sent = self._command(sent)
+                angle, t = self.device.read_pan()
+                rate = 0.0 if prev is None or t <= prev.t else (angle - prev.angle) / (t - prev.t)
+                prev = self._latest = PanState(t, angle, rate, homed=self.device.homed[PAN])
+                if self._clock() >= next_check:
+                    self.device.check_faults()
+                    next_check = self._clock() + FAULT_CHECK_PERIOD_S
+            except Exception as exc:  # noqa: BLE001 - the worker must outlive any fault and leave the pan at rest
+                self._fault(exc)
+                up = False
+                self._stopping.wait(backoff)
+                backoff = min(2 * backoff, _BACKOFF_MAX_S)
+                continue
+            next_tick += self._poll_s
+            delay = next_tick - self._clock()
+            if delay > 0:
+                self._stopping.wait(delay)
+            else:
+                next_tick = self._clock()
+
+    def _command(self, sent: float | None) -> float | None:
+        """Serve a queued request, then send the requested rate if it changed (or must be refreshed)."""
+        dev = self.device
+        request = self._requests.popleft() if self._requests else None
+        if request == "home":
+            dev.home()
+            sent = None
+        elif request == "park":
+            dev.move_to(0.0, 0.0)
+            with self._lock:
+                self._parked = True
+            sent = None
+        with self._lock:
+            rate, parked = self._rate, self._parked
+        if parked or (rate == sent and not (self._refresh and rate != 0.0)):
+            return sent
+        dev.set_velocity(rate, 0.0, checked=True)  # the loop runs check_faults itself
+        return rate
+
+    def _fault(self, exc: Exception) -> None:
+        """Count and log (once per kind and outage), halt if the link still carries it, drop a dead link."""
+        kind = type(exc).__name__
+        health = self._health
+        health.errors[kind] += 1
+        health.last_error = str(exc)
+        first = kind not in self._outage
+        self._outage.add(kind)
+        if first and isinstance(exc, DeviceError):
+            log.warning("biclops_fault", kind=kind, error=str(exc))
+        elif first:
+            log.exception("biclops_worker_error", kind=kind)
+        dev = self.device
+        try:
+            if dev.is_open:
+                dev.halt()
+        except Exception as halt_exc:  # noqa: BLE001 - whatever happens, carry on recovering
+            if first:
+                log.warning(
+                    "biclops_halt_failed",
+                    error=str(halt_exc),
+                    note="the pan stops at its pseudo-velocity target (soft limit or command horizon)",
+                )
+        if isinstance(exc, _LINK_ERRORS) or not isinstance(exc, DeviceError):
+            dev.close()
+            health.connected = False
+
+    def _recovered(self) -> None:
+        self._health.recoveries += 1
+        self._health.connected = True
+        log.info(
+            "biclops_recovered",
+            recoveries=self._health.recoveries,
+            errors=dict(self._health.errors),
+            rehomes=self._health.rehomes,
+        )
+        self._outage.clear()

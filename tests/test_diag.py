@@ -1,0 +1,48 @@
+"""`pfd diag s300 | biclops`: the report against the emulators, and one clear line when the device is not there."""
+
+import json
+
+import pytest
+
+from pfd.cli import main
+from pfd.sim_drivers.s300_emulator import PtyS300Emulator, constant_scene
+
+
+def _json(capsys) -> dict:
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_s300_against_its_emulator_reports_scans_and_ranges(capsys, tmp_path):
+    plot = tmp_path / "scan.png"
+    assert main(["diag", "s300", "--emulate", "--json", "--count", "10", "--plot", str(plot)]) == 0
+    report = _json(capsys)
+    assert report["ok"] is True and report["baud"] == 500000 and "(emulated)" in report["port"]
+    assert report["scans"] == 10 and report["crc_errors"] == 0 and report["protocol"] == "1.03-fields"
+    assert 20 < report["scan_rate_hz"] < 30
+    ranges = report["ranges_m"]
+    assert 0.5 < ranges["min"] <= ranges["median"] <= ranges["max"] < 10
+    assert plot.stat().st_size > 1000
+
+
+def test_s300_text_report_reads_the_scene(capsys):
+    with PtyS300Emulator(constant_scene(250)) as emu:
+        assert main(["diag", "s300", "--port", emu.port, "--count", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "ok: True" in out and "median 2.5" in out
+
+
+def test_s300_at_the_wrong_baud_is_one_clear_failure(capsys):
+    with PtyS300Emulator(constant_scene(250), on_baud_mismatch="silence") as emu:
+        assert main(["diag", "s300", "--port", emu.port, "--baud", "115200", "--json", "--count", "5"]) == 1
+    report = _json(capsys)
+    assert report["ok"] is False and report["baud"] == 115200
+    assert "115200" in report["error"] and "baud" in report["error"]
+
+
+@pytest.mark.parametrize("device", ["s300", "biclops"])
+def test_a_missing_port_is_one_line_and_a_non_zero_status(capsys, device):
+    extra = ["--counts-per-rev", "12000"] if device == "biclops" else []
+    assert main(["diag", device, "--port", "/dev/ttyPFD-NONE", *extra]) == 1
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("pfd: error:")]
+    assert len(lines) == 1 and "/dev/ttyPFD-NONE" in lines[0] and "Traceback" not in err
