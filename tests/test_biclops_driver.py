@@ -11,13 +11,8 @@ from pathlib import Path
 import pytest
 
 from pfd.config import PfdConfig, with_overrides
-from pfd.drivers.biclops import (
-    AxisUnits,
-    Biclops,
-    BiclopsPanUnit,
-    read_home_file,
-    write_home_file,
-)
+from pfd.drivers.biclops import AxisUnits, Biclops, read_home_file, write_home_file
+from pfd.drivers.biclops_pan_unit import BiclopsPanUnit
 from pfd.drivers.pmd_codec import encode_command
 from pfd.drivers.pmd_tables import Op
 from pfd.errors import (
@@ -502,6 +497,8 @@ def test_pan_unit_streams_state_follows_rate_and_stops_at_rest(tmp_path: Path, e
 
     async def scenario() -> tuple[list, object, object]:
         await unit.start()
+        first = unit.state()  # a reading as soon as start() returns: the daemon need not home it again
+        assert first is not None and first.homed and abs(first.angle) < COUNT
         seen = []
         unit.command_rate(math.radians(40))
         t_end = time.monotonic() + 0.6

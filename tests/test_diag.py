@@ -46,3 +46,46 @@ def test_a_missing_port_is_one_line_and_a_non_zero_status(capsys, device):
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.startswith("pfd: error:")]
     assert len(lines) == 1 and "/dev/ttyPFD-NONE" in lines[0] and "Traceback" not in err
+
+
+FAST_HOMING = [
+    "[biclops]",
+    "pan_home_speed_deg = 180.0",
+    "pan_home_accel_deg = 2000.0",
+    "tilt_home_speed_deg = 120.0",
+    "tilt_home_accel_deg = 2000.0",
+]
+
+
+def test_biclops_against_its_emulator_homes_and_sweeps(capsys, tmp_path):
+    config = tmp_path / "pfd.toml"
+    config.write_text("\n".join([*FAST_HOMING, f'home_file = "{tmp_path / "biclops.home"}"']) + "\n")
+    args = ["diag", "biclops", "--emulate", "--json", "--config", str(config), "--home", "--sweep"]
+    assert main(args) == 0
+    report = _json(capsys)
+    assert report["ok"] is True and report["baud"] == 416667 and "(emulated)" in report["port"]
+    assert report["version"].startswith("family 2") and "2 axes" in report["version"]
+    assert report["sample_time_us"] == 205.0
+    assert report["homed"] == {"pan": True, "tilt": True} and report["sweep_max_error_deg"] < 0.1
+    assert abs(report["pan_deg"]) < 0.1 and report["cycles_per_s"] > 20
+    assert report["link"]["retries"] == 0
+
+
+def test_biclops_unhomed_reads_only_and_refuses_to_sweep(capsys):
+    assert main(["diag", "biclops", "--emulate", "--json"]) == 0
+    report = _json(capsys)
+    assert report["homed"] == {"pan": False, "tilt": False} and "not homed" in report["cycle_test"]
+    assert main(["diag", "biclops", "--emulate", "--json", "--sweep"]) == 1
+    assert "--home" in _json(capsys)["error"]
+
+
+def test_biclops_at_another_baud_needs_the_baud_scan(capsys):
+    from pfd.sim_drivers.biclops_emulator import BiclopsEmulatorCore, BiclopsEmulatorOptions, PtyBiclopsEmulator
+
+    with PtyBiclopsEmulator(BiclopsEmulatorCore(BiclopsEmulatorOptions(power_on_baud=57600))) as emu:
+        base = ["diag", "biclops", "--port", emu.port, "--counts-per-rev", "12000", "--json"]
+        assert main(base) == 1
+        failed = _json(capsys)
+        assert failed["ok"] is False and failed["baud"] == 9600 and "--scan-baud" in failed["error"]
+        assert main([*base, "--scan-baud"]) == 0
+        assert _json(capsys)["baud"] == 416667

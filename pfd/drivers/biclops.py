@@ -1,58 +1,40 @@
-"""TRACLabs Biclops pan-tilt unit: the PMD serial transport, the device API and pfd's pan-unit adapter.
+"""TRACLabs Biclops pan-tilt unit: the device API over :mod:`pfd.drivers.pmd_link`.
 
-Three layers over the sans-IO :mod:`pfd.drivers.pmd_codec`:
-
-- :class:`BiclopsTransport` owns the serial port. One transaction at a time: flush input, write, read the
-  2-byte head, then the data of an OK reply; resync and retry on lost or corrupt replies, but never
-  replay a command with side effects once the unit may have executed it.
-- :class:`Biclops` is the device: connect (baud search and switch), configure, home, pseudo-velocity and
-  point-to-point moves, read-back. Radians at the API; every unit conversion sits in :class:`AxisUnits`.
-  It sends nothing outside calls, so the caller owns the bandwidth.
-- :class:`BiclopsPanUnit` is the :class:`~pfd.drivers.interfaces.PanUnit` the daemon uses: a worker
-  thread that streams the requested pan rate, publishes readings and recovers from faults.
+:class:`Biclops` connects (baud search and switch), configures, homes, runs pseudo-velocity and
+point-to-point moves and reads the axes back. Radians at the API; every unit conversion sits in
+:class:`AxisUnits`. It sends nothing outside calls, so the caller owns the bandwidth. The daemon uses it
+through :class:`pfd.drivers.biclops_pan_unit.BiclopsPanUnit`.
 """
 
 from __future__ import annotations
 
-import asyncio
 import functools
 import math
 import os
-import termios
 import threading
 import time
-from collections import Counter, deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple, TypeVar
 
-import serial
-
-from pfd.config import BiclopsConfig, PanConfig, PfdConfig
-from pfd.drivers.interfaces import PanState, PanUnit
+from pfd.config import BiclopsConfig, PanConfig
 from pfd.drivers.pmd_codec import (
-    Reply,
     Version,
-    decode_reply,
     decode_serial_mode,
     decode_version,
-    encode_command,
     encode_serial_mode,
     join_s32,
-    reply_length,
     split32,
 )
+from pfd.drivers.pmd_link import RESYNC_TRIES, BiclopsTransport, TraceFn
 from pfd.drivers.pmd_tables import (
     BAUD_CODES,
     MOVE_DONE_EVENTS,
     NAVIGATOR_FAMILY,
-    RESYNC_STATUSES,
-    TWO_STOP_BIT_BAUDS,
     USER_IO_ADDRESS,
     USER_IO_BRUSHLESS,
     USER_IO_ESTOP_CLEAR,
-    WORDS,
     Activity,
     BreakpointAction,
     BreakpointTrigger,
@@ -62,9 +44,7 @@ from pfd.drivers.pmd_tables import (
     Signal,
     Status,
 )
-from pfd.drivers.serial_port import open_serial
 from pfd.errors import (
-    ChecksumError,
     ConfigError,
     DeviceConnectionError,
     DeviceError,
@@ -85,10 +65,6 @@ AXIS_NAMES = ("pan", "tilt")
 BOTH_AXES = 0x0003
 """MultiUpdate mask of pan and tilt."""
 
-RESYNC_TRIES = 4
-"""Zero bytes sent by a resync: four make a NoOp out of an empty command buffer."""
-RESYNC_ROUNDS = 3
-"""Resyncs tried before a retry gives up on getting the link back in step."""
 BAUD_SWITCH_SETTLE_S = 0.01
 """Wait after SetSerialPortMode before the host changes its own rate."""
 POLL_S = 0.01
@@ -102,313 +78,6 @@ CAPTURE_INDEX, CAPTURE_HOME = 0, 1
 """Capture sources; on a unit without buffer memory, source 1 doubles as the "homed" flag."""
 HOME_PASSES = 3
 KOUT_FULL = 0xFFFF
-SIDE_EFFECT_OPS = frozenset({Op.SET_SERIAL_PORT_MODE, Op.RESET, Op.ADJUST_ACTUAL_POSITION})
-"""Commands whose replay would do harm (a relative offset applied twice, a second reset)."""
-
-_PORT_ERRORS = (serial.SerialException, OSError, termios.error)
-"""What a vanished adapter raises from pyserial's calls."""
-_NO_REPLY, _SHORT_REPLY, _BAD_CHECKSUM = "no reply", "short reply", "bad reply checksum"
-_CORRUPT_COMMAND, _OUT_OF_STEP = "the unit reported a corrupt command", "out of step"
-_CHECKSUM_FAILURES = frozenset({_BAD_CHECKSUM, _CORRUPT_COMMAND})
-
-TraceFn = Callable[[float, str, bytes], None]
-"""Receives (monotonic time, "tx" or "rx", bytes) for every write and read on the line."""
-
-_STATUS_HINTS: dict[int, str] = {
-    Status.CHIPSET_RESET: "the unit was reset (power glitch?) and lost its zero; home it again",
-    Status.INVALID_PARAMETER: "a value is out of range; check the biclops section of the config",
-    Status.INVALID_MOVE_INTO_LIMIT: "the move points into a limit; check the soft limits",
-}
-
-
-_HEADER_STATUSES = frozenset({Status.INVALID_INSTRUCTION, Status.INVALID_AXIS})
-"""Statuses the chip sends on a bad header. For a command pfd knows is valid they mean the link was out
-of step (a late reply was taken for a resync's answer): the command was not executed, so it is retried."""
-_OPCODES = frozenset(int(op) for op in WORDS)
-
-
-def _stop_bits(baud: int) -> int:
-    return 2 if baud in TWO_STOP_BIT_BAUDS else 1
-
-
-def _op_name(opcode: int) -> str:
-    try:
-        return Op(opcode).name
-    except ValueError:
-        return f"opcode 0x{opcode:02X}"
-
-
-def _status_name(code: int) -> str:
-    try:
-        return Status(code).name
-    except ValueError:
-        return f"UNKNOWN_0x{code:02X}"
-
-
-# --- transport ----------------------------------------------------------------------------------------
-
-
-@dataclass
-class LinkStats:
-    """Counters of the serial link, for diagnostics and health reports."""
-
-    transactions: int = 0
-    retries: int = 0
-    resyncs: int = 0
-    timeouts: int = 0
-    checksum_errors: int = 0
-    device_errors: int = 0
-    last_call_s: float = 0.0
-    """Duration of the latest transaction, retries included."""
-
-
-class BiclopsTransport:
-    """The serial link to one Biclops: framing, flushing, resync and retries, under one lock."""
-
-    def __init__(
-        self,
-        port: str,
-        *,
-        timeout: float,
-        attempts: int,
-        address: int = 0,
-        trace: TraceFn | None = None,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        self.port = port
-        self.timeout = timeout
-        self.attempts = attempts
-        self.address = address
-        self.trace = trace
-        self.stats = LinkStats()
-        self._clock = clock
-        self._ser: serial.SerialBase | None = None
-        self._lock = threading.Lock()
-        self._resync_due = False
-        self._version_packet = encode_command(0, Op.GET_VERSION, address=address)
-
-    @property
-    def is_open(self) -> bool:
-        return self._ser is not None
-
-    @property
-    def baud(self) -> int | None:
-        return None if self._ser is None else int(self._ser.baudrate)
-
-    def open(self, baud: int) -> None:
-        """Open the port at ``baud`` (8N1, or 8N2 at 57600/115200), no flow control, exclusively."""
-        self.close()
-        self._ser = open_serial(
-            self.port,
-            baud,
-            timeout=self.timeout,
-            stop_bits=_stop_bits(baud),
-            device="the Biclops pan-tilt unit",
-            key="biclops.port",
-        )
-        self._resync_due = False
-
-    def set_baud(self, baud: int) -> None:
-        """Change the host's line rate (and stop bits) without closing the port."""
-        ser = self._port()
-        try:
-            ser.stopbits = _stop_bits(baud)
-            ser.baudrate = baud
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise DeviceConnectionError(
-                f"cannot set {baud} baud on {self.port}: {exc}; the USB adapter may not support this rate "
-                "(set biclops.target_baud to 115200)"
-            ) from None
-
-    def close(self) -> None:
-        ser, self._ser = self._ser, None
-        if ser is not None:
-            try:
-                ser.close()
-            except _PORT_ERRORS:
-                pass
-
-    # Low-level I/O: any OS failure means the adapter went away.
-
-    def _port(self) -> serial.SerialBase:
-        if self._ser is None:
-            raise DeviceConnectionError(f"the Biclops port {self.port} is not open")
-        return self._ser
-
-    def _lost(self, exc: Exception) -> DeviceConnectionError:
-        return DeviceConnectionError(
-            f"the Biclops port {self.port} failed ({exc}); was the USB adapter unplugged? check the cable and `dmesg`"
-        )
-
-    def _flush_input(self) -> None:
-        try:
-            self._port().reset_input_buffer()
-        except _PORT_ERRORS as exc:
-            raise self._lost(exc) from None
-
-    def _write(self, data: bytes) -> None:
-        try:
-            self._port().write(data)
-        except _PORT_ERRORS as exc:
-            raise self._lost(exc) from None
-        if self.trace is not None:
-            self.trace(self._clock(), "tx", data)
-
-    def _read(self, n: int) -> bytes:
-        if n <= 0:
-            return b""
-        try:
-            data = bytes(self._port().read(n))
-        except _PORT_ERRORS as exc:
-            raise self._lost(exc) from None
-        if data and self.trace is not None:
-            self.trace(self._clock(), "rx", data)
-        return data
-
-    # Protocol.
-
-    def _no_reply(self, what: str) -> DeviceTimeoutError:
-        return DeviceTimeoutError(
-            f"no reply from Biclops on {self.port} at {self.baud} baud {what}; is it powered? "
-            "try `pfd diag biclops --scan-baud`"
-        )
-
-    def _zero_probe(self) -> bool:
-        """Send single zero bytes until the unit answers: they complete whatever partial packet it holds."""
-        self.stats.resyncs += 1
-        self._flush_input()
-        for _ in range(RESYNC_TRIES):
-            self._write(b"\x00")
-            if self._read(1):
-                self._read(1)  # a reply is at least two bytes
-                time.sleep(0.001)
-                self._flush_input()
-                return True
-        return False
-
-    def _resync(self) -> str:
-        """A zero probe, then GetVersion to prove the link is in step.
-
-        A reply that comes in late can answer the probe's first zero byte and leave the unit holding the
-        others, so the next command would be parsed shifted (and may even pass as another valid command).
-        Shifted by 1-3 zero bytes, GetVersion is refused or answered short, so the probe is repeated.
-        Returns "" once in step, else why not.
-        """
-        failure = ""
-        for _ in range(RESYNC_ROUNDS):
-            if not self._zero_probe():
-                return f"no reply to {RESYNC_TRIES} sync bytes"
-            reply = self._attempt(self._version_packet, WORDS[Op.GET_VERSION].rx)
-            if isinstance(reply, Reply) and reply.status == Status.OK:
-                self._resync_due = False
-                return ""
-            failure = reply if isinstance(reply, str) else _OUT_OF_STEP
-        return failure
-
-    def _attempt(self, packet: bytes, n_rx: int) -> Reply | str:
-        """One write-then-read; a decoded reply, or why it failed (the failure is counted)."""
-        self._flush_input()
-        self._write(packet)
-        head = self._read(2)
-        if len(head) < 2:
-            self.stats.timeouts += 1
-            return _SHORT_REPLY if head else _NO_REPLY
-        try:
-            return decode_reply(head + self._read(reply_length(head[0], n_rx) - 2), n_rx)
-        except ChecksumError:
-            self.stats.checksum_errors += 1
-            return _BAD_CHECKSUM
-        except ValueError:
-            self.stats.timeouts += 1
-            return _SHORT_REPLY
-
-    def sync(self) -> None:
-        """Resync, then require a NoOp to be answered ``00 00``."""
-        with self._lock:
-            if not self._zero_probe():
-                raise self._no_reply(f"after {RESYNC_TRIES} sync bytes")
-            reply = self._attempt(encode_command(0, Op.NO_OPERATION, address=self.address), 0)
-            if reply != Reply(Status.OK, ()):
-                raise self._no_reply(f"to a NoOp after a resync ({reply})")
-            self._resync_due = False
-
-    def send(self, axis: int, opcode: int, words: Sequence[int] = ()) -> None:
-        """Write a command whose reply cannot be read (SetSerialPortMode answers at the new rate)."""
-        packet = encode_command(axis, opcode, words, self.address)
-        with self._lock:
-            self.stats.transactions += 1
-            self._flush_input()
-            self._write(packet)
-            self._resync_due = True
-
-    def transact(
-        self, axis: int, opcode: int, words: Sequence[int] = (), rx_words: int | None = None
-    ) -> tuple[int, ...]:
-        """Send one command and return the data words of its OK reply.
-
-        Raises DeviceStatusError on a non-zero status (not retried: the unit has answered), and
-        DeviceTimeoutError / ChecksumError when every attempt failed. Status 0x09 (the unit saw a corrupt
-        command and did not execute it) is retried like a corrupt reply, and so are 0x02/0x03 for a
-        command that is valid (the link was out of step).
-        """
-        if rx_words is None:
-            try:
-                rx_words = WORDS[Op(opcode)].rx
-            except ValueError:
-                rx_words = 0
-        packet = encode_command(axis, opcode, words, self.address)
-        with self._lock:
-            start = self._clock()
-            try:
-                return self._exchange(packet, axis, opcode, rx_words)
-            finally:
-                self.stats.last_call_s = self._clock() - start
-
-    def _exchange(self, packet: bytes, axis: int, opcode: int, n_rx: int) -> tuple[int, ...]:
-        self.stats.transactions += 1
-        name = _op_name(opcode)
-        failure = ""
-        for attempt in range(self.attempts):
-            if attempt:
-                self.stats.retries += 1
-            if self._resync_due:
-                failure = self._resync()
-                if failure:
-                    continue
-            result = self._attempt(packet, n_rx)
-            if isinstance(result, str):
-                failure = result
-                self._resync_due = True
-                if opcode in SIDE_EFFECT_OPS:
-                    raise self._no_reply(f"to {name} ({failure}); not retried, since the unit may have executed it")
-                continue
-            if result.status == Status.OK:
-                return result.words
-            if result.status == Status.BAD_CHECKSUM:
-                self.stats.checksum_errors += 1
-                failure = _CORRUPT_COMMAND
-                self._resync_due = True
-                continue
-            self.stats.device_errors += 1
-            if result.status in RESYNC_STATUSES:
-                self._resync_due = True
-            if result.status in _HEADER_STATUSES and opcode in _OPCODES and axis < 2 and attempt + 1 < self.attempts:
-                failure = _OUT_OF_STEP
-                continue
-            hint = _STATUS_HINTS.get(result.status, "see the PMD status codes")
-            raise DeviceStatusError(
-                f"Biclops refused {name} on axis {axis}: status 0x{result.status:02X} "
-                f"{_status_name(result.status)}; {hint}",
-                result.status,
-                _status_name(result.status),
-            )
-        detail = f"to {name} on axis {axis} after {self.attempts} attempts ({failure})"
-        if failure in _CHECKSUM_FAILURES:
-            raise ChecksumError(
-                f"Biclops on {self.port} at {self.baud} baud: corrupt replies {detail}; check the cable, "
-                "its shielding and the baud rate (try a lower biclops.target_baud)"
-            )
-        raise self._no_reply(detail)
 
 
 # --- units and axis set-up -------------------------------------------------------------------------------
@@ -1316,208 +985,3 @@ class Biclops:
             if self._homed[ax.index] and self._tx(ax.index, Op.GET_CAPTURE_SOURCE)[0] != CAPTURE_HOME:
                 raise self._lost_zero()
 
-
-# --- the daemon's pan unit ------------------------------------------------------------------------------------
-
-_BACKOFF_MIN_S = 0.1
-_BACKOFF_MAX_S = 2.0
-FAULT_CHECK_PERIOD_S = 0.2
-"""The pan worker checks the unit for E-stop, auto-stop and a lost zero this often (s), not at every command."""
-_LINK_ERRORS = (DeviceTimeoutError, DeviceConnectionError, ChecksumError)
-
-
-@dataclass
-class _Health:
-    errors: Counter[str] = field(default_factory=Counter)
-    recoveries: int = 0
-    rehomes: int = 0
-    last_error: str = ""
-    connected: bool = False
-
-
-class BiclopsPanUnit(PanUnit):
-    """The Biclops as pfd's pan unit: a worker thread streams the requested rate and reads the angle back.
-
-    Tilt is held at 0. Requests never block: :meth:`command_rate` stores the rate, :meth:`home` and
-    :meth:`park` queue work for the worker. On a fault the worker halts the axes if it can, stops
-    publishing (readings go stale, which stops the robot), and reconnects and re-homes with backoff.
-    """
-
-    def __init__(self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, port: str | None = None) -> None:
-        self.device = Biclops(cfg.biclops, cfg.pan, port=port, clock=clock)
-        self._poll_s = 1.0 / cfg.biclops.poll_hz
-        self._refresh = cfg.biclops.command_horizon_s > 0
-        self._max_rate = cfg.pan.max_rate
-        self._clock = clock
-        self._lock = threading.Lock()
-        self._rate = 0.0
-        self._parked = False
-        self._requests: deque[str] = deque()
-        self._latest: PanState | None = None
-        self._stopping = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._health = _Health()
-        self._outage: set[str] = set()
-
-    def state(self) -> PanState | None:
-        return self._latest
-
-    def command_rate(self, rate: float) -> None:
-        rate = _clamp(rate, self._max_rate) if math.isfinite(rate) else 0.0
-        with self._lock:
-            self._rate = rate
-            self._parked = False
-
-    def home(self) -> None:
-        self._requests.append("home")
-
-    def park(self) -> None:
-        self._requests.append("park")
-
-    def health(self) -> dict[str, Any]:
-        """Link counters, error counts by kind, recoveries and the last error, for diagnostics."""
-        stats = self.device.link.stats
-        return {
-            "connected": self._health.connected,
-            "transactions": stats.transactions,
-            "retries": stats.retries,
-            "resyncs": stats.resyncs,
-            "timeouts": stats.timeouts,
-            "checksum_errors": stats.checksum_errors,
-            "device_errors": stats.device_errors,
-            "last_transaction_s": stats.last_call_s,
-            "call_times_s": dict(self.device.call_times),
-            "errors": dict(self._health.errors),
-            "recoveries": self._health.recoveries,
-            "rehomes": self._health.rehomes,
-            "last_error": self._health.last_error,
-        }
-
-    async def start(self) -> None:
-        """Connect, configure and home (or restore) in a thread, then start the worker."""
-        if self._thread is not None:
-            return
-        try:
-            await asyncio.to_thread(self.device.prepare)
-        except BaseException:
-            await asyncio.to_thread(self.device.close)
-            raise
-        self._health.connected = True
-        self._stopping.clear()
-        self._thread = threading.Thread(target=self._run, name="biclops-pan", daemon=True)
-        self._thread.start()
-
-    async def stop(self) -> None:
-        """Stop the worker, halt both axes, store the home state and close."""
-        thread, self._thread = self._thread, None
-        if thread is not None:
-            self._stopping.set()
-            await asyncio.to_thread(thread.join)
-        await asyncio.to_thread(self._shutdown)
-
-    def _shutdown(self) -> None:
-        dev = self.device
-        try:
-            if not dev.is_open:
-                dev.open()
-            dev.halt()
-            dev.wait_stopped()
-            if all(dev.homed):
-                dev.save_home()
-        except DeviceError as exc:
-            log.warning("biclops_stop_incomplete", error=str(exc))
-        finally:
-            dev.close()
-            self._health.connected = False
-
-    # The worker.
-
-    def _run(self) -> None:
-        backoff = _BACKOFF_MIN_S
-        up = True
-        sent: float | None = None
-        prev: PanState | None = None
-        next_check = next_tick = self._clock()
-        while not self._stopping.is_set():
-            try:
-                if not up:
-                    if self.device.prepare(stored=False):  # the home file is stale once the pan has moved
-                        self._health.rehomes += 1
-                    self._recovered()
-                    up, sent, prev, backoff = True, None, None, _BACKOFF_MIN_S
-                sent = self._command(sent)
-                angle, t = self.device.read_pan()
-                rate = 0.0 if prev is None or t <= prev.t else (angle - prev.angle) / (t - prev.t)
-                prev = self._latest = PanState(t, angle, rate, homed=self.device.homed[PAN])
-                if self._clock() >= next_check:
-                    self.device.check_faults()
-                    next_check = self._clock() + FAULT_CHECK_PERIOD_S
-            except Exception as exc:  # noqa: BLE001 - the worker must outlive any fault and leave the pan at rest
-                self._fault(exc)
-                up = False
-                self._stopping.wait(backoff)
-                backoff = min(2 * backoff, _BACKOFF_MAX_S)
-                continue
-            next_tick += self._poll_s
-            delay = next_tick - self._clock()
-            if delay > 0:
-                self._stopping.wait(delay)
-            else:
-                next_tick = self._clock()
-
-    def _command(self, sent: float | None) -> float | None:
-        """Serve a queued request, then send the requested rate if it changed (or must be refreshed)."""
-        dev = self.device
-        request = self._requests.popleft() if self._requests else None
-        if request == "home":
-            dev.home()
-            sent = None
-        elif request == "park":
-            dev.move_to(0.0, 0.0)
-            with self._lock:
-                self._parked = True
-            sent = None
-        with self._lock:
-            rate, parked = self._rate, self._parked
-        if parked or (rate == sent and not (self._refresh and rate != 0.0)):
-            return sent
-        dev.set_velocity(rate, 0.0, checked=True)  # the loop runs check_faults itself
-        return rate
-
-    def _fault(self, exc: Exception) -> None:
-        """Count and log (once per kind and outage), halt if the link still carries it, drop a dead link."""
-        kind = type(exc).__name__
-        health = self._health
-        health.errors[kind] += 1
-        health.last_error = str(exc)
-        first = kind not in self._outage
-        self._outage.add(kind)
-        if first and isinstance(exc, DeviceError):
-            log.warning("biclops_fault", kind=kind, error=str(exc))
-        elif first:
-            log.exception("biclops_worker_error", kind=kind)
-        dev = self.device
-        try:
-            if dev.is_open:
-                dev.halt()
-        except Exception as halt_exc:  # noqa: BLE001 - whatever happens, carry on recovering
-            if first:
-                log.warning(
-                    "biclops_halt_failed",
-                    error=str(halt_exc),
-                    note="the pan stops at its pseudo-velocity target (soft limit or command horizon)",
-                )
-        if isinstance(exc, _LINK_ERRORS) or not isinstance(exc, DeviceError):
-            dev.close()
-            health.connected = False
-
-    def _recovered(self) -> None:
-        self._health.recoveries += 1
-        self._health.connected = True
-        log.info(
-            "biclops_recovered",
-            recoveries=self._health.recoveries,
-            errors=dict(self._health.errors),
-            rehomes=self._health.rehomes,
-        )
-        self._outage.clear()

@@ -18,7 +18,7 @@ import numpy as np
 
 from pfd.config import PfdConfig, with_overrides
 from pfd.daemon.loop import Devices, ScaledClock
-from pfd.drivers.biclops import BiclopsPanUnit
+from pfd.drivers.biclops_pan_unit import BiclopsPanUnit
 from pfd.drivers.sick_s300 import S300LaserScanner
 from pfd.sim_drivers.biclops_emulator import (
     BiclopsEmulatorCore,
