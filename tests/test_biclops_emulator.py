@@ -114,7 +114,7 @@ def counts_of(core: BiclopsEmulatorCore, axis: int) -> float:
     return core.axis_angle(axis) / math.tau * COUNTS
 
 
-# --- §4.5 vectors -------------------------------------------------------------------------------------
+# --- the protocol's byte vectors ------------------------------------------------------------------------
 
 SET_VECTORS = [
     "00 DD 01 10 FF FF FC 18",  # SetPosition axis 1, -1000
@@ -240,7 +240,7 @@ _TX_WORDS = {0x10: 2, 0x11: 2, 0x4D: 2, 0x90: 2, 0x97: 2, 0xF5: 2, 0xC0: 3, 0xD4
     st.binary(max_size=5),
 )
 def test_zeros_resync_from_any_partial_packet(opcode: int, axis: int, checksum: int, data: bytes) -> None:
-    """§5.1: whatever partial packet the chip holds, zeros complete it, a reply comes, and a NoOp syncs."""
+    """Resync: whatever partial packet the chip holds, zeros complete it, a reply comes, and a NoOp syncs."""
     core = BiclopsEmulatorCore()
     size = 2 * _TX_WORDS.get(opcode, 1)
     data = data[: size - 1]
@@ -566,7 +566,7 @@ def test_event_bits_latch_and_reset_event_status_clears_the_zero_bits() -> None:
     assert host.word(PAN, GET_EVENT) == 0
 
 
-# --- homing physics (§13 as the reference host runs it) ------------------------------------------------
+# --- homing physics (the two-edge centre search as the reference host runs it) ----------------------------
 
 
 def premove(host: Host, axis: int) -> None:
@@ -623,7 +623,7 @@ def find_home_center(host: Host, axis: int, width: int, window: int, v: int, a: 
 
 
 def configure(host: Host) -> None:
-    """§11, minus the parts that do not touch the axis state."""
+    """The reference initialisation, minus the parts that do not touch the axis state."""
     for axis, home_sense in ((PAN, 0x0008), (TILT, 0)):
         host.tx(axis, RESET_EVENT, 0xFF8E)
         host.tx(axis, 0xED, axis)
