@@ -82,7 +82,7 @@ def bench_s300_memory(minutes: float) -> None:
     tracemalloc.stop()
     print(
         f"S300 parser memory over a {minutes:.0f}-minute stream ({gen.stats['telegrams']:,} telegrams): "
-        f"{first / 1024:.0f} KiB held after 1 minute, {current / 1024:.0f} KiB at the end "
+        f"{first / 1024:.1f} KiB held after 1 minute, {current / 1024:.1f} KiB at the end "
         f"(ratio {current / first:.2f}; flat = 1.00), peak {peak / 1024:.0f} KiB"
     )
 

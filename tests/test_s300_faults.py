@@ -257,3 +257,20 @@ def test_at_115200_the_newest_scan_is_sent_when_the_line_is_free() -> None:
         assert np.all(np.diff([s.telegram_number for s in scans]) == 1)
         assert np.all(steps >= 2) and np.all(steps <= 3)  # 96 ms of line time per 40 ms scan
         assert laser.health().dropped_scans >= int(np.sum(steps - 1))  # the reader may be a scan further on
+
+
+def test_a_late_emulator_thread_sends_every_scan_due_it_never_skips_one() -> None:
+    """At 500 kBd the line carries every scan; an emulator woken late (a busy host) catches up instead."""
+    with PtyS300Emulator(ROOM, seed=6) as emu, S300Laser(S300Config(), port=emu.port) as laser:
+        sleep_until = emu._sleep_until
+        calls = [0]
+
+        def oversleeping(t: float) -> None:
+            calls[0] += 1
+            sleep_until(t + (0.09 if calls[0] % 7 == 0 else 0.0))  # now and then more than two scan periods late
+
+        emu._sleep_until = oversleeping  # type: ignore[method-assign]
+        first = laser.read(1.0).scan_number
+        scans = read_until(laser, lambda s: s.scan_number >= first + 40)
+        assert calls[0] > 40 and laser.health().dropped_scans == 0
+        assert [s.scan_number for s in scans] == list(range(first + 1, scans[-1].scan_number + 1))

@@ -548,26 +548,34 @@ class PtyS300Emulator:
         t0 = self._clock()
         self._origin = (t0, time.monotonic())
         sent = -1  # newest scan handed to the line
-        line_free = t0
+        line_free = t0  # when the scanner's line is free, on the scanner's own schedule
         while not self._stop.is_set():
-            self._sleep_until(max(line_free, t0 + (sent + 2) * SCAN_PERIOD_S))
+            # Scan k is finished at t0 + (k + 1) * 40 ms and goes out then if the line is free; on a line too
+            # slow for every scan, the newest one finished when it frees goes instead. The schedule is the
+            # scanner's, not this thread's: a late wake-up sends what was due, it never skips a scan.
+            scan = sent + 1
+            ready = t0 + (scan + 1) * SCAN_PERIOD_S
+            if line_free > ready + 1e-9:
+                scan = math.floor((line_free - t0) / SCAN_PERIOD_S + 1e-6) - 1
+                ready = line_free
+            self._sleep_until(ready)
             queued, pause = self.faults._pop("pause")
             if queued:
                 self._pause(*pause)
+                now = self._clock()
+                sent, line_free = math.floor((now - t0) / SCAN_PERIOD_S + 1e-6) - 2, now
                 continue
-            now = self._clock()
-            newest = math.floor((now - t0) / SCAN_PERIOD_S + 1e-6) - 1  # scan k is finished at t0 + (k + 1) * 40 ms
-            if newest <= sent or self._stop.is_set():
-                continue
-            sent = newest
+            if self._stop.is_set():
+                break
+            sent = scan
             queued, held = self.faults._pop("burst")
             if queued:
                 sent = self._burst(held, t0, sent)
                 line_free = self._clock()
                 continue
             data, line_s = self._scan_bytes(t0 + sent * SCAN_PERIOD_S)
-            line_free = now + line_s
-            self._send(data, now, line_s)
+            line_free = ready + line_s
+            self._send(data, ready, line_s)
 
     def _scan_bytes(self, t: float) -> tuple[bytes, float]:
         """The next scan's bytes as the host will see them (b"" while it hears nothing), and their line time."""
