@@ -157,6 +157,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     if args.speed_up <= 0:
         raise ConfigError("--speed-up", "", "must be positive")
+    if args.devices == "emulated" and args.speed_up != 1.0:
+        raise ConfigError("--speed-up", "", "emulated devices run in real time, as the drivers' timeouts do; drop --speed-up")
     cfg = _config(args)
     course = load_course(args.course)
     pipeline = FollowPipeline(cfg)

@@ -86,7 +86,9 @@ def test_detect_on_the_real_capture(capsys):
     assert blob is not None and 0.70 < blob["depth"] < 0.80
 
 
-@pytest.mark.parametrize("argv", [["trial", "--trials", "0"], ["sim", "--speed-up", "0"]])
+@pytest.mark.parametrize(
+    "argv", [["trial", "--trials", "0"], ["sim", "--speed-up", "0"], ["sim", "--devices", "emulated", "--speed-up", "2"]]
+)
 def test_bad_arguments_exit_2(capsys, argv):
     assert main(argv) == 2
     assert capsys.readouterr().err.startswith("pfd: error:")

@@ -45,7 +45,8 @@ def _check_against_twins(course, cfg, seed, tmp_path):
     assert result.completion_ratio == pytest.approx(twins.completion_ratio, abs=0.01)
     assert result.path_error_mean_m < max(2 * twins.path_error_mean_m, 0.05)
     assert result.path_error_max_m < max(2 * twins.path_error_max_m, 0.15)
-    assert stats.overruns == 0 and stats.failures == 0
+    # The tick also steps and renders the world here; a late tick is tolerated, a missed one is not.
+    assert stats.failures == 0 and stats.max_lateness < 1 / cfg.loop.rate_hz
     pan = bench.pan.health()
     assert pan["retries"] == 0 and pan["timeouts"] == 0 and not pan["errors"]
     laser = bench.laser.health()
@@ -61,4 +62,4 @@ def test_short_course_with_the_real_serial_drivers(cfg, tmp_path):
 @pytest.mark.slow
 def test_slalom_with_the_real_serial_drivers(cfg, tmp_path):
     result, twins = _check_against_twins(load_course("slalom"), cfg, 0, tmp_path)
-    print(f"emulated: {result}\ntwins: {twins}")
+    print(f"\nemulated: {result}\ntwins: {twins}")

@@ -115,11 +115,12 @@ class BiclopsPanUnit(PanUnit):
         self._thread.start()
 
     async def stop(self) -> None:
-        """Stop the worker, halt both axes, store the home state and close."""
+        """Stop the worker, halt both axes, store the home state and close (once: a second stop does nothing)."""
         thread, self._thread = self._thread, None
-        if thread is not None:
-            self._stopping.set()
-            await asyncio.to_thread(thread.join)
+        if thread is None:
+            return
+        self._stopping.set()
+        await asyncio.to_thread(thread.join)
         await asyncio.to_thread(self._shutdown)
 
     def _shutdown(self) -> None:
