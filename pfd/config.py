@@ -248,6 +248,39 @@ class S300Config(Section):
         return self
 
 
+class RobulabConfig(Section):
+    """Robosoft robuLAB10 base over the PURE protocol (UDP)."""
+
+    host: str = Field("192.168.1.2", description="the base's low-level controller")
+    port: int = Field(60000, description="its PURE UDP port", ge=1, le=65535)
+    local_host: str = Field("0.0.0.0", description="address to bind on this computer")
+    local_port: int = Field(60000, description="UDP port to bind (0 = any free port)", ge=0, le=65535)
+    variant: Literal["robulab10", "roburoc4"] = Field("robulab10", description="drive-command and status layout")
+    request_timeout_s: float = _float(0.1, "time allowed for one reply (s)", gt=0, le=5)
+    attempts: int = Field(3, description="tries per request", ge=1, le=10)
+    keepalive_hz: float = _float(20.0, "rate the velocity command is sent at, changed or not (Hz)", ge=2, le=100)
+    command_timeout_s: float = _float(0.5, "without a new command for this long the driver sends zero itself (s)", gt=0, le=5)
+    link_loss_s: float = _float(0.5, "no drive status for this long means the link is lost (s)", gt=0, le=10)
+    drive_period: int = Field(5, description="drive status notification period (10 ms cycles)", ge=0, le=255)
+    pose_period: int = Field(5, description="pose notification period (10 ms cycles)", ge=0, le=255)
+    battery_period: int = Field(200, description="battery notification period (10 ms cycles)", ge=0, le=255)
+    omega_sign: Literal[-1, 1] = Field(1, description="+1 if a positive turn rate turns the base counter-clockwise")
+
+
+class KinectConfig(Section):
+    """The depth camera: a Kinect v2 through libfreenect2, or frames replayed from files."""
+
+    backend: Literal["kinect2", "replay"] = Field("kinect2", description="kinect2 (pylibfreenect2) or replay (files)")
+    serial: str = Field("", description="device serial number (empty = the first Kinect found)")
+    pipeline: Literal["auto", "cl", "cuda", "gl", "cpu"] = Field(
+        "auto", description="libfreenect2 depth pipeline (auto skips OpenGL without a display)"
+    )
+    timeout_s: float = _float(0.5, "no frame for this long is a timeout (s)", gt=0, le=10)
+    replay_path: str = Field("", description="replay: a folder of frames, PCD captures or a pfd recording")
+    replay_rate_hz: float = _float(30.0, "replay: frames per second", gt=0, le=120)
+    replay_loop: bool = Field(True, description="replay: start again after the last frame")
+
+
 class PfdConfig(Section):
     """The whole configuration."""
 
@@ -263,6 +296,8 @@ class PfdConfig(Section):
     sim: SimConfig = SimConfig()
     biclops: BiclopsConfig = BiclopsConfig()
     s300: S300Config = S300Config()
+    robulab: RobulabConfig = RobulabConfig()
+    kinect: KinectConfig = KinectConfig()
 
 
 def _dotted_key(loc: tuple[Any, ...]) -> str:
