@@ -141,8 +141,8 @@ async def _sim_emulated(course, cfg: PfdConfig, pipeline, clock):  # type: ignor
     try:
         await bench.start()
         assert bench.sim is not None
-        recorder = TrialRecorder(course, bench.cfg, bench.sim, pipeline, cfg.sim.seed)
-        await run_service(bench.devices, pipeline, bench.cfg, clock, before_tick=bench.before_tick, after_tick=recorder.record)
+        recorder = TrialRecorder(course, bench.cfg, bench.sim.world, cfg.sim.seed, lambda: pipeline.tracker.loss_events)
+        await run_service(bench.devices, pipeline, bench.cfg, clock, bench.before_tick, lambda out: recorder.record(out.v))
     finally:
         await bench.stop()
     return recorder.result()
@@ -166,10 +166,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         result = asyncio.run(_sim_emulated(course, cfg, pipeline, ScaledClock(args.speed_up)))
     else:
         bench, devices = build_bench(course, cfg, cfg.sim.seed)
-        recorder = TrialRecorder(course, cfg, bench, pipeline, cfg.sim.seed)
-        asyncio.run(
-            run_service(devices, pipeline, cfg, ScaledClock(args.speed_up), before_tick=lambda t: bench.advance(t - bench.t), after_tick=recorder.record)
-        )
+        recorder = TrialRecorder(course, cfg, bench.world, cfg.sim.seed, lambda: pipeline.tracker.loss_events)
+        clock = ScaledClock(args.speed_up)
+        asyncio.run(run_service(devices, pipeline, cfg, clock, lambda t: bench.advance(t - bench.t), lambda out: recorder.record(out.v)))
         result = recorder.result()
     _print_result(result)
     if args.plot:

@@ -27,9 +27,9 @@ def _run_emulated(course, cfg, seed, tmp_path):
         pipeline = FollowPipeline(bench.cfg)
         try:
             await bench.start()
-            recorder = TrialRecorder(course, bench.cfg, bench.sim, pipeline, seed)
+            recorder = TrialRecorder(course, bench.cfg, bench.sim.world, seed, lambda: pipeline.tracker.loss_events)
             control = await run_service(
-                bench.devices, pipeline, bench.cfg, bench.clock, bench.before_tick, recorder.record, handle_signals=False
+                bench.devices, pipeline, bench.cfg, bench.clock, bench.before_tick, lambda out: recorder.record(out.v), handle_signals=False
             )
         finally:
             await bench.stop()

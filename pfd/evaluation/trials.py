@@ -25,7 +25,7 @@ from pfd.evaluation.metrics import (
     path_errors,
 )
 from pfd.geometry import FloatArray
-from pfd.pipeline import FollowPipeline, TickOutputs
+from pfd.pipeline import FollowPipeline
 from pfd.sim_drivers.course import Course
 from pfd.sim_drivers.twins import SimBench
 from pfd.sim_drivers.world import World
@@ -75,29 +75,31 @@ def build_bench(course: Course, cfg: PfdConfig, seed: int, render_stride: int | 
 class TrialRecorder:
     """Ground truth of a run, its end condition and its metrics."""
 
-    def __init__(self, course: Course, cfg: PfdConfig, bench: SimBench, pipeline: FollowPipeline, seed: int) -> None:
-        self.course, self.cfg, self.bench, self.pipeline, self.seed = course, cfg, bench, pipeline, seed
+    def __init__(self, course: Course, cfg: PfdConfig, world: World, seed: int, loss_events: Callable[[], int]) -> None:
+        """``loss_events`` tells the tracker's loss-of-track count (the pipeline may live in another process)."""
+        self.course, self.cfg, self.world, self.seed = course, cfg, world, seed
+        self._loss_events = loss_events
         self._robot: list[tuple[float, float]] = []
         self._person: list[tuple[float, float]] = []
         self._still_since: float | None = None
         self._wall_start = time.perf_counter()
 
-    def record(self, out: TickOutputs) -> bool:
-        """Record the truth after a tick; False once the run is over."""
-        world = self.bench.world
+    def record(self, commanded_v: float) -> bool:
+        """Record the truth after a tick (``commanded_v``: the speed just sent); False once the run is over."""
+        world = self.world
         pose = world.robot_pose
         self._robot.append((pose.x, pose.y))
         self._person.append(tuple(world.person_position))  # type: ignore[arg-type]
         if world.elapsed >= self.cfg.sim.max_time_s:
             return False
-        if world.person_finished and abs(world.robot_twist.v) < STANDSTILL_V and abs(out.v) < STANDSTILL_V:
+        if world.person_finished and abs(world.robot_twist.v) < STANDSTILL_V and abs(commanded_v) < STANDSTILL_V:
             self._still_since = world.t if self._still_since is None else self._still_since
             return world.t - self._still_since < self.cfg.sim.settle_s
         self._still_since = None
         return True
 
     def result(self) -> TrialResult:
-        world = self.bench.world
+        world = self.world
         robot = decimate_path(np.array(self._robot).reshape(-1, 2))
         person = decimate_path(np.array(self._person).reshape(-1, 2))
         ground = self.course.person.path
@@ -105,7 +107,7 @@ class TrialRecorder:
         return TrialResult(
             seed=self.seed,
             completion_ratio=completion_ratio(ground, robot[-1], float(self.cfg.follower.follow_distance)),
-            loss_of_track_events=int(self.pipeline.tracker.loss_events),
+            loss_of_track_events=int(self._loss_events()),
             length_ratio=length_ratio(robot, person),
             path_error_mean_m=float(errors.mean()) if len(errors) else 0.0,
             path_error_max_m=float(errors.max()) if len(errors) else 0.0,
@@ -128,14 +130,14 @@ def run_trial(
     """Run one headless trial on the simulated clock and return its metrics."""
     bench, devices = build_bench(course, cfg, seed, render_stride)
     pipeline = FollowPipeline(cfg)
-    recorder = TrialRecorder(course, cfg, bench, pipeline, seed)
+    recorder = TrialRecorder(course, cfg, bench.world, seed, lambda: pipeline.tracker.loss_events)
     loop = ControlLoop(devices, pipeline, cfg.loop.rate_hz, before_tick=lambda t: bench.advance(t - bench.t))
     devices.pan.home()
     period = 1.0 / cfg.loop.rate_hz
     k = 0
     while True:
         out = loop.tick(k * period)
-        if not recorder.record(out):
+        if not recorder.record(out.v):
             break
         k += 1
         if progress is not None and k % int(cfg.loop.rate_hz) == 0:
