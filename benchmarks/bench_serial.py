@@ -26,7 +26,7 @@ from pfd.drivers.biclops_pan_unit import FAULT_CHECK_PERIOD_S
 from pfd.drivers.pmd_codec import decode_reply, encode_command
 from pfd.drivers.pmd_tables import WORDS, Op
 from pfd.drivers.s300_telegram import S300Parser, crc16_ccitt_false
-from pfd.evaluation.emulated import biclops_emulator
+from pfd.evaluation.emulated_world import biclops_emulator
 from pfd.sim_drivers.s300_emulator import S300Faults, S300StreamGenerator, room_scene
 
 SENSOR_HZ = 25.0

@@ -80,12 +80,21 @@ def build_parser() -> argparse.ArgumentParser:
     diag_sub = diag.add_subparsers(dest="device", required=True, metavar="DEVICE")
     biclops = diag_sub.add_parser("biclops", help="TRACLabs Biclops pan-tilt unit")
     s300 = diag_sub.add_parser("s300", help="SICK S300 laser scanner")
-    for p in (biclops, s300):
+    kinect = diag_sub.add_parser("kinect", help="Kinect depth camera (or the replay backend)")
+    robulab = diag_sub.add_parser("robulab", help="Robosoft robuLAB10 base (PURE over UDP); it does not move")
+    robulab.add_argument("--host", metavar="H", help="the base's address (default: from the config)")
+    robulab.add_argument("--port", type=int, metavar="P", help="its PURE UDP port (default: from the config)")
+    robulab.add_argument("--local-port", type=int, metavar="P", help="UDP port to bind here (0 = any; default: from the config)")
+    for p in (biclops, s300, kinect, robulab):
         _add_common(p)
-        p.add_argument("--port", metavar="PORT", help="serial port or pyserial URL (default: from the config)")
-        p.add_argument("--baud", type=int, metavar="B", help="baud rate the device is at now (default: from the config)")
         p.add_argument("--emulate", action="store_true", help="start the device's emulator and diagnose it instead")
         p.add_argument("--json", action="store_true", help="print one JSON object")
+    for p in (biclops, s300):
+        p.add_argument("--port", metavar="PORT", help="serial port or pyserial URL (default: from the config)")
+        p.add_argument("--baud", type=int, metavar="B", help="baud rate the device is at now (default: from the config)")
+    kinect.add_argument("--backend", choices=("kinect2", "replay"), help="camera backend (default: from the config)")
+    kinect.add_argument("--replay", metavar="PATH", help="replay these frames (a PCD file or a folder): implies --backend replay")
+    kinect.add_argument("--frames", type=int, default=30, metavar="N", help="frames to read")
     biclops.add_argument("--counts-per-rev", type=int, metavar="N", help="encoder counts per revolution (12000 or 20000 on known units)")
     biclops.add_argument("--scan-baud", action="store_true", help="if the unit does not answer at --baud, try every rate in biclops.baud_search")
     biclops.add_argument("--home", action="store_true", help="home both axes on their sensors (the axes move)")
@@ -131,21 +140,25 @@ def _print_result(result: object) -> None:
     )
 
 
-async def _sim_emulated(course, cfg: PfdConfig, pipeline, clock):  # type: ignore[no-untyped-def]
-    """The daemon with the real serial drivers against their emulators; returns the run's metrics."""
+async def _sim_emulated(course, cfg: PfdConfig):  # type: ignore[no-untyped-def]
+    """The daemon with every real driver against the emulators of a world in its own process; the run's metrics."""
     from pfd.daemon.service import run_service
     from pfd.evaluation.emulated import EmulatedBench
-    from pfd.evaluation.trials import TrialRecorder
+    from pfd.pipeline import FollowPipeline
 
-    bench = EmulatedBench(course, cfg, cfg.sim.seed, clock)
+    bench = EmulatedBench(course, cfg, cfg.sim.seed)
     try:
         await bench.start()
-        assert bench.sim is not None
-        recorder = TrialRecorder(course, bench.cfg, bench.sim.world, cfg.sim.seed, lambda: pipeline.tracker.loss_events)
-        await run_service(bench.devices, pipeline, bench.cfg, clock, bench.before_tick, lambda out: recorder.record(out.v))
+        pipeline = FollowPipeline(bench.cfg)
+        await run_service(bench.devices, pipeline, bench.cfg, bench.clock, after_tick=bench.running)
     finally:
         await bench.stop()
-    return recorder.result()
+    result = bench.result(pipeline.tracker.loss_events)
+    if result is None:
+        raise PfdError("the run ended before the course was completed")
+    if bench.cpu_fraction is not None:
+        print(f"daemon process: {bench.cpu_fraction * 100:.1f} % of one core (drivers, pipeline and loop; the world runs apart)")
+    return result
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -161,10 +174,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise ConfigError("--speed-up", "", "emulated devices run in real time, as the drivers' timeouts do; drop --speed-up")
     cfg = _config(args)
     course = load_course(args.course)
-    pipeline = FollowPipeline(cfg)
     if args.devices == "emulated":
-        result = asyncio.run(_sim_emulated(course, cfg, pipeline, ScaledClock(args.speed_up)))
+        result = asyncio.run(_sim_emulated(course, cfg))
     else:
+        pipeline = FollowPipeline(cfg)
         bench, devices = build_bench(course, cfg, cfg.sim.seed)
         recorder = TrialRecorder(course, cfg, bench.world, cfg.sim.seed, lambda: pipeline.tracker.loss_events)
         clock = ScaledClock(args.speed_up)
@@ -242,6 +255,21 @@ def cmd_detect(args: argparse.Namespace) -> int:
 def _diag_config(args: argparse.Namespace) -> PfdConfig:
     cfg = load_config(args.config)
     section: dict[str, object] = {}
+    if args.device == "robulab":
+        if args.emulate:  # the emulator listens on loopback; bind any free port next to it
+            section.update(host="127.0.0.1", local_host="127.0.0.1", local_port=0)
+        for key, value in (("host", args.host), ("port", args.port), ("local_port", args.local_port)):
+            if value is not None:
+                section[key] = value
+        return with_overrides(cfg, robulab=section) if section else cfg
+    if args.device == "kinect":
+        if args.replay:
+            section.update(backend="replay", replay_path=args.replay)
+        elif args.backend:
+            section["backend"] = args.backend
+        if args.emulate:
+            section["backend"] = "kinect2"
+        return with_overrides(cfg, kinect=section) if section else cfg
     if args.port:
         section["port"] = args.port
     if args.device == "biclops":
@@ -250,7 +278,7 @@ def _diag_config(args: argparse.Namespace) -> PfdConfig:
         if args.counts_per_rev:
             section["pan_counts_per_rev"] = args.counts_per_rev
         elif args.emulate and not cfg.biclops.pan_counts_per_rev:
-            from pfd.evaluation.emulated import EMULATED_COUNTS_PER_REV
+            from pfd.evaluation.emulated_world import EMULATED_COUNTS_PER_REV
 
             section["pan_counts_per_rev"] = EMULATED_COUNTS_PER_REV
         if not args.scan_baud:
@@ -265,9 +293,18 @@ def _diag_config(args: argparse.Namespace) -> PfdConfig:
 def _emulator(args: argparse.Namespace, cfg: PfdConfig):  # type: ignore[no-untyped-def]
     """The device's emulator, not yet started, with the port it serves."""
     if args.device == "biclops":
-        from pfd.evaluation.emulated import biclops_emulator
+        from pfd.evaluation.emulated_world import biclops_emulator
 
         return biclops_emulator(cfg)
+    if args.device == "kinect":
+        from pfd.sim_drivers.camera_emulator import world_camera_emulator
+
+        return world_camera_emulator(cfg)
+    if args.device == "robulab":
+        from pfd.evaluation.emulated_world import drive_properties
+        from pfd.sim_drivers.robulab_emulator import PureEmulatorCore, UdpPureEmulator
+
+        return UdpPureEmulator(PureEmulatorCore(props=drive_properties(cfg)))
     from pfd.sim_drivers.s300_emulator import PtyS300Emulator, room_scene
 
     return PtyS300Emulator(room_scene(6.0, 4.0, x=-1.0, y=0.5), baud=cfg.s300.baud)
@@ -289,10 +326,21 @@ def cmd_diag(args: argparse.Namespace) -> int:
     if args.emulate:
         emulator = _emulator(args, cfg)
         emulator.start()
-        cfg = with_overrides(cfg, **{args.device: {"port": emulator.port}})
+        if args.device == "robulab":
+            cfg = with_overrides(cfg, robulab={"port": emulator.address[1]})
+        elif args.device != "kinect":
+            cfg = with_overrides(cfg, **{args.device: {"port": emulator.port}})
     section = getattr(cfg, args.device)
     try:
-        if args.device == "biclops":
+        if args.device == "kinect":
+            from pfd.diag.kinect import diagnose_kinect
+
+            report = diagnose_kinect(cfg, frames=max(1, args.frames))
+        elif args.device == "robulab":
+            from pfd.diag.robulab import diagnose_robulab
+
+            report = diagnose_robulab(cfg)
+        elif args.device == "biclops":
             from pfd.diag.biclops import diagnose_biclops
 
             report = diagnose_biclops(cfg, home=args.home, sweep=args.sweep)
@@ -303,14 +351,21 @@ def cmd_diag(args: argparse.Namespace) -> int:
     except PfdError as exc:
         if not args.json:
             raise
-        baud = section.power_on_baud if args.device == "biclops" else section.baud
-        _print_report({"ok": False, "port": section.port, "baud": baud, "error": str(exc)}, True)
+        if args.device == "kinect":
+            failed = {"ok": False, "backend": section.backend, "error": str(exc)}
+        elif args.device == "robulab":
+            failed = {"ok": False, "host": section.host, "port": section.port, "error": str(exc)}
+        else:
+            baud = section.power_on_baud if args.device == "biclops" else section.baud
+            failed = {"ok": False, "port": section.port, "baud": baud, "error": str(exc)}
+        _print_report(failed, True)
         return 2 if isinstance(exc, ConfigError) else 1
     finally:
         if emulator is not None:
             emulator.stop()
     if emulator is not None:
-        report["port"] = f"{report['port']} (emulated)"
+        key = {"kinect": "backend", "robulab": "host"}.get(args.device, "port")
+        report[key] = f"{report[key]} (emulated)"
     _print_report(report, args.json)
     return 0 if report["ok"] else 1
 

@@ -1,5 +1,6 @@
 """`pfd diag s300 | biclops`: the report against the emulators, and one clear line when the device is not there."""
 
+import importlib.util
 import json
 
 import pytest
@@ -80,7 +81,11 @@ def test_biclops_unhomed_reads_only_and_refuses_to_sweep(capsys):
 
 
 def test_biclops_at_another_baud_needs_the_baud_scan(capsys):
-    from pfd.sim_drivers.biclops_emulator import BiclopsEmulatorCore, BiclopsEmulatorOptions, PtyBiclopsEmulator
+    from pfd.sim_drivers.biclops_emulator import (
+        BiclopsEmulatorCore,
+        BiclopsEmulatorOptions,
+        PtyBiclopsEmulator,
+    )
 
     with PtyBiclopsEmulator(BiclopsEmulatorCore(BiclopsEmulatorOptions(power_on_baud=57600))) as emu:
         base = ["diag", "biclops", "--port", emu.port, "--counts-per-rev", "12000", "--json"]
@@ -89,3 +94,26 @@ def test_biclops_at_another_baud_needs_the_baud_scan(capsys):
         assert failed["ok"] is False and failed["baud"] == 9600 and "--scan-baud" in failed["error"]
         assert main([*base, "--scan-baud"]) == 0
         assert _json(capsys)["baud"] == 416667
+
+
+def test_kinect_against_its_emulator_sees_the_person(capsys):
+    assert main(["diag", "kinect", "--emulate", "--json", "--frames", "10"]) == 0
+    report = _json(capsys)
+    assert report["ok"] is True and report["backend"] == "kinect2 (emulated)" and report["frames"] == 10
+    assert report["intrinsics"]["width"] == 512 and report["intrinsics"]["pixel_offset"] == 0.5
+    assert 0.5 <= report["depth_m"]["min"] < report["depth_m"]["median"] < report["depth_m"]["max"] <= 4.5
+    assert len(report["people"]) == 1 and 0.8 < report["people"][0]["range"] < 2.0
+
+
+def test_kinect_replays_a_capture(capsys):
+    assert main(["diag", "kinect", "--replay", "tests/data/person.pcd", "--json", "--frames", "3"]) == 0
+    report = _json(capsys)
+    assert report["backend"] == "replay" and report["people"] and report["intrinsics"]["width"] == 640
+
+
+def test_kinect_without_the_binding_says_how_to_install_it(capsys):
+    if importlib.util.find_spec("pylibfreenect2") is not None:
+        pytest.skip("pylibfreenect2 is installed here")
+    assert main(["diag", "kinect", "--backend", "kinect2"]) == 1
+    err = capsys.readouterr().err
+    assert "pip install" in err and "pfd[kinect]" in err and "Traceback" not in err

@@ -207,6 +207,7 @@ class S300Laser:
         if self._thread is not None:
             return
         self._serial = self._open_port()
+        self._serial.reset_input_buffer()  # what the scanner sent before we listened is old: start with fresh scans
         self._connected = True
         self._closing.clear()
         self._thread = threading.Thread(target=self._run, name=f"s300-reader {self.port}", daemon=True)

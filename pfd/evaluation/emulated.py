@@ -1,9 +1,10 @@
-"""The simulated bench with the real serial drivers: what runs on the robot, minus the hardware.
+"""The all-emulated bench: the daemon with every real driver, against emulators tied to one world.
 
-The Biclops and S300 drivers talk to their emulators over pseudo-terminals, byte for byte as they would
-talk to the devices; the emulators are tied to one world simulation running on the loop's clock (the
-pan unit's axis turns the world's camera, the scanner streams the world's scans). The camera and the base
-are the in-process twins until their own drivers and emulators exist.
+The world and the device emulators run in a process of their own (:mod:`pfd.evaluation.emulated_world`);
+this process holds what runs on the robot: the Biclops and S300 drivers on their pseudo-terminals, the
+robuLAB10 driver on UDP, the Kinect driver on the camera emulator (the fake libfreenect2 binding, fed
+with the frames the world renders), the pipeline and the loop. Both processes read the host's monotonic
+clock from the same origin, so readings from either side carry comparable times.
 
 The world starts once the devices are up (connected, baud switched, pan homed), so the person does not
 walk off while the pan unit is still homing.
@@ -11,109 +12,178 @@ walk off while the pan unit is still homing.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import dataclasses
+import multiprocessing
+import resource
+import threading
 import time
-from collections.abc import Callable
 
 import numpy as np
 
 from pfd.config import PfdConfig, with_overrides
 from pfd.daemon.loop import Devices, ScaledClock
 from pfd.drivers.biclops_pan_unit import BiclopsPanUnit
+from pfd.drivers.kinect import KinectCamera
+from pfd.drivers.robulab import RobulabBase
 from pfd.drivers.sick_s300 import S300LaserScanner
-from pfd.sim_drivers.biclops_emulator import (
-    BiclopsEmulatorCore,
-    BiclopsEmulatorOptions,
-    PtyBiclopsEmulator,
-)
+from pfd.errors import DeviceError
+from pfd.evaluation.emulated_world import Endpoints, run_world
+from pfd.evaluation.trials import TrialResult
+from pfd.pipeline import TickOutputs
 from pfd.sim_drivers.course import Course
-from pfd.sim_drivers.s300_emulator import PtyS300Emulator, words_from_ranges
-from pfd.sim_drivers.twins import SimBench
-from pfd.sim_drivers.world import S300_ANGLES, World
+from pfd.sim_drivers.fake_pylibfreenect2 import FakeFreenect2, installed
 
-EMULATED_COUNTS_PER_REV = 12000
-"""Encoder resolution the emulated unit has when the configuration leaves it unset."""
-PAN_START_SPREAD_DEG = 40.0
-"""The emulated pan unit powers on somewhere within +/- this angle of its home (seeded)."""
+WORLD_START_TIMEOUT_S = 30.0
+"""The world process has this long to bring its emulators up."""
+SENSOR_SHAPE = (424, 512)
+"""The Kinect v2 depth image; the world renders every decimation-th pixel of it."""
+FRAME_WAIT_S = 0.25
+"""The camera emulator waits this long for the world's next frame before it delivers an empty one."""
 
 
-def biclops_emulator(
-    cfg: PfdConfig,
-    *,
-    clock: Callable[[], float] = time.monotonic,
-    seed: int = 0,
-    start_angle_deg: tuple[float, float] = (0.0, 0.0),
-) -> PtyBiclopsEmulator:
-    """An emulated unit built as ``cfg.biclops`` describes the real one (not started)."""
-    b = cfg.biclops
-    pan_counts = b.pan_counts_per_rev or EMULATED_COUNTS_PER_REV
-    options = BiclopsEmulatorOptions(
-        power_on_baud=b.power_on_baud,
-        counts_per_rev=(pan_counts, b.tilt_counts_per_rev or pan_counts),
-        start_angle_deg=start_angle_deg,
-        home_width_counts=(b.pan_home_width_counts, b.tilt_home_width_counts),
-        home_active_low=(b.pan_home_active_low, b.tilt_home_active_low),
-        hard_stop_deg=(b.pan_hard_limit_deg, b.tilt_hard_limit_deg),
-        seed=seed,
-    )
-    return PtyBiclopsEmulator(BiclopsEmulatorCore(options), clock=clock)
+class FrameFeed:
+    """Receives what the world process sends: rendered frames (newest kept) and the run's result."""
+
+    def __init__(self, conn: multiprocessing.connection.Connection) -> None:
+        self._conn = conn
+        self._cond = threading.Condition()
+        self._frame: tuple[float, int, np.ndarray] | None = None
+        self.result: TrialResult | None = None
+        self.done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="pfd-frame-feed", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while True:
+                message = self._conn.recv()
+                if message[0] == "frame":
+                    _, t, sequence, decimation, depth_m = message
+                    with self._cond:
+                        self._frame = (t, sequence, _sensor_image_mm(depth_m, decimation))
+                        self._cond.notify_all()
+                elif message[0] == "done":
+                    self.result = message[1]
+                    self.done.set()
+        except (EOFError, OSError):
+            self.done.set()
+
+    def next_frame(self, after: int, timeout: float) -> tuple[float, int, np.ndarray] | None:
+        """The newest frame with a sequence above ``after``, waiting at most ``timeout`` s for one."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._frame is not None and self._frame[1] > after, timeout)
+            frame = self._frame
+        return frame if frame is not None and frame[1] > after else None
+
+
+def _cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)  # this process only: the world's is a child
+    return usage.ru_utime + usage.ru_stime
+
+
+def _sensor_image_mm(depth_m: np.ndarray, decimation: int) -> np.ndarray:
+    """The full-resolution image in millimetres (0 = no data) from every decimation-th pixel."""
+    full = np.repeat(np.repeat(depth_m, decimation, axis=0), decimation, axis=1)[: SENSOR_SHAPE[0], : SENSOR_SHAPE[1]]
+    return np.nan_to_num(full * 1000.0, nan=0.0).astype(np.float32)
 
 
 class EmulatedBench:
-    """One world, the Biclops and S300 emulators tied to it, the real drivers on their pseudo-terminals."""
+    """The daemon's devices: the four real drivers, against the emulators of a world in its own process."""
 
-    def __init__(self, course: Course, cfg: PfdConfig, seed: int, clock: ScaledClock | None = None) -> None:
-        self.course = course
-        self.seed = seed
-        self.clock = clock if clock is not None else ScaledClock(1.0)
-        rng = np.random.default_rng(seed)
-        spread = PAN_START_SPREAD_DEG
-        start = (float(rng.uniform(-spread, spread)), float(rng.uniform(-spread, spread) / 4))
-        self.pan_emulator = biclops_emulator(cfg, clock=self.clock.now, seed=seed, start_angle_deg=start)
-        pan_counts, tilt_counts = self.pan_emulator.core.options.counts_per_rev
-        self.laser_emulator = PtyS300Emulator(self._scene, baud=cfg.s300.baud, clock=self.clock.now, seed=seed)
-        self.cfg = with_overrides(
-            cfg,
-            biclops={"port": self.pan_emulator.port, "pan_counts_per_rev": pan_counts, "tilt_counts_per_rev": tilt_counts},
-            s300={"port": self.laser_emulator.port},
+    def __init__(self, course: Course, cfg: PfdConfig, seed: int) -> None:
+        self.course, self.seed = course, seed
+        self.clock = ScaledClock(1.0)
+        origin = time.monotonic() - self.clock.now()
+        ctx = multiprocessing.get_context("spawn")
+        self._data, world_data = ctx.Pipe(duplex=False)
+        world_control, self._control = ctx.Pipe(duplex=False)
+        self._process = ctx.Process(
+            target=run_world, args=(course, cfg, seed, origin, world_control, world_data), name="pfd-world", daemon=True
         )
-        self.pan = BiclopsPanUnit(self.cfg, clock=self.clock.now)
-        self.laser = S300LaserScanner(self.cfg, clock=self.clock.now)
-        self.sim: SimBench | None = None
-        self._no_return = words_from_ranges(np.full(len(S300_ANGLES), np.inf))
+        self._world_ends = (world_control, world_data)
+        self.cfg = cfg
+        self.feed: FrameFeed | None = None
+        self._devices: Devices | None = None
+        self._binding = contextlib.ExitStack()
+        self._last_frame = -1
+        self._cpu_mark: tuple[float, float] | None = None
+        self.cpu_fraction: float | None = None
+        """CPU time of this (the daemon's) process over wall time, from the world's start to :meth:`stop`."""
 
     @property
     def devices(self) -> Devices:
         """The daemon's four devices (after :meth:`start`)."""
-        if self.sim is None:
+        if self._devices is None:
             raise RuntimeError("the emulated bench is not started")
-        return Devices(pan=self.pan, laser=self.laser, camera=self.sim.camera, base=self.sim.base)
+        return self._devices
 
     async def start(self) -> None:
-        """Start the emulators, bring the real drivers up against them, then start the world."""
-        self.pan_emulator.start()
-        self.laser_emulator.start()
-        await self.pan.start()
-        await self.laser.start()
-        self.sim = SimBench(World(self.course, self.cfg, self.seed, t0=self.clock.now()), self.cfg)
+        """Start the world process and its emulators, bring the real drivers up, then start the world."""
+        self._process.start()
+        for end in self._world_ends:
+            end.close()
+        if not await asyncio.to_thread(self._data.poll, WORLD_START_TIMEOUT_S):
+            raise DeviceError(f"the emulated world did not come up within {WORLD_START_TIMEOUT_S:.0f} s")
+        ends: Endpoints = self._data.recv()
+        host, port = ends.robulab
+        self.cfg = with_overrides(
+            self.cfg,
+            biclops={"port": ends.biclops_port, "pan_counts_per_rev": ends.pan_counts_per_rev, "tilt_counts_per_rev": ends.tilt_counts_per_rev},
+            s300={"port": ends.s300_port},
+            robulab={"host": host, "port": port, "local_host": "127.0.0.1", "local_port": 0},
+            kinect={"backend": "kinect2"},
+        )
+        self.feed = FrameFeed(self._data)
+        # The camera emulator: the fake libfreenect2 binding, one frame per frame the world renders.
+        self._binding.enter_context(installed(FakeFreenect2(source=self._world_frame, step=True)))
+        clock = self.clock.now
+        devices = Devices(
+            pan=BiclopsPanUnit(self.cfg, clock=clock),
+            laser=S300LaserScanner(self.cfg, clock=clock),
+            camera=KinectCamera(self.cfg, clock=clock),
+            base=RobulabBase(self.cfg, clock=clock),
+        )
+        for device in devices.all():
+            await device.start()
+        self._devices = devices
+        self._control.send("start")
+        self._cpu_mark = (_cpu_seconds(), time.monotonic())
+
+    def _world_frame(self, sequence: int, t: float) -> np.ndarray:
+        assert self.feed is not None
+        frame = self.feed.next_frame(self._last_frame, FRAME_WAIT_S)
+        if frame is None:
+            return np.zeros(SENSOR_SHAPE, np.float32)
+        self._last_frame = frame[1]
+        return frame[2]
+
+    def running(self, out: TickOutputs) -> bool:
+        """After each tick: False once the world says the run is over."""
+        return self.feed is not None and not self.feed.done.is_set()
+
+    def result(self, loss_events: int) -> TrialResult | None:
+        """The run's metrics from the world's ground truth, with the daemon's loss-of-track count."""
+        if self.feed is None or self.feed.result is None:
+            return None
+        return dataclasses.replace(self.feed.result, loss_of_track_events=loss_events)
 
     async def stop(self) -> None:
-        """Stop the drivers (they leave the devices safe), then the emulators."""
-        await self.laser.stop()
-        await self.pan.stop()
-        self.laser_emulator.stop()
-        self.pan_emulator.stop()
-
-    def before_tick(self, t: float) -> None:
-        """Bring the world to the loop's time, its camera turned to where the emulated pan axis is."""
-        assert self.sim is not None
-        emulator = self.pan_emulator
-        with emulator.lock:
-            angle, rate = emulator.core.axis_angle(0), emulator.core.axis_rate(0)
-        sign = self.cfg.biclops.pan_sign  # the unit's counts turn the camera this way in the robot's frame
-        self.sim.world.set_pan_state(sign * angle, sign * rate)
-        self.sim.advance(t - self.sim.t)
-
-    def _scene(self, scan_number: int, t: float) -> np.ndarray:
-        """What the emulated scanner sees: the world's newest scan (nothing before the world starts)."""
-        scan = self.sim.laser.latest() if self.sim is not None else None
-        return self._no_return if scan is None else words_from_ranges(scan.ranges)
+        """Stop the drivers (they leave the devices safe), then the world and its emulators."""
+        if self._cpu_mark is not None:
+            cpu, wall = self._cpu_mark
+            self.cpu_fraction = (_cpu_seconds() - cpu) / max(time.monotonic() - wall, 1e-9)
+            self._cpu_mark = None
+        if self._devices is not None:
+            for device in reversed(self._devices.all()):
+                await device.stop()
+        if self._process.is_alive():
+            try:
+                self._control.send("stop")
+            except OSError:
+                pass
+            await asyncio.to_thread(self._process.join, 10.0)
+        if self._process.is_alive():
+            self._process.kill()
+        self._binding.close()

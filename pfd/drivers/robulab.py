@@ -1,0 +1,798 @@
+"""The Robosoft robuLAB10 base over PURE (UDP): a request/notification client and the daemon's base device.
+
+:class:`PureClient` owns one asyncio UDP socket. Requests carry ids cycling over 1..253 and are matched
+to responses on (id, action, target); a lost datagram is retried (idempotent actions only) and a request
+unanswered after every try raises :class:`~pfd.errors.DeviceTimeoutError`. Status notifications land in
+per-instance latest-value slots stamped with the host receive time. A bad datagram is counted and dropped,
+never raised: PURE has no checksum, so a length check is all that tells garbage from data.
+
+:class:`RobulabBase` is the :class:`~pfd.drivers.interfaces.MobileBase` the daemon uses. It discovers the
+services through the Directory (instance numbers differ between Robosoft robots), reads the limits and
+the wheel track, subscribes to the drive status, the pose and the battery, and keeps the base's 1 s
+watchdog fed by resending the latest velocity command at a fixed rate, changed or not: a loop that sent
+only changes would make the robot stutter. When the status streams go stale (the controller restarted,
+or the network went away) it reports the link lost, which stops the pipeline, and re-subscribes with
+backoff until they flow again.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import atexit
+import contextlib
+import math
+import socket
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from pfd.config import PfdConfig, RobulabConfig
+from pfd.drivers import pure_codec as pc
+from pfd.drivers.interfaces import BaseLimits, BaseStatus, MobileBase, Odometry
+from pfd.errors import (
+    DeviceConnectionError,
+    DeviceError,
+    DeviceInitError,
+    DeviceStatusError,
+    DeviceTimeoutError,
+)
+from pfd.geometry import Pose2D
+from pfd.log import get_logger
+
+log = get_logger("robulab")
+
+IDEMPOTENT_ACTIONS = frozenset({pc.Action.GET, pc.Action.QUERY, pc.Action.REPLACE})
+"""Actions that may be repeated with the same id when the response is lost (subscriptions opt in too)."""
+RATE_WINDOW_S = 2.0
+"""Notification rates in :meth:`RobulabBase.health` are measured over this much recent time."""
+SUPERVISE_PERIOD_S = 0.05
+"""How often the stream ages are judged."""
+RESUBSCRIBE_BACKOFF_S = (0.2, 2.0)
+"""First and longest wait between re-subscription attempts while a stream stays stale."""
+STALE_PERIODS = 3
+"""A periodic stream is stale after this many periods without a notification (never sooner than link_loss_s)."""
+STOP_FRAMES = 3
+STOP_FRAME_GAP_S = 0.01
+"""Stop frames are spaced a little: UDP losses come in bursts."""
+
+Trace = Callable[[str, bytes, float], None]
+"""``trace(direction, datagram, t)``: direction is "in" or "out", ``t`` the client clock."""
+Decoder = Callable[[bytes], Any]
+Listener = Callable[[Any, float], None]
+
+
+class Slot:
+    """The newest decoded status of one service instance, with its host receive time."""
+
+    __slots__ = ("arrivals", "count", "decoder", "listener", "received", "value")
+
+    def __init__(self, decoder: Decoder, listener: Listener | None) -> None:
+        self.decoder = decoder
+        self.listener = listener
+        self.value: Any = None
+        self.received = -math.inf
+        self.count = 0
+        self.arrivals: deque[float] = deque(maxlen=1024)
+
+    def rate(self, now: float) -> float:
+        """Notifications per second over the last RATE_WINDOW_S."""
+        recent = [t for t in self.arrivals if now - t <= RATE_WINDOW_S]
+        return (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) >= 2 and recent[-1] > recent[0] else 0.0
+
+
+@dataclass
+class ClientCounters:
+    sent: int = 0
+    received: int = 0
+    requests: int = 0
+    responses: int = 0
+    notifications: int = 0
+    retries: int = 0
+    timeouts: int = 0
+    truncated: int = 0
+    oversized: int = 0
+    invalid: int = 0
+    """Right length, impossible content (an unknown status code, a non-finite value)."""
+    unknown: int = 0
+    """Datagrams of no known kind (the undocumented 0x00 "error telegram")."""
+    unmatched: int = 0
+    """Responses to no pending request (late answers to a retried one, duplicates)."""
+    unknown_service: int = 0
+    send_errors: int = 0
+    socket_errors: int = 0
+    """Errors the OS reported on the socket (e.g. ICMP port unreachable while the server is down)."""
+
+    @property
+    def bad_datagrams(self) -> int:
+        return self.truncated + self.oversized + self.invalid + self.unknown
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, client: PureClient) -> None:
+        self._client = client
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._client._received(data)
+
+    def error_received(self, exc: Exception) -> None:
+        self._client._socket_error(exc)
+
+
+class PureClient:
+    """One UDP socket to a PURE server: requests with retries, notifications into latest-value slots."""
+
+    def __init__(
+        self, cfg: RobulabConfig, *, clock: Callable[[], float] = time.monotonic, trace: Trace | None = None
+    ) -> None:
+        self.cfg = cfg
+        self.counters = ClientCounters()
+        self.trace = trace
+        self._clock = clock
+        self._transport: asyncio.DatagramTransport | None = None
+        self._pending: dict[tuple[int, int, int], asyncio.Future[pc.Response]] = {}
+        self._next_id = pc.MIN_REQUEST_ID
+        self._slots: dict[int, Slot] = {}
+        self._unknown_logged: set[int] = set()
+        self._logged: set[str] = set()
+        self.remote: tuple[Any, ...] | None = None
+
+    @property
+    def where(self) -> str:
+        return f"{self.cfg.host}:{self.cfg.port}"
+
+    async def open(self) -> None:
+        """Bind cfg.local_host:local_port and aim at cfg.host:port; raises DeviceConnectionError if it cannot."""
+        if self._transport is not None:
+            return
+        c = self.cfg
+        loop = asyncio.get_running_loop()
+        try:
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Protocol(self), local_addr=(c.local_host, c.local_port), remote_addr=(c.host, c.port)
+            )
+        except OSError as exc:
+            raise DeviceConnectionError(
+                f"cannot open UDP from {c.local_host}:{c.local_port} to the robuLAB10 at {self.where}: {exc}; "
+                "is robulab.host right and this computer on the base's network? Is another program bound to "
+                "robulab.local_port (0 picks any free port)?"
+            ) from None
+        self._transport = transport
+        self.remote = transport.get_extra_info("peername")
+
+    def close(self) -> None:
+        transport, self._transport = self._transport, None
+        if transport is not None:
+            transport.close()
+        for fut in self._pending.values():
+            if not fut.done():
+                fut.cancel()
+        self._pending.clear()
+
+    def route(self, instance: int, decoder: Decoder, listener: Listener | None = None) -> Slot:
+        """Decode ``instance``'s notifications with ``decoder`` into a slot (and call ``listener(value, t)``)."""
+        slot = Slot(decoder, listener)
+        self._slots[instance] = slot
+        return slot
+
+    def send(self, datagram: bytes) -> bool:
+        """Send without waiting for anything (notifications); a failure is counted, logged once, and False."""
+        transport = self._transport
+        if transport is None:
+            return False
+        try:
+            transport.sendto(datagram)
+        except OSError as exc:
+            self.counters.send_errors += 1
+            self._log_once("send", "robuLAB10 send failed; is the base's network up? (robulab.host)", error=str(exc))
+            return False
+        self.counters.sent += 1
+        if self.trace is not None:
+            self.trace("out", datagram, self._clock())
+        return True
+
+    async def request(
+        self,
+        action: int,
+        target: int,
+        payload: bytes = b"",
+        *,
+        idempotent: bool | None = None,
+    ) -> pc.Response:
+        """Send a request and return its OK response; a non-zero result raises DeviceStatusError.
+
+        Only idempotent requests are repeated when no response comes within cfg.request_timeout_s;
+        after cfg.attempts tries a DeviceTimeoutError says what to check.
+        """
+        if self._transport is None:
+            raise DeviceConnectionError(f"the PURE client for {self.where} is closed; start the base first")
+        repeat = action in IDEMPOTENT_ACTIONS if idempotent is None else idempotent
+        tries = self.cfg.attempts if repeat else 1
+        key = self._allocate(action, target)
+        datagram = pc.build_request(key[0], action, target, payload)
+        fut: asyncio.Future[pc.Response] = asyncio.get_running_loop().create_future()
+        self._pending[key] = fut
+        self.counters.requests += 1
+        try:
+            for attempt in range(tries):
+                if attempt:
+                    self.counters.retries += 1
+                self.send(datagram)
+                try:
+                    response = await asyncio.wait_for(asyncio.shield(fut), self.cfg.request_timeout_s)
+                    break
+                except asyncio.TimeoutError:
+                    continue
+            else:
+                self.counters.timeouts += 1
+                raise DeviceTimeoutError(
+                    f"no reply from the robuLAB10 at {self.where} to {_action_name(action)} on instance {target} "
+                    f"after {tries} {'try' if tries == 1 else 'tries'}; is the base powered and this computer on its "
+                    "network? (robulab.host, robulab.port)"
+                )
+        finally:
+            self._pending.pop(key, None)
+        if response.result != pc.Result.OK:
+            name = pc.result_name(response.result)
+            raise DeviceStatusError(
+                f"the robuLAB10 at {self.where} refused {_action_name(action)} on instance {target}: {name} "
+                f"(result 0x{response.result:02X})",
+                response.result,
+                name,
+            )
+        return response
+
+    def _allocate(self, action: int, target: int) -> tuple[int, int, int]:
+        for _ in range(pc.MAX_REQUEST_ID):
+            request_id = self._next_id
+            self._next_id = request_id % pc.MAX_REQUEST_ID + 1
+            key = (request_id, int(action), target)
+            if key not in self._pending:
+                return key
+        raise DeviceError(f"{pc.MAX_REQUEST_ID} requests to {self.where} are already waiting for a response")
+
+    # -- receiving (called by the protocol) --------------------------------------------------------
+
+    def _received(self, data: bytes) -> None:
+        now = self._clock()
+        c = self.counters
+        c.received += 1
+        if self.trace is not None:
+            self.trace("in", data, now)
+        if not data:
+            c.truncated += 1
+            return
+        head = data[0]
+        if head == pc.NOTIFICATION_ID:
+            self._notification(data, now)
+        elif head == pc.ERROR_TELEGRAM_ID:
+            c.unknown += 1
+            self._log_once(
+                "error_telegram", "robuLAB10 sent an error telegram (first byte 0x00)", hex=data[:32].hex(" ")
+            )
+        elif len(data) < pc.RESPONSE_HEADER:
+            c.truncated += 1
+        else:
+            try:
+                response = pc.parse_response(data)
+            except pc.PureDecodeError:
+                c.invalid += 1
+                return
+            fut = self._pending.get((response.id, response.action, response.target))
+            if fut is None or fut.done():
+                c.unmatched += 1
+                return
+            c.responses += 1
+            fut.set_result(response)
+
+    def _notification(self, data: bytes, now: float) -> None:
+        c = self.counters
+        if len(data) < pc.NOTIFICATION_HEADER:
+            c.truncated += 1
+            return
+        target = data[1] | data[2] << 8
+        slot = self._slots.get(target)
+        if slot is None:
+            c.unknown_service += 1
+            if target not in self._unknown_logged:
+                self._unknown_logged.add(target)
+                log.info("robulab_unrouted_status", instance=target, length=len(data))
+            return
+        try:
+            value = slot.decoder(data[pc.NOTIFICATION_HEADER :])
+        except pc.PureDecodeError as exc:
+            setattr(c, exc.kind, getattr(c, exc.kind) + 1)
+            self._log_once(
+                f"bad{target}", "robuLAB10 status dropped", instance=target, length=len(data), error=str(exc)
+            )
+            return
+        c.notifications += 1
+        slot.value = value
+        slot.received = now
+        slot.count += 1
+        slot.arrivals.append(now)
+        if slot.listener is not None:
+            slot.listener(value, now)
+
+    def _socket_error(self, exc: Exception) -> None:
+        self.counters.socket_errors += 1
+        self._log_once("socket", "robuLAB10 socket error; is the base's PURE server running?", error=str(exc))
+
+    def _log_once(self, kind: str, message: str, **fields: Any) -> None:
+        if kind not in self._logged:
+            self._logged.add(kind)
+            log.warning(message, where=self.where, **fields)
+
+
+def _action_name(action: int) -> str:
+    try:
+        return pc.Action(action).name
+    except ValueError:
+        return f"action 0x{action:02X}"
+
+
+async def discover(client: PureClient) -> pc.ServiceMap:
+    """Read the Directory (pairs, then every name) and match the services the base needs."""
+    try:
+        entries = pc.parse_directory((await client.request(pc.Action.GET, pc.DIRECTORY_INSTANCE)).payload)
+    except DeviceStatusError as exc:
+        log.warning("robulab_directory_refused", error=str(exc), note="falling back to the known robuLAB10 instances")
+        entries = ()
+    except pc.PureDecodeError as exc:
+        raise DeviceInitError(
+            f"the PURE server at {client.where} sent a malformed Directory ({exc}); is it a robuLAB10?"
+        ) from None
+    replies = await asyncio.gather(
+        *(client.request(pc.Action.QUERY, pc.DIRECTORY_INSTANCE, pc.query_payload(i)) for i in range(len(entries))),
+        return_exceptions=True,
+    )
+    names: dict[int, str] = {}
+    for entry, reply in zip(entries, replies):
+        if isinstance(reply, pc.Response):
+            names[entry.instance] = pc.parse_name(reply.payload)
+        elif isinstance(reply, DeviceError):
+            log.info("robulab_name_unknown", instance=entry.instance, error=str(reply))
+        else:
+            raise reply
+    services = pc.resolve_services(entries, names)
+    log.info(
+        "robulab_directory",
+        services=[f"{e.instance}: 0x{e.type:04X} {names.get(e.instance, '?')}" for e in entries],
+        using=dict(services.instances),
+    )
+    for service, how in services.found_by.items():
+        if how == "fallback":
+            log.warning(
+                "robulab_service_assumed",
+                service=service,
+                instance=services.instances[service],
+                note="neither its type code nor its name is in the Directory; using the known robuLAB10 instance",
+            )
+    return services
+
+
+class RobulabBase(MobileBase):
+    """The robuLAB10 as pfd's mobile base; nothing the control loop calls ever blocks or raises."""
+
+    def __init__(
+        self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, trace: Trace | None = None
+    ) -> None:
+        self.cfg = cfg
+        self._rc = cfg.robulab
+        self._sign = float(cfg.robulab.omega_sign)
+        self.client = PureClient(cfg.robulab, clock=clock, trace=trace)
+        self._clock = clock
+        self.services: pc.ServiceMap | None = None
+        self.properties: pc.DifferentialProperties | None = None
+        r = cfg.robot
+        self._limits = BaseLimits(r.max_v, r.max_omega, r.max_accel, r.max_alpha)
+        self._v_range = (-r.max_v, r.max_v)
+        self._w_range = (-r.max_omega, r.max_omega)
+        self._target = (0.0, 0.0)
+        """The latest command in the base's own convention (omega_sign applied)."""
+        self._commanded_at: float | None = None
+        self._enable_since: float | None = None
+        self._timed_out = False
+        self._slots: dict[str, Slot] = {}
+        self._periods: dict[str, int] = {}
+        self._subscribed_at: dict[str, float] = {}
+        self._initial: Odometry | None = None
+        self._last_ticks: int | None = None
+        self._disabled_since: float | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._started = False
+        self._link_lost = False
+        self._up_at = -math.inf
+        self._stats = {
+            "link_losses": 0,
+            "resubscriptions": 0,
+            "resubscribe_failures": 0,
+            "command_timeouts": 0,
+            "keepalive_sent": 0,
+            "keepalive_late": 0,
+            "keepalive_errors": 0,
+            "restarts_seen": 0,
+        }
+        self._last_error = ""
+        self._variant_warned = False
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Discover, read the limits and the pose, subscribe, then keep the drive command flowing."""
+        if self._started:
+            return
+        await self.client.open()
+        try:
+            await self._connect()
+        except BaseException:
+            self.client.close()
+            raise
+        self._started = True
+        self._up_at = self._clock()
+        self._commanded_at, self._timed_out = None, False  # nothing commanded before this start moves the base
+        self._tasks = [
+            asyncio.create_task(self._keepalive(), name="robulab-keepalive"),
+            asyncio.create_task(self._supervise(), name="robulab-supervise"),
+        ]
+        atexit.register(self._exit_stop)
+
+    async def _connect(self) -> None:
+        client, rc = self.client, self._rc
+        services = self.services = await discover(client)
+        drive, pose = services.instances["differential"], services.instances["localization"]
+        reply = await client.request(pc.Action.GET, drive)
+        try:
+            self._set_limits(pc.parse_properties(reply.payload))
+            initial = pc.parse_pose((await client.request(pc.Action.GET, pose)).payload)
+        except pc.PureDecodeError as exc:
+            raise DeviceInitError(f"unexpected reply from the robuLAB10 at {client.where}: {exc}") from None
+        self._initial = Odometry(self._clock(), self._to_rep103(initial), 0.0, 0.0)
+        self._slots["drive"] = client.route(drive, pc.parse_drive_status, self._on_drive)
+        self._slots["pose"] = client.route(pose, pc.parse_pose_status)
+        self._periods = {"drive": rc.drive_period, "pose": rc.pose_period}
+        battery = services.get("battery")
+        if battery is not None:
+            self._slots["battery"] = client.route(battery, pc.parse_battery_status)
+            self._periods["battery"] = rc.battery_period
+        for stream in ("drive", "pose"):
+            await self._subscribe(stream)
+        if battery is not None:
+            try:
+                await self._subscribe("battery")
+            except DeviceError as exc:
+                log.warning("robulab_battery_unavailable", error=str(exc))
+
+    async def stop(self) -> None:
+        """Stop frames (enable 0, zero speeds) three times, unsubscribe, close; a second stop does nothing."""
+        if not self._started:
+            return
+        self._started = False
+        atexit.unregister(self._exit_stop)
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks = []
+        for i in range(STOP_FRAMES):
+            if i:
+                await asyncio.sleep(STOP_FRAME_GAP_S)
+            self.client.send(self._stop_frame())
+        instances = [self.services.instances[_SERVICE[s]] for s in self._slots] if self.services else []
+        results = await asyncio.gather(
+            *(
+                self.client.request(
+                    pc.Action.DELETE, pc.NOTIFICATION_INSTANCE, pc.unsubscribe_payload(i), idempotent=True
+                )
+                for i in instances
+            ),
+            return_exceptions=True,
+        )
+        failed = [str(r) for r in results if isinstance(r, Exception)]
+        if failed:
+            log.info("robulab_unsubscribe_incomplete", errors=failed[:1], note="the server drops them when it restarts")
+        self.client.close()
+        log.info("robulab_stopped", **self._stats)
+
+    # -- what the control loop calls ---------------------------------------------------------------
+
+    def command(self, v: float, omega: float) -> None:
+        """Store the twist (clamped to config and base limits) for the keep-alive task to send."""
+        if not (math.isfinite(v) and math.isfinite(omega)):
+            v = omega = 0.0
+        w = omega * self._sign
+        self._target = (
+            min(max(v, self._v_range[0]), self._v_range[1]),
+            min(max(w, self._w_range[0]), self._w_range[1]),
+        )
+        self._commanded_at = self._clock()
+
+    def odometry(self) -> Odometry | None:
+        """The newest pose notification (or the start-up GET) with the measured speeds of the drive status."""
+        slot = self._slots.get("pose")
+        if slot is None or slot.value is None:
+            return self._initial
+        drive = self._slots["drive"].value
+        v, w = (drive.current_v, drive.current_omega * self._sign) if drive is not None else (0.0, 0.0)
+        return Odometry(slot.received, self._to_rep103(slot.value), v, w)
+
+    def status(self) -> BaseStatus:
+        now = self._clock()
+        slot = self._slots.get("drive")
+        if not self._started or slot is None:
+            return BaseStatus(now, False, False, error="not started")
+        drive: pc.DriveStatus | None = slot.value
+        t = slot.received if drive is not None else now
+        if self._drive_silence(now) > self._rc.link_loss_s:
+            return BaseStatus(t, False, False, error="link lost")
+        if drive is None:
+            return BaseStatus(t, False, False)
+        if drive.state is pc.DriveState.ERROR:
+            return BaseStatus(t, False, False, error="base error")
+        if drive.state is pc.DriveState.DISABLED:
+            return BaseStatus(t, False, False, error=self._disabled_error(now))
+        return BaseStatus(t, True, False)
+
+    def limits(self) -> BaseLimits:
+        return self._limits
+
+    # -- extras ------------------------------------------------------------------------------------
+
+    async def reset_pose(self, x: float = 0.0, y: float = 0.0, theta: float = 0.0) -> None:
+        """Set the base's odometry pose (REPLACE on the Localization service)."""
+        if self.services is None:
+            raise DeviceConnectionError("the robuLAB10 is not started; start() it first")
+        instance = self.services.instances["localization"]
+        payload = pc.pose_replace_payload(x, y * self._sign, theta * self._sign)
+        await self.client.request(pc.Action.REPLACE, instance, payload)
+        slot = self._slots["pose"]
+        slot.value = pc.LocalizationPose(x, y * self._sign, theta * self._sign)
+        slot.received = self._clock()
+
+    def drive_status(self) -> pc.DriveStatus | None:
+        """The newest Differential status as the base sent it (its own omega sign), for diagnostics."""
+        slot = self._slots.get("drive")
+        return None if slot is None else slot.value
+
+    def battery(self) -> tuple[pc.BatteryState, int] | None:
+        slot = self._slots.get("battery")
+        if slot is None or slot.value is None:
+            return None
+        return slot.value.state, slot.value.percent
+
+    def health(self) -> dict[str, Any]:
+        """Stream ages and rates, link counters and recoveries, for diagnostics and supervision."""
+        now = self._clock()
+        c = self.client.counters
+        streams = {
+            name: {
+                "age_s": round(now - slot.received, 3) if slot.count else None,
+                "rate_hz": round(slot.rate(now), 2),
+                "count": slot.count,
+                "period": self._periods.get(name),
+            }
+            for name, slot in self._slots.items()
+        }
+        return {
+            "connected": self._started and not self._link_lost,
+            "where": self.client.where,
+            "services": dict(self.services.instances) if self.services else {},
+            "streams": streams,
+            "notifications_per_s": round(sum(s["rate_hz"] for s in streams.values()), 2),
+            **asdict(c),
+            "bad_datagrams": c.bad_datagrams,
+            **self._stats,
+            "commanding": self._commanded_at is not None and not self._timed_out,
+            "last_error": self._last_error,
+        }
+
+    # -- internals ---------------------------------------------------------------------------------
+
+    def _set_limits(self, props: pc.DifferentialProperties) -> None:
+        """Take the stricter of the configuration and the base's own limits (ignoring nonsense values)."""
+        self.properties = props
+        r = self.cfg.robot
+        self._v_range = (_lower(-r.max_v, props.min_v), _upper(r.max_v, props.max_v))
+        w_lo, w_hi = _lower(-r.max_omega, props.min_omega), _upper(r.max_omega, props.max_omega)
+        self._w_range = (w_lo, w_hi)
+        width = {"track_width": props.width} if math.isfinite(props.width) and props.width > 0 else {}
+        self._limits = BaseLimits(
+            max_v=self._v_range[1],
+            max_omega=min(w_hi, -w_lo),
+            max_accel=_upper(_upper(r.max_accel, props.max_accel), props.max_decel),
+            max_alpha=_upper(_upper(r.max_alpha, props.max_alpha), props.max_alpha_decel),
+            **width,
+        )
+        log.info("robulab_properties", **props._asdict(), effective=asdict(self._limits))
+
+    def _disabled_error(self, now: float) -> str:
+        """Disabled although enabled commands have gone out for a while: the base refuses to move."""
+        if self._enable_since is None or self._disabled_since is None:
+            return ""
+        if now - max(self._enable_since, self._disabled_since) <= self._rc.link_loss_s:
+            return ""
+        return "disabled while commanded (e-stop, bumper, or motor power off?)"
+
+    def _to_rep103(self, pose: pc.LocalizationPose) -> Pose2D:
+        """A base turning clockwise for positive omega (omega_sign -1) has a mirrored frame: flip y and theta."""
+        return Pose2D(pose.x, pose.y * self._sign, pose.theta * self._sign)
+
+    def _drive_instance(self) -> int:
+        return self.services.instances["differential"] if self.services else pc.ROBULAB10_INSTANCES["differential"]
+
+    def _stop_frame(self) -> bytes:
+        return pc.build_drive_command(self._drive_instance(), 0.0, 0.0, enable=False, variant=self._rc.variant)
+
+    async def _subscribe(self, stream: str) -> None:
+        assert self.services is not None
+        payload = pc.subscribe_payload(self.services.instances[_SERVICE[stream]], self._periods[stream])
+        await self.client.request(pc.Action.INSERT, pc.NOTIFICATION_INSTANCE, payload, idempotent=True)
+        self._subscribed_at[stream] = self._clock()
+
+    def _stream_age(self, stream: str, now: float) -> float:
+        """Time since the stream last delivered or was (re-)subscribed: when to subscribe it again."""
+        return now - max(self._slots[stream].received, self._subscribed_at.get(stream, -math.inf))
+
+    def _drive_silence(self, now: float) -> float:
+        """Time since the last drive status (or since start-up, before the first): the link's health.
+
+        A re-subscription does not reset it: until a status arrives, the last one says nothing of now.
+        """
+        slot = self._slots["drive"]
+        return now - (slot.received if slot.count else self._up_at)
+
+    def _stale_after(self, stream: str) -> float | None:
+        """How old a stream may get; None for a non-drive stream with period 0 (its rate is not defined)."""
+        if stream == "drive":
+            return self._rc.link_loss_s
+        period = self._periods[stream]
+        return max(self._rc.link_loss_s, STALE_PERIODS * period * pc.TICK_S) if period else None
+
+    def _on_drive(self, status: pc.DriveStatus, t: float) -> None:
+        if self._last_ticks is not None and status.timestamp < self._last_ticks:
+            self._stats["restarts_seen"] += 1
+            log.warning(
+                "robulab_controller_restarted",
+                ticks=status.timestamp,
+                before=self._last_ticks,
+                restarts=self._stats["restarts_seen"],
+            )
+        self._last_ticks = status.timestamp
+        if status.state is not pc.DriveState.DISABLED:
+            self._disabled_since = None
+        elif self._disabled_since is None:
+            self._disabled_since = t
+        layout = "robulab10" if status.state is not None else "roburoc4"
+        if layout != self._rc.variant and not self._variant_warned:
+            self._variant_warned = True
+            log.warning(
+                "robulab_variant_mismatch",
+                configured=self._rc.variant,
+                seen=layout,
+                note=f'the base sends {layout}-layout drive statuses: set robulab.variant = "{layout}"',
+            )
+
+    def _next_command(self, now: float) -> tuple[bool, float, float]:
+        """(enable, v, omega) to send: the latest command, zero once it is older than command_timeout_s."""
+        if self._commanded_at is None:
+            return False, 0.0, 0.0
+        if now - self._commanded_at > self._rc.command_timeout_s:
+            if not self._timed_out:
+                self._timed_out = True
+                self._stats["command_timeouts"] += 1
+                log.warning(
+                    "robulab_command_timeout",
+                    after_s=self._rc.command_timeout_s,
+                    note="the control loop stopped commanding; holding the base at zero",
+                )
+            return True, 0.0, 0.0
+        if self._timed_out:
+            self._timed_out = False
+            log.info("robulab_commands_resumed", command_timeouts=self._stats["command_timeouts"])
+        return True, *self._target
+
+    async def _keepalive(self) -> None:
+        """Send the drive command at keepalive_hz whatever happens; no error leaves this task."""
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self._rc.keepalive_hz
+        deadline = loop.time()
+        while True:
+            try:
+                enable, v, w = self._next_command(self._clock())
+                if enable and self._enable_since is None:
+                    self._enable_since = self._clock()
+                elif not enable:
+                    self._enable_since = None
+                if self.client.send(
+                    pc.build_drive_command(self._drive_instance(), v, w, enable=enable, variant=self._rc.variant)
+                ):
+                    self._stats["keepalive_sent"] += 1
+            except Exception as exc:
+                self._stats["keepalive_errors"] += 1
+                self._last_error = f"keep-alive: {exc}"
+                log.exception("robulab_keepalive_error", errors=self._stats["keepalive_errors"])
+                self.client.send(self._stop_frame())
+            deadline += period
+            delay = deadline - loop.time()
+            if delay < 0:
+                self._stats["keepalive_late"] += 1
+                deadline, delay = loop.time(), 0.0
+            await asyncio.sleep(delay)
+
+    async def _supervise(self) -> None:
+        """Judge the stream ages; report the link lost and re-subscribe stale streams with backoff."""
+        backoff = RESUBSCRIBE_BACKOFF_S[0]
+        next_try = -math.inf
+        while True:
+            await asyncio.sleep(SUPERVISE_PERIOD_S)
+            now = self._clock()
+            stale = [
+                s
+                for s in self._slots
+                if (limit := self._stale_after(s)) is not None and self._stream_age(s, now) > limit
+            ]
+            self._judge_link(self._drive_silence(now) > self._rc.link_loss_s)
+            if not stale:
+                backoff, next_try = RESUBSCRIBE_BACKOFF_S[0], -math.inf
+                continue
+            if now < next_try:
+                continue
+            next_try = now + backoff
+            backoff = min(2 * backoff, RESUBSCRIBE_BACKOFF_S[1])
+            results = await asyncio.gather(*(self._subscribe(s) for s in stale), return_exceptions=True)
+            for stream, result in zip(stale, results):
+                if isinstance(result, BaseException) and not isinstance(result, Exception):
+                    raise result
+                if isinstance(result, Exception):
+                    self._stats["resubscribe_failures"] += 1
+                    self._last_error = str(result)
+                else:
+                    self._stats["resubscriptions"] += 1
+                    log.info("robulab_resubscribed", stream=stream, resubscriptions=self._stats["resubscriptions"])
+
+    def _judge_link(self, drive_stale: bool) -> None:
+        if drive_stale and not self._link_lost:
+            self._link_lost = True
+            self._stats["link_losses"] += 1
+            self._last_error = "link lost"
+            log.warning(
+                "robulab_link_lost",
+                where=self.client.where,
+                after_s=self._rc.link_loss_s,
+                link_losses=self._stats["link_losses"],
+                note="no drive status; the base is held at zero. Is the base powered, its controller running and "
+                "this computer on its network? Re-subscribing until it answers.",
+            )
+        elif not drive_stale and self._link_lost:
+            self._link_lost = False
+            log.info(
+                "robulab_link_back",
+                link_losses=self._stats["link_losses"],
+                resubscriptions=self._stats["resubscriptions"],
+                timeouts=self.client.counters.timeouts,
+            )
+
+    def _exit_stop(self) -> None:
+        """At interpreter exit with the base still started, send stop frames from a plain socket."""
+        remote = self.client.remote
+        if remote is None:
+            return
+        family = socket.AF_INET6 if len(remote) == 4 else socket.AF_INET
+        with contextlib.suppress(OSError), socket.socket(family, socket.SOCK_DGRAM) as sock:
+            for _ in range(STOP_FRAMES):
+                sock.sendto(self._stop_frame(), remote)
+
+
+_SERVICE = {"drive": "differential", "pose": "localization", "battery": "battery"}
+
+
+def _upper(config: float, base: float) -> float:
+    """The smaller positive limit; a base value that is not a positive number is ignored."""
+    return min(config, base) if math.isfinite(base) and base > 0 else config
+
+
+def _lower(config: float, base: float) -> float:
+    """The larger negative limit; a base value that is not a negative number is ignored."""
+    return max(config, base) if math.isfinite(base) and base < 0 else config
