@@ -38,6 +38,8 @@ SCAN_PERIOD_S = 0.04
 """The S300 scans (and counts scan numbers) every 40 ms."""
 STALE_BACKLOG_BYTES = 1200
 """More than this waiting in the OS buffer after a read means the scans are getting old."""
+STALE_QUIET_S = 1.0
+"""A stale episode ends (and is logged as over) after this long without a stale read."""
 READ_POLL_S = 0.05
 """Longest a port read blocks, so the reader notices close() promptly."""
 REOPEN_BACKOFF_S = (0.05, 1.0)
@@ -195,6 +197,7 @@ class S300Laser:
         self._backlog = 0
         self._stale = False
         self._stale_reads = 0
+        self._stale_episode: tuple[float, int] | None = None  # (last stale read, stale reads before the episode)
         self._losses = 0
         self._reconnects = 0
         self._error = ""
@@ -376,10 +379,17 @@ class S300Laser:
     def _ingest(self, data: bytes, arrival: float, backlog: int) -> None:
         self._backlog = backlog
         stale = backlog > STALE_BACKLOG_BYTES
+        episode = self._stale_episode
         if stale:
+            if episode is None:
+                log.warning(
+                    "S300 scans are getting stale: the reader is behind (a busy host?)", port=self.port, backlog_bytes=backlog
+                )
+            self._stale_episode = (arrival, self._stale_reads if episode is None else episode[1])
             self._stale_reads += 1
-            if not self._stale:
-                log.warning("S300 scans are getting stale", port=self.port, backlog_bytes=backlog, stale_reads=self._stale_reads)
+        elif episode is not None and arrival - episode[0] > STALE_QUIET_S:
+            log.info("S300 reader caught up", port=self.port, stale_reads=self._stale_reads - episode[1])
+            self._stale_episode = None
         self._stale = stale
         for telegram in self._parser.feed(data):
             if telegram.scan_number == self._last_scan_number:
