@@ -281,6 +281,29 @@ class KinectConfig(Section):
     replay_loop: bool = Field(True, description="replay: start again after the last frame")
 
 
+class NavigationConfig(Section):
+    """The adaptive algorithm: the pre-built map, Monte Carlo localization, shortest-path re-planning."""
+
+    map: str = Field("", description="ROS map_server YAML of the pre-built map (empty: render the simulated course)")
+    inflation_margin: float = _float(0.05, "obstacles are grown by the robot's radius plus this (m)", ge=0, le=1)
+    particles: int = Field(2000, description="particles of the localization filter", ge=50, le=100000)
+    beams: int = Field(60, description="laser beams used per localization update", ge=4, le=541)
+    sigma_hit: float = _float(0.05, "likelihood-field standard deviation (m)", gt=0, le=1)
+    z_hit: float = _float(0.9, "weight of the hit model", ge=0, le=1)
+    z_rand: float = _float(0.1, "weight of the random-measurement model", ge=0, le=1)
+    max_field_distance: float = _float(1.0, "distances in the likelihood field saturate here (m)", gt=0, le=10)
+    alpha: list[float] = Field(
+        [0.05, 0.05, 0.05, 0.05], min_length=4, max_length=4,
+        description="odometry motion noise alpha1..alpha4 (rot from rot, rot from trans, trans from trans, trans from rot)",
+    )
+    resample_ess: float = _float(0.5, "resample when the effective sample size falls below this fraction", gt=0, le=1)
+    recovery_fraction: float = _float(0.05, "fraction of random particles injected when the weights collapse", ge=0, le=0.5)
+    update_distance: float = _float(0.02, "update the filter after this much travel (m)", ge=0, le=1)
+    update_angle_deg: float = _float(2.0, "... or this much turning (deg)", ge=0, le=90)
+    replan_distance: float = _float(0.5, "re-plan when the person moved this far from the last plan's goal (m)", gt=0, le=5)
+    goal_distance: float = _float(1.0, "aim at a free point this far short of the person (m)", ge=0, le=5)
+
+
 class PfdConfig(Section):
     """The whole configuration."""
 
@@ -298,6 +321,7 @@ class PfdConfig(Section):
     s300: S300Config = S300Config()
     robulab: RobulabConfig = RobulabConfig()
     kinect: KinectConfig = KinectConfig()
+    navigation: NavigationConfig = NavigationConfig()
 
 
 def _dotted_key(loc: tuple[Any, ...]) -> str:
