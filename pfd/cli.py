@@ -76,6 +76,19 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("file", metavar="FILE.pcd")
     detect.add_argument("--camera-height", type=float, default=None, metavar="M", help="camera height above the floor (default: from the config)")
     detect.add_argument("--json", action="store_true", help="print one JSON object")
+    maps = sub.add_parser("map", help="pre-built maps (ROS map_server YAML) for the adaptive algorithm")
+    map_sub = maps.add_subparsers(dest="map_command", required=True, metavar="ACTION")
+    render = map_sub.add_parser("render", help="rasterise a course at the laser's height: the pre-built map of a simulated world")
+    _add_common(render)
+    render.add_argument("--course", default="slalom", metavar="NAME|PATH", help="built-in course or a course file")
+    render.add_argument("--out", required=True, metavar="DIR", help="folder for the map's YAML and image")
+    render.add_argument("--resolution", type=float, default=0.05, metavar="M", help="cell size (m)")
+    render.add_argument("--format", choices=("pgm", "png"), default="pgm", help="image format")
+    show = map_sub.add_parser("show", help="size, resolution and free / occupied fractions of a map")
+    show.add_argument("file", metavar="FILE.yaml")
+    show.add_argument("--png", metavar="FILE", help="save a picture of the map")
+    show.add_argument("--json", action="store_true", help="print one JSON object")
+
     diag = sub.add_parser("diag", help="diagnose a device: connect, report what it says, run a short test")
     diag_sub = diag.add_subparsers(dest="device", required=True, metavar="DEVICE")
     biclops = diag_sub.add_parser("biclops", help="TRACLabs Biclops pan-tilt unit")
@@ -370,7 +383,30 @@ def cmd_diag(args: argparse.Namespace) -> int:
     return 0 if report["ok"] else 1
 
 
-COMMANDS = {"config": cmd_config, "sim": cmd_sim, "trial": cmd_trial, "detect": cmd_detect, "diag": cmd_diag}
+def cmd_map(args: argparse.Namespace) -> int:
+    from pfd.navigation.map_tools import map_png, map_summary
+    from pfd.navigation.occupancy_map import load_map, render_course, save_map
+
+    if args.map_command == "render":
+        from pfd.sim_drivers.course import load_course
+
+        if args.resolution <= 0:
+            raise ConfigError("--resolution", "", "must be positive")
+        cfg = _config(args)
+        course = load_course(args.course)
+        occupancy = render_course(course, resolution=args.resolution, height=float(cfg.robot.laser_height))
+        path = save_map(occupancy, Path(args.out) / f"{course.name}.yaml", image=args.format)
+        print(f"{path}: {occupancy.shape[1]} x {occupancy.shape[0]} cells at {args.resolution} m")
+        return 0
+    occupancy = load_map(args.file)
+    summary = map_summary(occupancy)
+    if args.png:
+        summary["png"] = str(map_png(occupancy, args.png))
+    _print_report(summary, args.json)
+    return 0
+
+
+COMMANDS = {"config": cmd_config, "sim": cmd_sim, "trial": cmd_trial, "detect": cmd_detect, "diag": cmd_diag, "map": cmd_map}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

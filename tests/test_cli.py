@@ -92,3 +92,21 @@ def test_detect_on_the_real_capture(capsys):
 def test_bad_arguments_exit_2(capsys, argv):
     assert main(argv) == 2
     assert capsys.readouterr().err.startswith("pfd: error:")
+
+
+def test_map_render_then_show(capsys, tmp_path):
+    assert main(["map", "render", "--course", "short", "--out", str(tmp_path)]) == 0
+    yaml_path = tmp_path / "short.yaml"
+    assert yaml_path.exists() and str(yaml_path) in capsys.readouterr().out
+    assert main(["map", "show", str(yaml_path), "--json", "--png", str(tmp_path / "short.png")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["resolution_m"] == 0.05 and 0 < summary["occupied_fraction"] < 0.5 and summary["unknown_fraction"] == 0
+    assert (tmp_path / "short.png").stat().st_size > 1000
+
+
+def test_a_malformed_map_is_one_line_and_exit_2(capsys, tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("image: missing.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    assert main(["map", "show", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pfd: error:") and "bad.yaml" in err and "Traceback" not in err

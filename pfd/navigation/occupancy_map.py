@@ -1,0 +1,313 @@
+"""Occupancy grid maps in the ROS map_server format, and the pre-built map of a simulated course.
+
+A map is a YAML file (image, resolution, origin, negate, occupied_thresh, free_thresh, mode) next to a
+PGM or PNG image, as map_server, Nav2's map_io and slam_toolbox read and write it, so a map made with any
+ROS tool loads as it is. The image is read the way Nav2 reads it: colour channels are averaged, the
+occupancy probability is p = (255 - v) / 255 (v / 255 with ``negate``), p above ``occupied_thresh`` is
+occupied, below ``free_thresh`` free, in between unknown (``trinary``) or a cost 0..100 (``scale``, where
+a transparent pixel is unknown); ``raw`` takes the pixel value itself as the cell value. Every problem
+with a map file is one :class:`~pfd.errors.DataFormatError` line naming the file, the key and the reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import ArrayLike, NDArray
+from PIL import Image
+from scipy.ndimage import distance_transform_edt
+
+from pfd.errors import DataFormatError
+from pfd.geometry import point_in_polygon
+from pfd.sim_drivers.course import Course
+
+OCCUPIED = 100
+FREE = 0
+UNKNOWN = -1
+"""Cell values, as in a ROS OccupancyGrid; 1..99 are the intermediate costs of a ``scale`` map."""
+
+OCCUPIED_THRESH = 0.65
+FREE_THRESH = 0.196
+"""The thresholds map_server's map_saver writes; with them the trinary shades 0 / 254 / 205 load back exactly."""
+_SHADE = {OCCUPIED: 0, FREE: 254, UNKNOWN: 205}
+"""Trinary image shades written for occupied, free and unknown cells."""
+_MODES = ("trinary", "scale", "raw")
+_IMAGE_FORMATS = ("pgm", "png")
+_YAW_TOLERANCE = 1e-9
+"""An origin yaw this close to 0 (rad) is rounding noise of a map that is not rotated."""
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyMap:
+    """An occupancy grid: ``grid[row, col]``, row 0 the map's bottom (y = origin y), rows growing with y.
+
+    ``origin`` is the (x, y, yaw) of the outer corner of cell (0, 0) as in map_server; a rotated map
+    (yaw != 0) is refused. The grid is stored read-only, so a map can be shared between its users.
+    """
+
+    grid: NDArray[np.int8]
+    resolution: float
+    origin: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        grid = np.asarray(self.grid)
+        if grid.ndim != 2 or grid.size == 0:
+            raise ValueError(f"the grid must be a non-empty 2-D array, got shape {grid.shape}")
+        if grid.dtype.kind not in "iu" or grid.min() < UNKNOWN or grid.max() > OCCUPIED:
+            raise ValueError("grid cells must be integers from -1 (unknown) to 100 (occupied)")
+        if not (math.isfinite(self.resolution) and self.resolution > 0):
+            raise ValueError(f"resolution must be positive, got {self.resolution}")
+        origin = tuple(float(v) for v in self.origin)
+        if len(origin) != 3 or not all(map(math.isfinite, origin)):
+            raise ValueError(f"origin must be three finite numbers (x, y, yaw), got {self.origin}")
+        if origin[2] != 0.0:
+            raise ValueError(f"rotated maps are not supported: origin yaw must be 0, got {origin[2]}")
+        frozen = grid.astype(np.int8)  # a copy, so the caller's array stays theirs
+        frozen.setflags(write=False)
+        object.__setattr__(self, "grid", frozen)
+        object.__setattr__(self, "resolution", float(self.resolution))
+        object.__setattr__(self, "origin", origin)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols)."""
+        return self.grid.shape  # type: ignore[return-value]
+
+    def world_to_cell(self, xy: ArrayLike) -> NDArray[np.intp]:
+        """(..., 2) points (x, y) in metres -> (..., 2) cells (row, col) holding them; may lie outside the grid."""
+        p = np.asarray(xy, dtype=float)
+        col = np.floor((p[..., 0] - self.origin[0]) / self.resolution)
+        row = np.floor((p[..., 1] - self.origin[1]) / self.resolution)
+        return np.stack([row, col], axis=-1).astype(np.intp)
+
+    def cell_to_world(self, rc: ArrayLike) -> NDArray[np.float64]:
+        """(..., 2) cells (row, col) -> (..., 2) points (x, y) in metres at the cells' centres."""
+        c = np.asarray(rc, dtype=float)
+        x = self.origin[0] + (c[..., 1] + 0.5) * self.resolution
+        y = self.origin[1] + (c[..., 0] + 0.5) * self.resolution
+        return np.stack([x, y], axis=-1)
+
+    def inside(self, rc: ArrayLike) -> NDArray[np.bool_]:
+        """Whether each (..., 2) cell (row, col) lies in the grid."""
+        c = np.asarray(rc)
+        rows, cols = self.shape
+        return (c[..., 0] >= 0) & (c[..., 0] < rows) & (c[..., 1] >= 0) & (c[..., 1] < cols)
+
+    def occupied(self) -> NDArray[np.bool_]:
+        """The cells known to be occupied (100)."""
+        return self.grid == OCCUPIED
+
+    def free(self) -> NDArray[np.bool_]:
+        """The cells known to be free (0); unknown cells and intermediate costs are not free."""
+        return self.grid == FREE
+
+    def inflated(self, radius: float) -> NDArray[np.bool_]:
+        """Cells whose centre is within ``radius`` (m) of a cell that is not free, or of the grid's edge.
+
+        Unknown space may hold an obstacle, and the world beyond the map is unknown, so both are grown
+        like obstacles: a robot of that radius standing on a cell that is not inflated keeps clear of every
+        cell centre that is not known to be free.
+        """
+        if not radius >= 0:
+            raise ValueError(f"radius must not be negative, got {radius}")
+        blocked = np.pad(~self.free(), 1, constant_values=True)
+        cells = distance_transform_edt(~blocked)[1:-1, 1:-1]
+        return cells <= radius / self.resolution * (1 + 1e-12)
+
+    def distance_field(self, max_distance: float) -> NDArray[np.float32]:
+        """Metres from each cell's centre to the nearest occupied cell's centre, saturated at ``max_distance``.
+
+        This is the likelihood field of the laser's sensor model: only occupied cells return beams.
+        """
+        if not max_distance > 0:
+            raise ValueError(f"max_distance must be positive, got {max_distance}")
+        occupied = self.occupied()
+        if not occupied.any():
+            return np.full(self.shape, max_distance, dtype=np.float32)
+        d = distance_transform_edt(~occupied, sampling=self.resolution)
+        return np.minimum(d, max_distance).astype(np.float32)
+
+
+# --- Reading --------------------------------------------------------------------------------
+
+
+def _error(source: Path, key: str, reason: str) -> DataFormatError:
+    return DataFormatError(f"{source}: {key}: {reason}" if key else f"{source}: {reason}")
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise _error(path, "", "no such map file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise _error(path, "", f"cannot read: {exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or " ".join(str(exc).split())
+        raise _error(path, "", f"invalid YAML{where}: {problem}") from None
+    if not isinstance(data, dict):
+        raise _error(path, "", "not a map_server YAML (expected keys image, resolution, origin, ...)")
+    return data
+
+
+def _required(path: Path, data: dict[str, Any], key: str) -> Any:
+    if key not in data:
+        raise _error(path, key, "missing (a map_server YAML needs image, resolution, origin, negate, occupied_thresh, free_thresh)")
+    return data[key]
+
+
+def _number(path: Path, key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _error(path, key, f"expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _fraction(path: Path, data: dict[str, Any], key: str) -> float:
+    value = _number(path, key, _required(path, data, key))
+    if not 0.0 <= value <= 1.0:
+        raise _error(path, key, f"must be between 0 and 1, got {value}")
+    return value
+
+
+def _origin(path: Path, value: Any) -> tuple[float, float, float]:
+    if not isinstance(value, list) or len(value) != 3:
+        raise _error(path, "origin", f"expected [x, y, yaw], got {value!r}")
+    x, y, yaw = (_number(path, "origin", v) for v in value)
+    if abs(yaw) > _YAW_TOLERANCE:
+        raise _error(path, "origin", f"rotated maps are not supported: yaw must be 0, got {yaw}")
+    return x, y, 0.0
+
+
+def _negate(path: Path, value: Any) -> bool:
+    if value in (0, 1):  # also True / False
+        return bool(value)
+    raise _error(path, "negate", f"expected 0 or 1, got {value!r}")
+
+
+def _read_image(path: Path, image: Path) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+    """The image's gray level and alpha (None when opaque by format) as fractions of full scale, top row first."""
+    try:
+        with Image.open(image) as im:
+            im.load()
+    except FileNotFoundError:
+        raise _error(path, "image", f"{image}: no such file") from None
+    except (OSError, ValueError, SyntaxError, EOFError, Image.DecompressionBombError) as exc:
+        raise _error(path, "image", f"{image}: cannot decode: {exc}") from None
+    if im.mode in ("I", "I;16", "I;16B", "I;16L"):  # 16-bit gray (PGM maxval > 255, 16-bit PNG)
+        return np.asarray(im, dtype=float) / 65535.0, None
+    if im.mode in ("1", "P", "PA"):
+        im = im.convert("RGBA" if im.mode == "PA" or "transparency" in im.info else "RGB")
+    if im.mode not in ("L", "LA", "RGB", "RGBA"):
+        raise _error(path, "image", f"{image}: unsupported image mode {im.mode} (use 8- or 16-bit gray or RGB)")
+    pixels = np.asarray(im, dtype=float) / 255.0
+    if pixels.ndim == 2:
+        return pixels, None
+    has_alpha = im.mode.endswith("A")
+    colour = pixels[..., :-1] if has_alpha else pixels
+    return colour.mean(axis=-1), pixels[..., -1] if has_alpha else None
+
+
+def _cells(shade: NDArray[np.float64], alpha: NDArray[np.float64] | None, mode: str, negate: bool, occ: float, free: float) -> NDArray[np.int8]:
+    """Nav2's map_io conversion of gray levels (fractions of full scale) to cell values, image rows kept."""
+    if mode == "raw":
+        value = np.rint(shade * 255.0)
+        return np.where(value <= OCCUPIED, value, UNKNOWN).astype(np.int8)
+    p = shade if negate else 1.0 - shade
+    between = np.full(p.shape, float(UNKNOWN)) if mode == "trinary" else np.rint((p - free) / (occ - free) * 100.0)
+    cells = np.where(p > occ, OCCUPIED, np.where(p < free, FREE, between))
+    if mode == "scale" and alpha is not None:
+        cells[alpha < 1.0] = UNKNOWN  # a transparent pixel is unknown, whatever its shade
+    return cells.astype(np.int8)
+
+
+def load_map(path: str | Path) -> OccupancyMap:
+    """Read a ROS map_server map: the YAML file, and its PGM or PNG image (relative to the YAML's folder)."""
+    source = Path(path)
+    data = _read_yaml(source)
+    image = _required(source, data, "image")
+    if not isinstance(image, str) or not image.strip():
+        raise _error(source, "image", f"expected an image file name, got {image!r}")
+    resolution = _number(source, "resolution", _required(source, data, "resolution"))
+    if resolution <= 0:
+        raise _error(source, "resolution", f"must be positive, got {resolution}")
+    origin = _origin(source, _required(source, data, "origin"))
+    negate = _negate(source, _required(source, data, "negate"))
+    occ = _fraction(source, data, "occupied_thresh")
+    free = _fraction(source, data, "free_thresh")
+    if not free < occ:
+        raise _error(source, "free_thresh", f"must be below occupied_thresh ({free} >= {occ})")
+    mode = data.get("mode", "trinary")
+    if mode not in _MODES:
+        raise _error(source, "mode", f"expected one of {', '.join(_MODES)}, got {mode!r}")
+    shade, alpha = _read_image(source, source.parent / image)
+    cells = _cells(shade, alpha, mode, negate, occ, free)
+    return OccupancyMap(cells[::-1], resolution, origin)  # the image's top row is the map's top (max y)
+
+
+# --- Writing --------------------------------------------------------------------------------
+
+
+def save_map(m: OccupancyMap, yaml_path: str | Path, image: str = "pgm") -> Path:
+    """Write ``m`` as map_saver does: a trinary image (PGM or PNG) named after the YAML, and the YAML; returns the YAML's path.
+
+    Intermediate costs (1..99, from a ``scale`` map) are neither free nor occupied and are written as unknown.
+    """
+    if image not in _IMAGE_FORMATS:
+        raise ValueError(f"image must be one of {', '.join(_IMAGE_FORMATS)}, got {image!r}")
+    out = Path(yaml_path)
+    image_path = out.with_suffix(f".{image}")
+    if image_path == out:
+        raise ValueError(f"{out}: the YAML file would be overwritten by its image; give it a .yaml suffix")
+    shades = np.full(m.shape, _SHADE[UNKNOWN], dtype=np.uint8)
+    shades[m.free()] = _SHADE[FREE]
+    shades[m.occupied()] = _SHADE[OCCUPIED]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.ascontiguousarray(shades[::-1]), mode="L").save(image_path, format="PPM" if image == "pgm" else "PNG")
+    meta = {
+        "image": image_path.name,
+        "mode": "trinary",
+        "resolution": m.resolution,
+        "origin": list(m.origin),
+        "negate": 0,
+        "occupied_thresh": OCCUPIED_THRESH,
+        "free_thresh": FREE_THRESH,
+    }
+    out.write_text(yaml.safe_dump(meta, sort_keys=False, default_flow_style=None), encoding="utf-8")
+    return out
+
+
+# --- A simulated course as a pre-built map ------------------------------------------------------
+
+
+def render_course(course: Course, resolution: float = 0.05, height: float = 0.24, margin: float = 1.0) -> OccupancyMap:
+    """The map a laser scanning at ``height`` would build of ``course``: occupied where an obstacle or wall reaching
+    that height covers a cell's centre, free elsewhere, over the course's bounding box grown by ``margin``.
+
+    Obstacles lower than ``height`` are invisible to the laser, as on a map built with it, and are left out.
+    The origin is a multiple of the resolution, so maps of one course at one resolution share their cells.
+    """
+    if not resolution > 0 or not margin >= 0:
+        raise ValueError(f"resolution must be positive and margin not negative, got {resolution}, {margin}")
+    parts = course.footprints()
+    extent = np.vstack([*(p for _, p, _ in parts), *(w.path for w in course.walkers), course.robot_pose.position[None, :]])
+    lo = np.round(np.floor((extent.min(axis=0) - margin) / resolution) * resolution, 9)
+    cols, rows = np.ceil((extent.max(axis=0) + margin - lo) / resolution - 1e-9).astype(int)
+    grid = np.zeros((rows, cols), dtype=np.int8)
+    frame = OccupancyMap(grid, resolution, (float(lo[0]), float(lo[1]), 0.0))
+    for _, polygon, top in parts:
+        if top < height:
+            continue
+        (r0, c0), (r1, c1) = np.clip(frame.world_to_cell([polygon.min(axis=0), polygon.max(axis=0)]), 0, [rows - 1, cols - 1])
+        cells = np.stack(np.mgrid[r0 : r1 + 1, c0 : c1 + 1], axis=-1).reshape(-1, 2)
+        hit = cells[point_in_polygon(frame.cell_to_world(cells), polygon)]
+        grid[hit[:, 0], hit[:, 1]] = OCCUPIED
+    return OccupancyMap(grid, resolution, frame.origin)
