@@ -19,7 +19,7 @@ from pfd.config import PfdConfig, load_config, render_toml, with_overrides
 from pfd.errors import ConfigError, DataFormatError, PfdError
 from pfd.log import configure_logging
 
-ALGORITHMS = ("path-following",)
+ALGORITHMS = ("path-following", "adaptive")
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:

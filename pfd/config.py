@@ -285,7 +285,9 @@ class NavigationConfig(Section):
     """The adaptive algorithm: the pre-built map, Monte Carlo localization, shortest-path re-planning."""
 
     map: str = Field("", description="ROS map_server YAML of the pre-built map (empty: render the simulated course)")
-    inflation_margin: float = _float(0.05, "obstacles are grown by the robot's radius plus this (m)", ge=0, le=1)
+    inflation_margin: float = _float(
+        0.35, "obstacles are grown by the robot's radius plus this (m); under safety.stop_distance the laser check stops the robot on its own path", ge=0, le=1
+    )
     particles: int = Field(2000, description="particles of the localization filter", ge=50, le=100000)
     beams: int = Field(60, description="laser beams used per localization update", ge=4, le=541)
     sigma_hit: float = _float(0.05, "likelihood-field standard deviation (m)", gt=0, le=1)
@@ -307,7 +309,7 @@ class NavigationConfig(Section):
 class PfdConfig(Section):
     """The whole configuration."""
 
-    algorithm: Literal["path-following"] = Field("path-following", description="person-following strategy")
+    algorithm: Literal["path-following", "adaptive"] = Field("path-following", description="person-following strategy: path-following, or adaptive on a pre-built map")
     follower: FollowerConfig = FollowerConfig()
     pan: PanConfig = PanConfig()
     path: PathConfig = PathConfig()

@@ -7,11 +7,17 @@ from a recording. It never reads a clock; every reading carries its own time.
 Path-following strategy (the paper's section III-D): depth frame -> people in Fk -> F0 with the pose
 and pan angle at the frame's time (equations 3 and 5) -> tracked target -> filtered, smoothed 2 cm path
 -> Morin-Samson follower (equation 1) -> laser speed scaling. The pan axis is driven by equations 6-9.
+
+Adaptive strategy (section III-E), with a :class:`~pfd.navigation.navigator.Navigator`: F0 is the
+pre-built map's frame; odometry poses are corrected by Monte Carlo localization on the scans, and the
+follower's path is the shortest path to the person on the map, planned again whenever the person has
+moved more than 50 cm from where the current path was planned to.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,6 +31,10 @@ from pfd.geometry import FloatArray, Pose2D, bearing, kinect_to_world, world_to_
 from pfd.perception.detector import detect_people
 from pfd.perception.tracker import PersonTracker, TrackState
 from pfd.timeline import PoseTimeline, Timeline
+
+if TYPE_CHECKING:
+    from pfd.navigation.localization import LocalizationEstimate
+    from pfd.navigation.navigator import Navigator
 
 
 @dataclass(frozen=True)
@@ -57,7 +67,9 @@ class TickOutputs:
     frame_processed: bool = False
     follower: FollowerCommand | None = None
     person_f0: FloatArray | None = field(default=None)  # the target's estimate at tick time
-    pose: Pose2D | None = None  # the robot's odometry pose at tick time
+    pose: Pose2D | None = None  # the robot's pose at tick time (odometry; the map's frame in adaptive mode)
+    localization: LocalizationEstimate | None = None  # adaptive mode: the filter's estimate this tick
+    replanned: bool = False  # adaptive mode: new_path is a new plan that replaced the follower's buffer
 
 
 def _laser_pose(cfg: PfdConfig) -> Pose2D:
@@ -65,10 +77,15 @@ def _laser_pose(cfg: PfdConfig) -> Pose2D:
 
 
 class FollowPipeline:
-    """The path-following strategy over perception and control, one deterministic tick at a time."""
+    """Either strategy over perception and control, one deterministic tick at a time."""
 
-    def __init__(self, cfg: PfdConfig) -> None:
+    def __init__(self, cfg: PfdConfig, navigator: Navigator | None = None) -> None:
+        """``navigator`` (the map, localization and planner) is required for ``algorithm = "adaptive"``."""
+        if (cfg.algorithm == "adaptive") != (navigator is not None):
+            raise ValueError(f"the {cfg.algorithm} algorithm {'needs' if navigator is None else 'takes no'} navigator")
         self.cfg = cfg
+        self.navigator = navigator
+        self._last_scan_seq: int | None = None
         self.tracker = PersonTracker(cfg.tracking)
         self.pan = PanController(cfg.pan)
         self.path = PathGenerator(cfg.path)
@@ -78,6 +95,7 @@ class FollowPipeline:
         self._last_frame_seq: int | None = None
         self._last_tracker_update = float("-inf")
         self._track: TrackState | None = None
+        self._replanned = False
         self._laser_pose = _laser_pose(cfg)
 
     def stop_reason(self, inp: TickInputs) -> str:
@@ -95,7 +113,7 @@ class FollowPipeline:
             return f"laser {inp.scan.fault}"
         if inp.base is not None and (inp.base.estop or not inp.base.enabled or inp.base.error):
             return "base " + ("e-stop" if inp.base.estop else inp.base.error or "disabled")
-        return ""
+        return self.navigator.stop_reason() if self.navigator is not None else ""
 
     def _process_frame(self, frame: DepthFrame) -> tuple[int, FloatArray]:
         """Detect, place in F0 at the frame's time, track, extend the path.
@@ -118,9 +136,16 @@ class FollowPipeline:
         self._update_tracker(frame.t, f0, pose, pan_angle)
         new = np.zeros((0, 2))
         if self._track.measured and self._track.position is not None:
-            new = self.path.add(frame.t, self._track.position)
-            if len(new):
-                self.follower.extend(new)
+            if self.navigator is not None:
+                plan = self.navigator.maybe_replan(pose, self._track.position, self.follower.path)
+                if plan is not None:
+                    self.follower.replace(plan.path)
+                    self._replanned = True
+                    new = plan.path
+            else:
+                new = self.path.add(frame.t, self._track.position)
+                if len(new):
+                    self.follower.extend(new)
         return len(people), new
 
     def _update_tracker(self, t: float, people_f0: FloatArray, pose: Pose2D, pan_angle: float) -> None:
@@ -141,10 +166,24 @@ class FollowPipeline:
         end = self.follower.end_point
         return None if person is None or end is None else float(np.hypot(*(person - end)))
 
+    def _on_map(self, inp: TickInputs) -> tuple[TickInputs, LocalizationEstimate | None]:
+        """Adaptive mode: localize on the scan, and carry on with the odometry pose on the map."""
+        if self.navigator is None or inp.odometry is None:
+            return inp, None
+        scan = inp.scan
+        fresh = scan is not None and scan.sequence != self._last_scan_seq and not scan.fault
+        if fresh:
+            self._last_scan_seq = scan.sequence
+        estimate = self.navigator.localize(inp.odometry, scan if fresh else None)
+        odometry = replace(inp.odometry, pose=self.navigator.on_map(inp.odometry.pose))
+        return replace(inp, odometry=odometry), estimate
+
     def step(self, inp: TickInputs) -> TickOutputs:
         """Run one tick."""
         if inp.pan is not None and not inp.pan.homed:
             inp = replace(inp, pan=None)  # an unhomed angle would place people wrongly
+        inp, estimate = self._on_map(inp)
+        self._replanned = False
         if inp.odometry is not None:
             self._poses.add_pose(inp.odometry.t, inp.odometry.pose)
         if inp.pan is not None:
@@ -176,10 +215,16 @@ class FollowPipeline:
         reason = self.stop_reason(inp)
         pose = inp.odometry.pose if inp.odometry is not None else None
         if reason:
-            return TickOutputs(inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, None, processed, None, person, pose)
+            return TickOutputs(
+                inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, None, processed, None, person, pose,
+                estimate, self._replanned,
+            )  # fmt: skip
 
         assert inp.odometry is not None and inp.scan is not None  # guaranteed by stop_reason
         cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person))
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
-        return TickOutputs(inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, cmd.gap, processed, cmd, person, pose)
+        return TickOutputs(
+            inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, cmd.gap, processed, cmd, person, pose,
+            estimate, self._replanned,
+        )  # fmt: skip

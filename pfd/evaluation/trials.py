@@ -8,6 +8,7 @@ loop in scaled real time, so both report the same metrics.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -24,7 +25,8 @@ from pfd.evaluation.metrics import (
     length_ratio,
     path_errors,
 )
-from pfd.geometry import FloatArray
+from pfd.geometry import FloatArray, Pose2D
+from pfd.navigation.occupancy_map import OccupancyMap, load_map, render_course
 from pfd.pipeline import FollowPipeline
 from pfd.sim_drivers.course import Course
 from pfd.sim_drivers.twins import SimBench
@@ -40,6 +42,8 @@ METRICS = (
     "sim_time_s",
     "wall_time_s",
 )
+
+ADAPTIVE_METRICS = ("localization_error_mean_m", "replans")
 
 STANDSTILL_V = 1e-3  # m/s: slower than this the robot counts as stopped
 
@@ -60,10 +64,16 @@ class TrialResult:
     robot_path: FloatArray = field(repr=False)
     person_path: FloatArray = field(repr=False)
     errors: FloatArray = field(repr=False)
+    localization_error_mean_m: float = math.nan  # adaptive only: localized pose against the truth
+    replans: int = 0  # adaptive only: paths planned
+
+    @property
+    def adaptive(self) -> bool:
+        return not math.isnan(self.localization_error_mean_m)
 
     def as_json(self) -> dict[str, float | int]:
         d = asdict(self)
-        return {k: d[k] for k in ("seed", *METRICS)}
+        return {k: d[k] for k in ("seed", *METRICS, *(ADAPTIVE_METRICS if self.adaptive else ()))}
 
 
 def build_bench(course: Course, cfg: PfdConfig, seed: int, render_stride: int | None = None) -> tuple[SimBench, Devices]:
@@ -75,19 +85,26 @@ def build_bench(course: Course, cfg: PfdConfig, seed: int, render_stride: int | 
 class TrialRecorder:
     """Ground truth of a run, its end condition and its metrics."""
 
-    def __init__(self, course: Course, cfg: PfdConfig, world: World, seed: int, loss_events: Callable[[], int]) -> None:
-        """``loss_events`` tells the tracker's loss-of-track count (the pipeline may live in another process)."""
+    def __init__(
+        self, course: Course, cfg: PfdConfig, world: World, seed: int, loss_events: Callable[[], int], replans: Callable[[], int] | None = None
+    ) -> None:
+        """``loss_events`` (and ``replans``, adaptive mode) read the pipeline's counters, wherever it runs."""
         self.course, self.cfg, self.world, self.seed = course, cfg, world, seed
         self._loss_events = loss_events
+        self._replans = replans
+        self._localization_errors: list[float] = []
         self._robot: list[tuple[float, float]] = []
         self._person: list[tuple[float, float]] = []
         self._still_since: float | None = None
         self._wall_start = time.perf_counter()
 
-    def record(self, commanded_v: float) -> bool:
-        """Record the truth after a tick (``commanded_v``: the speed just sent); False once the run is over."""
+    def record(self, commanded_v: float, localized: Pose2D | None = None) -> bool:
+        """Record the truth after a tick (``commanded_v``: the speed just sent; ``localized``: the adaptive
+        strategy's pose estimate); False once the run is over."""
         world = self.world
         pose = world.robot_pose
+        if localized is not None:
+            self._localization_errors.append(math.hypot(localized.x - pose.x, localized.y - pose.y))
         self._robot.append((pose.x, pose.y))
         self._person.append(tuple(world.person_position))  # type: ignore[arg-type]
         if world.elapsed >= self.cfg.sim.max_time_s:
@@ -117,7 +134,25 @@ class TrialRecorder:
             robot_path=robot,
             person_path=person,
             errors=errors,
+            localization_error_mean_m=float(np.mean(self._localization_errors)) if self._localization_errors else math.nan,
+            replans=int(self._replans()) if self._replans is not None else 0,
         )
+
+
+def navigation_map(course: Course, cfg: PfdConfig) -> OccupancyMap:
+    """The pre-built map: the configured file, or the course rendered at the laser's height."""
+    if cfg.navigation.map:
+        return load_map(cfg.navigation.map)
+    return render_course(course, height=float(cfg.robot.laser_height))
+
+
+def build_pipeline(course: Course, cfg: PfdConfig, seed: int) -> FollowPipeline:
+    """The pipeline of the configured strategy; adaptive starts localized at the course's start pose."""
+    if cfg.algorithm != "adaptive":
+        return FollowPipeline(cfg)
+    from pfd.navigation.navigator import Navigator
+
+    return FollowPipeline(cfg, Navigator(navigation_map(course, cfg), cfg, course.robot_pose, seed))
 
 
 def run_trial(
@@ -129,15 +164,17 @@ def run_trial(
 ) -> TrialResult:
     """Run one headless trial on the simulated clock and return its metrics."""
     bench, devices = build_bench(course, cfg, seed, render_stride)
-    pipeline = FollowPipeline(cfg)
-    recorder = TrialRecorder(course, cfg, bench.world, seed, lambda: pipeline.tracker.loss_events)
+    pipeline = build_pipeline(course, cfg, seed)
+    navigator = pipeline.navigator
+    replans = (lambda: navigator.replanner.replans) if navigator is not None else None
+    recorder = TrialRecorder(course, cfg, bench.world, seed, lambda: pipeline.tracker.loss_events, replans)
     loop = ControlLoop(devices, pipeline, cfg.loop.rate_hz, before_tick=lambda t: bench.advance(t - bench.t))
     devices.pan.home()
     period = 1.0 / cfg.loop.rate_hz
     k = 0
     while True:
         out = loop.tick(k * period)
-        if not recorder.record(out.v):
+        if not recorder.record(out.v, out.localization.pose if out.localization is not None else None):
             break
         k += 1
         if progress is not None and k % int(cfg.loop.rate_hz) == 0:
@@ -177,7 +214,8 @@ def run_trials(
 
 def summarize(results: list[TrialResult]) -> dict[str, dict[str, float]]:
     """The paper's columns (average, max, min, standard deviation) for every metric."""
-    summary = {m: Summary.of([getattr(r, m) for r in results]).as_dict() for m in METRICS}
+    adaptive = ADAPTIVE_METRICS if results and results[0].adaptive else ()
+    summary = {m: Summary.of([getattr(r, m) for r in results]).as_dict() for m in (*METRICS, *adaptive)}
     pooled = np.concatenate([r.errors for r in results]) if results else np.zeros(0)
     summary["path_error_m"] = Summary.of(pooled).as_dict() if len(pooled) else Summary.of([]).as_dict()
     return summary
@@ -205,6 +243,8 @@ def format_table(algorithm: str, course: Course, results: list[TrialResult]) -> 
         ("Path error, max per trial [cm]", "path_error_max_m", 100.0),
         ("Collisions per trial", "collisions", 1.0),
     ]
+    if results and results[0].adaptive:
+        rows += [("Localization error, mean per trial [cm]", "localization_error_mean_m", 100.0), ("Re-plans per trial", "replans", 1.0)]
     width = max(len(r[0]) for r in rows)
     head = f"{algorithm} on {course.name}, {len(results)} trials"
     lines = [head, f"{'':<{width}}  {'Average':>9} {'Max':>9} {'Min':>9} {'Std dev':>9}"]
