@@ -157,12 +157,12 @@ async def _sim_emulated(course, cfg: PfdConfig):  # type: ignore[no-untyped-def]
     """The daemon with every real driver against the emulators of a world in its own process; the run's metrics."""
     from pfd.daemon.service import run_service
     from pfd.evaluation.emulated import EmulatedBench
-    from pfd.pipeline import FollowPipeline
+    from pfd.evaluation.trials import build_pipeline
 
     bench = EmulatedBench(course, cfg, cfg.sim.seed)
     try:
         await bench.start()
-        pipeline = FollowPipeline(bench.cfg)
+        pipeline = build_pipeline(course, bench.cfg, cfg.sim.seed)
         await run_service(bench.devices, pipeline, bench.cfg, bench.clock, after_tick=bench.running)
     finally:
         await bench.stop()
