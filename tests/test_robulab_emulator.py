@@ -449,6 +449,12 @@ def test_battery_properties_and_status(core: PureEmulatorCore) -> None:
     assert struct.unpack("<BHQBB", data) == (0xFF, BATTERY, 1, 2, 80)
 
 
+def test_the_emulated_pack_is_configurable() -> None:
+    core = PureEmulatorCore(PureEmulatorOptions(battery_nominal_v=48.0, battery_capacity_ah=35.0, battery_min_percent=15))
+    result, payload = ask(core, request(1, 0x00, BATTERY))
+    assert result == 0 and struct.unpack("<ffB", payload) == (48.0, 35.0, 15)
+
+
 def test_io_properties_names_and_status(core: PureEmulatorCore) -> None:
     assert struct.unpack("<iiii", ask(core, request(1, 0x00, IO))[1]) == (4, 0, 16, 8)
     assert ask(core, request(2, 0x01, IO, struct.pack("<Bi", 2, 0)))[1] == b"Front bumper"

@@ -96,7 +96,7 @@ def _can_open(dev: Any, model: str) -> tuple[bool | None, str]:
         return None, f"could not open it ({exc})"
     except ValueError:  # pyusb's "The device has no langid": string reads denied, in practice permissions
         return False, _permission_hint(model)
-    except NotImplementedError as exc:
+    except NotImplementedError as exc:  # pyusb on a libusb backend that cannot read string descriptors
         return None, f"this platform cannot tell ({exc})"
     return True, ""
 

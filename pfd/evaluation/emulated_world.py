@@ -16,6 +16,7 @@ when the run is over; on ``control`` it receives ``"start"`` (the daemon's devic
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
@@ -59,7 +60,11 @@ class Endpoints:
 
 
 def biclops_emulator(
-    cfg: PfdConfig, *, clock=time.monotonic, seed: int = 0, start_angle_deg: tuple[float, float] = (0.0, 0.0)  # type: ignore[no-untyped-def]
+    cfg: PfdConfig,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    seed: int = 0,
+    start_angle_deg: tuple[float, float] = (0.0, 0.0),
 ) -> PtyBiclopsEmulator:
     """An emulated unit built as ``cfg.biclops`` describes the real one (not started)."""
     b = cfg.biclops

@@ -4,8 +4,9 @@ network faults.
 
 Every payload is built here with its own ``struct`` code, never with the driver's codec, so that a mistake in
 one cannot hide behind its mirror image; the protocol's published byte vectors pin both. All values are
-little-endian. Layouts that no public source gives (battery properties, the IO channel counts, the telemeter
-placement) are placeholders, marked as such where they are defined.
+little-endian. Where no public source gives a robuLAB10's values (its battery pack, its IO channel counts, its
+telemeter placement), the emulated base has values of its own, modelled on the RobuROC4's documented ones;
+the driver reads whatever a real base reports.
 """
 
 from __future__ import annotations
@@ -313,15 +314,12 @@ def pose_status(instance: int, ticks: int, variant: str, pose: tuple[float, floa
 
 # --- Battery ----------------------------------------------------------------------------------------
 
-BATTERY_NOMINAL_V = 24.0  # placeholder
-BATTERY_CAPACITY_AH = 20.0  # placeholder
-BATTERY_MIN_PERCENT = 10  # placeholder
 BATTERY_STATES = {0: "charging", 1: "charged, still plugged", 2: "ok", 3: "critical"}
 
 
-def battery_properties() -> bytes:
+def battery_properties(nominal_v: float, capacity_ah: float, min_percent: int) -> bytes:
     """Battery GET: nominal voltage, capacity, minimum operating percentage."""
-    return _BATTERY_PROPERTIES.pack(BATTERY_NOMINAL_V, BATTERY_CAPACITY_AH, BATTERY_MIN_PERCENT)
+    return _BATTERY_PROPERTIES.pack(nominal_v, capacity_ah, min_percent)
 
 
 def battery_status(instance: int, ticks: int, state: int, percent: int) -> bytes:
@@ -329,16 +327,16 @@ def battery_status(instance: int, ticks: int, state: int, percent: int) -> bytes
     return _BATTERY_STATUS.pack(NOTIFICATION_ID, instance, ticks, state, percent)
 
 
-def battery_voltage(percent: int) -> float:
+def battery_voltage(nominal_v: float, percent: int) -> float:
     """A plausible pack voltage for a charge level, for the IO battery input (90 % to 110 % of nominal)."""
-    return BATTERY_NOMINAL_V * (0.9 + 0.2 * percent / 100.0)
+    return nominal_v * (0.9 + 0.2 * percent / 100.0)
 
 
 # --- IO ---------------------------------------------------------------------------------------------
 
 IO_COUNTS = (4, 0, 16, 8)
-"""Analog inputs, analog outputs, digital inputs, digital outputs: placeholders shaped like the RobuROC4
-(AI3 the battery voltage, DI0/DI1 the bumpers, DO0 the controller's own watchdog)."""
+"""Analog inputs, analog outputs, digital inputs, digital outputs of the emulated base, laid out as the
+RobuROC4 documents its own (AI3 the battery voltage, DI0/DI1 the bumpers, DO0 the controller's watchdog)."""
 BUMPER_INPUTS = (0, 1)
 BATTERY_INPUT = 3
 WATCHDOG_OUTPUT = 0

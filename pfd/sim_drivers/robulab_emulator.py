@@ -95,6 +95,9 @@ class PureEmulatorOptions:
     accept_both_command_sizes: bool = False
     battery_state: int = 2
     battery_percent: int = 80
+    battery_nominal_v: float = 24.0  # the emulated pack; a real base reports its own
+    battery_capacity_ah: float = 20.0
+    battery_min_percent: int = 10
     reply_to_fixed_port: int | None = None
     seed: int = 0
 
@@ -302,7 +305,8 @@ class PureEmulatorCore:
 
     def _battery_get(self, _s: Service, payload: bytes, _r: Address) -> bytes:
         expect_length(payload, 0)
-        return ps.battery_properties()
+        o = self.options
+        return ps.battery_properties(o.battery_nominal_v, o.battery_capacity_ah, o.battery_min_percent)
 
     def _io_get(self, _s: Service, payload: bytes, _r: Address) -> bytes:
         expect_length(payload, 0)
@@ -377,7 +381,7 @@ class PureEmulatorCore:
         if kind == "battery":
             return ps.battery_status(instance, ticks, *self._battery)
         if kind == "io":
-            voltage = ps.battery_voltage(self._battery[1])
+            voltage = ps.battery_voltage(self.options.battery_nominal_v, self._battery[1])
             analog = [voltage if i == ps.BATTERY_INPUT else 0.0 for i in range(ps.IO_COUNTS[0])]
             return ps.io_status(instance, ticks, analog, sum(1 << i for i in self._bumpers))
         return ps.telemeter_status(instance, ticks, self._distances(service.name))
