@@ -12,14 +12,16 @@ import resource
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
-from pfd.config import PfdConfig, load_config
+from pfd.config import PfdConfig, load_config, with_overrides
 from pfd.daemon.loop import read_inputs
 from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame
 from pfd.evaluation.trials import build_bench, run_trial, run_trials
-from pfd.perception.detector import detect_people
+from pfd.perception.detector import detect
+from pfd.perception.floor import Floor
 from pfd.pipeline import FollowPipeline, TickInputs
 from pfd.sim_drivers.course import load_course
 
@@ -68,22 +70,41 @@ def _backproject(frame: DepthFrame, stride: int) -> np.ndarray:
     return np.column_stack([(u[ok] + k.pixel_offset - k.cx) * zz / k.fx, (v[ok] + k.pixel_offset - k.cy) * zz / k.fy, zz])
 
 
-def bench_detector(cfg: PfdConfig, frames: list[DepthFrame]) -> None:
-    height = float(cfg.robot.camera_height)
+def _rate(fn, frames: list[DepthFrame]) -> float:
+    """Frames per second of ``fn`` over ``frames``, the best of three passes."""
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for f in frames:
+            fn(f)
+        best = min(best, time.perf_counter() - t0)
+    return len(frames) / best
 
-    def rate(fn) -> float:
-        best = float("inf")
-        for _ in range(3):
-            t0 = time.perf_counter()
-            for f in frames:
-                fn(f)
-            best = min(best, time.perf_counter() - t0)
-        return len(frames) / best
 
-    det = rate(lambda f: detect_people(f, height, cfg.detector))
-    base = rate(lambda f: _backproject(f, cfg.detector.stride))
-    print(f"detector, 512x424 frames at stride {cfg.detector.stride}: {det:.0f} frames/s "
-          f"({base / det:.2f}x the time of a bare back-projection at {base:.0f} frames/s; target >= 150 frames/s)")
+def bench_detector(cfg: PfdConfig, frames: list[DepthFrame], label: str, priors: list[Floor] | None = None) -> None:
+    """The whole detector (floor fit, clusters, heads, shape tests) against a bare back-projection."""
+    mount = Floor.from_mount(float(cfg.robot.camera_height), cfg.robot.camera_tilt)
+    pairs = list(zip(frames, priors or [mount] * len(frames)))
+    it = iter(pairs * 3)
+    det = _rate(lambda _: detect(*next(it), cfg.detector), frames)
+    fixed = with_overrides(cfg, detector={"floor_fit": False})
+    it = iter(pairs * 3)
+    no_fit = _rate(lambda _: detect(*next(it), fixed.detector), frames)
+    base = _rate(lambda f: _backproject(f, cfg.detector.stride), frames)
+    print(f"detector, {label} at stride {cfg.detector.stride}: {det:.0f} frames/s, {1e3 / det:.2f} ms a frame "
+          f"({base / det:.2f}x the time of a bare back-projection at {base:.0f} frames/s; {no_fit:.0f} frames/s without the floor fit; "
+          f"target >= 300 frames/s; PCL's ground-based people detector: 36 ms a frame on a five-person 640x480 capture)")
+
+
+def real_frames() -> tuple[list[DepthFrame], list[Floor]]:
+    """The development set of real captures (tests/data/real) with each frame's mount prior."""
+    from pfd.perception.captures import read_captures
+
+    frames, priors = [], []
+    for capture, frame in read_captures(Path(__file__).resolve().parent.parent / "tests" / "data" / "real"):
+        frames.append(frame)
+        priors.append(Floor.from_mount(capture.camera_height or 1.0, capture.tilt or 0.0))
+    return frames, priors
 
 
 def bench_trial(cfg: PfdConfig, course: str) -> None:
@@ -129,7 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     inputs = record_inputs(cfg, args.course, 10.0 if args.quick else 20.0)
     bench_tick(cfg, inputs)
     frames = [i.frame for i in inputs[30:] if i.frame is not None][: 60 if args.quick else 300]
-    bench_detector(cfg, frames)
+    bench_detector(cfg, frames, "512x424 simulated frames")
+    real, priors = real_frames()
+    bench_detector(cfg, real, f"640x480 real captures ({len(real)})", priors)
     bench_trial(cfg, args.course)
     return 0
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import os
 import sys
 from collections.abc import Sequence
@@ -96,11 +97,16 @@ def build_parser() -> argparse.ArgumentParser:
     trial.add_argument("--jobs", type=int, default=0, metavar="N", help="run trials in N processes (default: one per CPU core)")
     trial.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    detect = sub.add_parser("detect", help="run the person detector on a recorded depth capture (PCD)")
+    detect = sub.add_parser(
+        "detect",
+        help="run the person detector on real depth captures (PCD, 16-bit PNG, .npy folder, frames.json manifest) and score it against a manifest's people",
+    )
     _add_common(detect)
-    detect.add_argument("file", metavar="FILE.pcd")
-    detect.add_argument("--camera-height", type=float, default=None, metavar="M", help="camera height above the floor (default: from the config)")
-    detect.add_argument("--json", action="store_true", help="print one JSON object")
+    detect.add_argument("paths", nargs="+", metavar="PATH", help="a .pcd, a 16-bit depth .png in mm, a folder of .npy (or .pcd) frames, or a frames.json manifest")
+    detect.add_argument("--camera-height", type=float, default=None, metavar="M", help="camera height above the floor (default: the manifest's, else the config's)")
+    detect.add_argument("--tilt-deg", type=float, default=None, metavar="D", help="camera tilt, positive looking down (default: the manifest's, else the config's)")
+    detect.add_argument("--intrinsics", metavar="FILE.json", help="camera intrinsics (width, height, fx, fy, cx, cy, pixel_offset, depth_unit_m) for every frame")
+    detect.add_argument("--json", action="store_true", help="print one JSON object per frame (and a last one with the scores)")
     maps = sub.add_parser("map", help="pre-built maps (ROS map_server YAML) for the adaptive algorithm")
     map_sub = maps.add_subparsers(dest="map_command", required=True, metavar="ACTION")
     render = map_sub.add_parser("render", help="rasterise a course at the laser's height: the pre-built map of a simulated world")
@@ -277,32 +283,84 @@ def cmd_trial(args: argparse.Namespace) -> int:
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    from pfd.perception.detector import detect_people, nearest_blob
-    from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
+    import numpy as np
+
+    from pfd.evaluation.detection_scores import score_frame, total
+    from pfd.perception.captures import list_captures, read_calibration, tilt_from_deg
+    from pfd.perception.close_range import nearest_blob
+    from pfd.perception.detector import detect
+    from pfd.perception.floor import Floor
 
     cfg = _config(args)
-    height = float(cfg.robot.camera_height if args.camera_height is None else args.camera_height)
-    frame = depth_frame_from_pcd(read_pcd(args.file))
-    people = detect_people(frame, height, cfg.detector)
-    blob = nearest_blob(frame, cfg.detector)
-    valid = int((frame.depth_m == frame.depth_m).sum())
-    doc = {
-        "file": args.file,
-        "size": [frame.intrinsics.width, frame.intrinsics.height],
-        "valid_pixels": valid,
-        "camera_height_m": height,
-        "people": [{"x": round(p.x, 3), "y": round(p.y, 3), "height": round(p.height, 3), "points": p.n_points} for p in people],
-        "nearest_blob": None if blob is None else blob.as_json(),
-    }
-    if args.json:
-        print(json.dumps(doc))
-        return 0
-    print(f"{args.file}: {doc['size'][0]}x{doc['size'][1]}, {valid} valid depth pixels")
-    print(f"full-body detector (camera at {height:.2f} m): {len(people)} standing {'person' if len(people) == 1 else 'people'}")
-    for p in people:
-        print(f"  person at x={p.x:.2f} m, y={p.y:.2f} m in Fk, {p.height:.2f} m tall, {p.n_points} points")
-    print("nearest blob: " + ("none" if blob is None else blob.describe()))
-    return 0
+    if args.camera_height is not None and not (math.isfinite(args.camera_height) and args.camera_height > 0):
+        raise ConfigError("--camera-height", "", f"{args.camera_height} is not a height above the floor: it must be a positive number of metres")
+    tilt = None if args.tilt_deg is None else tilt_from_deg(args.tilt_deg, "--tilt-deg")
+    calibration = None if args.intrinsics is None else read_calibration(args.intrinsics)
+    captures = [c for path in args.paths for c in list_captures(path, calibration)]  # every input checked before any is used
+    scores = []
+    untrusted = 0
+    for capture in captures:
+        frame = capture.frame()
+        height = _first(args.camera_height, capture.camera_height, cfg.robot.camera_height)
+        prior_tilt = _first(tilt, capture.tilt, cfg.robot.camera_tilt)
+        found = detect(frame, Floor.from_mount(height, prior_tilt), cfg.detector)
+        problem = _untrusted_frame(frame, found.floor.fitted or not cfg.detector.floor_fit, height, prior_tilt)
+        if problem:
+            untrusted += 1
+            print(f"pfd: error: {capture.name}: {problem}", file=sys.stderr)
+        blob = nearest_blob(frame, cfg.detector, tilt=found.floor.tilt)
+        score = None
+        if capture.people is not None:
+            score = score_frame([(p.x, p.y) for p in found.people], [(t.x, t.y) for t in capture.people])
+            scores.append(score)
+        valid = int(np.isfinite(frame.depth_m).sum())
+        size = [frame.intrinsics.width, frame.intrinsics.height]
+        if args.json:
+            doc = {
+                "file": capture.name,
+                "size": size,
+                "valid_pixels": valid,
+                "prior": {"height_m": round(height, 3), "tilt_deg": round(math.degrees(prior_tilt), 2)},
+                "floor": found.floor.as_json(),
+                "people": [p.as_json() for p in found.people],
+                "nearest_blob": None if blob is None else blob.as_json(),
+            }
+            if score is not None:
+                doc["score"] = score.as_json()
+            print(json.dumps(doc))
+            continue
+        print(f"{capture.name}: {size[0]}x{size[1]}, {valid} valid depth pixels")
+        print(f"  floor: {found.floor.describe()}; prior {height:.2f} m, tilt {math.degrees(prior_tilt):+.1f} deg")
+        print(f"  {len(found.people)} {'person' if len(found.people) == 1 else 'people'}")
+        for p in found.people:
+            print(f"    x={p.x:.2f} m, y={p.y:+.2f} m on the floor, {p.height:.2f} m tall" + (", partly out of view" if p.partial else ""))
+        print("  nearest blob: " + ("none" if blob is None else blob.describe()))
+        if score is not None:
+            errors = ", ".join(f"{100 * m.error:.0f}" for m in score.matches)
+            print(f"  score: {score.found} of {score.people} found" + (f" (position error {errors} cm)" if errors else "") + f", {score.false} false")
+    if scores:
+        totals = total(scores)
+        print(json.dumps({"summary": totals.as_json()}) if args.json else f"scores over {totals.describe()}")
+    return 2 if untrusted else 0
+
+
+def _untrusted_frame(frame: object, floor_known: bool, height: float, tilt: float) -> str:
+    """Why a frame's detections cannot be trusted (empty when they can): no depth at all, or no floor in
+    view to measure heights on (the mount's prior was used instead, though the floor fit is on)."""
+    import numpy as np
+
+    depth = np.asarray(frame.depth_m)  # type: ignore[attr-defined]
+    with np.errstate(invalid="ignore"):
+        if not np.any(np.isfinite(depth) & (depth > 0)):
+            return "no valid depth in the frame (every pixel NaN, zero or negative): nothing to detect on"
+    if not floor_known:
+        return f"no floor in view: heights were measured from the prior (camera {height:.2f} m up, tilt {math.degrees(tilt):+.1f} deg), not from the frame"
+    return ""
+
+
+def _first(*values: float | None) -> float:
+    """The first value given: the command line's, the capture's, the configuration's."""
+    return float(next(v for v in values if v is not None))
 
 
 def _diag_config(args: argparse.Namespace) -> PfdConfig:
@@ -412,7 +470,7 @@ def cmd_diag(args: argparse.Namespace) -> int:
             baud = section.power_on_baud if args.device == "biclops" else section.baud
             failed = {"ok": False, "port": section.port, "baud": baud, "error": str(exc)}
         _print_report(failed, True)
-        return 2 if isinstance(exc, ConfigError) else 1
+        return 2 if isinstance(exc, (ConfigError, DataFormatError)) else 1
     finally:
         if emulator is not None:
             emulator.stop()

@@ -112,6 +112,7 @@ class TrackingConfig(Section):
     process_noise: float = _float(2.0, "white-acceleration noise of the motion model (m/s^2)", gt=0, le=50)
     measurement_noise: float = _float(0.08, "standard deviation of a detection (m)", gt=0, le=2)
     reacquire_after_s: float = _float(3.0, "after this long lost, lock on the nearest person in front (s)", gt=0, le=60)
+    carry_s: float = _float(3.0, "a tracked target no full-body detection finds (bending, sitting, too close for the head to be in view) is followed by the points where it stands for at most this long (s)", ge=0, le=30)
 
 
 class DetectorConfig(Section):
@@ -121,12 +122,14 @@ class DetectorConfig(Section):
     cell: float = _float(0.06, "ground-plane grid cell (m)", gt=0.01, le=0.5)
     min_point_height: float = _float(0.15, "ignore points lower than this (floor) (m)", ge=0, le=1)
     max_point_height: float = _float(2.4, "ignore points higher than this (m)", gt=0.5, le=4)
-    min_person_height: float = _float(1.0, "a person is at least this tall (m)", gt=0, le=2.5)
+    min_person_height: float = _float(1.1, "a person is at least this tall (m)", gt=0, le=2.5)
     max_person_height: float = _float(2.3, "a person is at most this tall (m)", gt=0.5, le=3)
-    max_person_width: float = _float(0.9, "a person's footprint is at most this wide (m)", gt=0.1, le=3)
+    max_person_width: float = _float(0.9, "a person's body is at most this wide: points farther than half of it from the head's axis are not theirs, arms at shoulder height and above excepted (m)", gt=0.1, le=3)
     min_points: int = Field(40, description="a person has at least this many points (at stride 1)", ge=1)
-    head_fraction: float = _float(0.125, "head centroid from the top fraction of the height", gt=0, le=1)
     max_range: float = _float(4.5, "ignore points farther than this (m)", gt=0.5, le=10)
+    floor_fit: bool = Field(True, description="fit the floor plane in every frame (false: trust the mount's height and tilt)")
+    floor_max_tilt_error_deg: float = _float(15.0, "a fitted floor's normal is at most this far from the mount's (deg)", gt=0, le=45)
+    floor_max_height_error: float = _float(0.5, "a fitted floor is at most this far from the mount's camera height (m)", gt=0, le=2)
 
 
 class RobotConfig(Section):
@@ -142,9 +145,14 @@ class RobotConfig(Section):
     kinect_x: float = _float(-0.08, "Pk(Fm) x: pan axis / Kinect position (m)", ge=-2, le=2)
     kinect_y: float = _float(0.0, "Pk(Fm) y (m)", ge=-2, le=2)
     camera_height: float = _float(1.3, "Kinect optical centre above the floor (m)", gt=0.2, le=3)
+    camera_tilt_deg: float = _float(0.0, "Kinect pitch on its mount, positive looking down (deg); the floor fit starts from it", ge=-45, le=45)
     laser_x: float = _float(0.2, "S300 position in Fm, x (m)", ge=-2, le=2)
     laser_y: float = _float(0.0, "S300 position in Fm, y (m)", ge=-2, le=2)
     laser_height: float = _float(0.24, "S300 scan plane above the floor (m)", gt=0, le=2)
+
+    @property
+    def camera_tilt(self) -> float:
+        return math.radians(self.camera_tilt_deg)
 
     @property
     def kinect_fm(self) -> tuple[float, float]:

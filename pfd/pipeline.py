@@ -29,7 +29,8 @@ from pfd.control.path_generation import PathGenerator
 from pfd.control.safety import SafetyResult, apply, speed_scale
 from pfd.drivers.interfaces import BaseStatus, DepthFrame, LaserScan, Odometry, PanState
 from pfd.geometry import FloatArray, Pose2D, bearing, kinect_to_world, world_to_kinect
-from pfd.perception.detector import detect_people
+from pfd.perception.detector import detect
+from pfd.perception.floor import Floor
 from pfd.perception.tracker import PersonTracker, TrackState
 from pfd.timeline import PoseTimeline, Timeline
 
@@ -79,8 +80,9 @@ def _laser_pose(cfg: PfdConfig) -> Pose2D:
     return Pose2D(float(cfg.robot.laser_x), float(cfg.robot.laser_y), 0.0)
 
 
-Detector = Callable[[DepthFrame], FloatArray]
-"""People's ground positions (N, 2) in a frame's Fk."""
+Detector = Callable[[DepthFrame, "tuple[float, float] | None"], FloatArray]
+"""People's ground positions (N, 2) in a frame's Fk, given where the tracked target is expected in it
+(None: no target, or carried for too long)."""
 
 
 class FollowPipeline:
@@ -107,6 +109,9 @@ class FollowPipeline:
         self._track: TrackState | None = None
         self._replanned = False
         self._laser_pose = _laser_pose(cfg)
+        self._floor_prior = Floor.from_mount(float(cfg.robot.camera_height), cfg.robot.camera_tilt)
+        self._carried = False  # the frame's target came from the points where it stood, not a full detection
+        self._last_full_t = float("-inf")
 
     def stop_reason(self, inp: TickInputs) -> str:
         """Why the base must not move this tick (empty when it may)."""
@@ -140,10 +145,14 @@ class FollowPipeline:
         assert pose is not None and pan is not None  # covered timelines are not empty
         pan_angle = float(pan[0])
         kinect_fm = self.cfg.robot.kinect_fm
-        fk = np.asarray(self.detector(frame), dtype=float).reshape(-1, 2)
+        expected = self._expected_fk(frame.t, pan_angle, pose)
+        self._carried = False
+        fk = np.asarray(self.detector(frame, expected), dtype=float).reshape(-1, 2)
         self._detections = fk
         f0 = kinect_to_world(fk, pan_angle, kinect_fm, pose) if len(fk) else np.zeros((0, 2))
         self._update_tracker(frame.t, f0, pose, pan_angle)
+        if self._track.measured and not self._carried:
+            self._last_full_t = frame.t
         new = np.zeros((0, 2))
         if self._track.measured and self._track.position is not None:
             if self.navigator is not None:
@@ -159,9 +168,24 @@ class FollowPipeline:
                     self.follower.extend(new)
         return len(fk), new
 
-    def _detect(self, frame: DepthFrame) -> FloatArray:
-        people = detect_people(frame, float(self.cfg.robot.camera_height), self.cfg.detector)
-        return np.array([[p.x, p.y] for p in people]).reshape(-1, 2)
+    def _expected_fk(self, t: float, pan_angle: float, pose: Pose2D) -> tuple[float, float] | None:
+        """Where the tracked target should be in the frame taken at t (Fk), while it may still be carried."""
+        if self._track is None or self._track.lost or t - self._last_full_t > self.cfg.tracking.carry_s:
+            return None
+        predicted = self.tracker.predict(t)
+        if predicted is None:
+            return None
+        fk = world_to_kinect(predicted, pan_angle, self.cfg.robot.kinect_fm, pose)
+        return float(fk[0]), float(fk[1])
+
+    def _detect(self, frame: DepthFrame, expected: tuple[float, float] | None) -> FloatArray:
+        """The full-body detector, and the body at the target's expected place when it finds nobody there."""
+        found = detect(frame, self._floor_prior, self.cfg.detector, near=expected)
+        people = [p.centre for p in found.people]
+        if found.near is not None:
+            people.append(found.near)
+            self._carried = True
+        return np.array(people).reshape(-1, 2)
 
     def _update_tracker(self, t: float, people_f0: FloatArray, pose: Pose2D, pan_angle: float) -> None:
         kinect_fm = self.cfg.robot.kinect_fm

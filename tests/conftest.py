@@ -1,9 +1,23 @@
-"""Shared fixtures: configurations and courses used across the pipeline, trial and CLI tests."""
+"""Shared fixtures: configurations and courses used across the pipeline, trial and CLI tests, and the real
+depth captures of tests/data/real."""
+
+from pathlib import Path
 
 import pytest
 
 from pfd.config import PfdConfig, load_config
 from pfd.sim_drivers.course import Course, course_from_dict, load_course
+
+REAL_DATA = Path(__file__).parent / "data" / "real"
+"""The development set of real depth captures (tests/data/real/README.md)."""
+
+
+@pytest.fixture
+def real_frames() -> Path:
+    """The development set's frames.json manifest (its depth files are next to it)."""
+    path = REAL_DATA / "frames.json"
+    assert path.is_file(), f"{path} is missing: the development set is part of the tests (tests/data/README.md)"
+    return path
 
 
 @pytest.fixture

@@ -79,7 +79,7 @@ def test_sim_runs_the_daemon_and_prints_metrics(capsys, tmp_path):
 
 
 def test_detect_on_the_real_capture(capsys):
-    assert main(["detect", str(PCD), "--json"]) == 0
+    assert main(["detect", str(PCD), "--json"]) == 2  # no floor in view: said on stderr
     doc = json.loads(capsys.readouterr().out)
     assert doc["size"] == [640, 480] and doc["valid_pixels"] == 242_749
     blob = doc["nearest_blob"]

@@ -174,17 +174,22 @@ BAD_CASES = [
 ]
 
 
-@pytest.mark.parametrize(("case", "edit", "key", "reason"), BAD_CASES, ids=[c[0] for c in BAD_CASES])
-def test_bad_course_is_rejected(tmp_path: Path, case: str, edit: tuple[str, str], key: str, reason: str) -> None:
+def assert_rejected(tmp_path: Path, text: str, case: str, edit: tuple[str, str], key: str, reason: str) -> None:
+    """``text`` with one edit fails to load, naming the file, the key and the reason in one line."""
     old, new = edit
-    assert old in GOOD, case
-    path = write(tmp_path, GOOD.replace(old, new, 1))
+    assert old in text, case
+    path = write(tmp_path, text.replace(old, new, 1))
     with pytest.raises(CourseError) as err:
         load_course(str(path))
-    assert err.value.key == key
-    assert reason in err.value.reason
+    assert err.value.key == key, str(err.value)
+    assert reason in err.value.reason, str(err.value)
     message = str(err.value)
     assert str(path) in message and key in message and "\n" not in message
+
+
+@pytest.mark.parametrize(("case", "edit", "key", "reason"), BAD_CASES, ids=[c[0] for c in BAD_CASES])
+def test_bad_course_is_rejected(tmp_path: Path, case: str, edit: tuple[str, str], key: str, reason: str) -> None:
+    assert_rejected(tmp_path, GOOD, case, edit, key, reason)
 
 
 def test_invalid_toml(tmp_path: Path) -> None:
@@ -346,3 +351,84 @@ def test_a_gait_is_the_same_for_a_seed_and_differs_between_seeds() -> None:
     np.testing.assert_array_equal(pa, pb)
     assert np.abs(pa - pc).max() > 0.02
     assert not np.array_equal(a.sway_offset, c.sway_offset)
+
+
+# --- Heights, people standing still, groups, poses ------------------------------------------
+
+CROWD = GOOD + """
+[[standing]]
+position = [2.0, -2.0]
+heading = 1.57
+height = 1.62
+arms_out = true
+[[group]]
+position = [8.0, 0.0]
+heading = 3.14159
+count = 3
+dark_clothes = true
+"""
+
+
+def test_heights_are_drawn_from_the_course_seed(tmp_path: Path) -> None:
+    course = load_course(str(write(tmp_path, CROWD)))
+    heights = [p.height for p in course.people]
+    assert len(heights) == 2 + 1 + 3
+    assert course.standing[0].height == 1.62 and course.standing[0].arms_out
+    drawn = [h for i, h in enumerate(heights) if i != 2]
+    assert all(1.50 <= h <= 1.95 for h in drawn) and len(set(drawn)) == len(drawn)
+    again = load_course(str(write(tmp_path, CROWD)))
+    assert [p.height for p in again.people] == heights  # the same people in every load and trial
+    reseeded = load_course(str(write(tmp_path, 'seed = 3\n' + CROWD)))
+    assert reseeded.seed == 3 and [p.height for p in reseeded.people] != heights
+    assert reseeded.people[2].height == 1.62
+    # Adding someone does not change anyone else.
+    more = load_course(str(write(tmp_path, CROWD + "[[standing]]\nposition = [1.0, 2.5]\n")))
+    assert [p.height for p in more.people if getattr(p, "label", "") != "standing[1]"] == heights
+
+
+def test_group_members_stand_shoulder_to_shoulder(tmp_path: Path) -> None:
+    course = load_course(str(write(tmp_path, CROWD)))
+    members = [p for p in course.standing if p.label == "group[0]"]
+    assert [p.member for p in members] == [0, 1, 2]
+    xy = np.array([p.position for p in members])
+    np.testing.assert_allclose(xy[:, 0], 8.0, atol=1e-5)
+    np.testing.assert_allclose(np.diff(xy[:, 1]), -0.55, atol=1e-5)  # facing -x: right to left is -y
+    assert all(p.dark_clothes and not p.arms_out and p.heading == pytest.approx(math.pi, abs=1e-5) for p in members)
+
+
+CROWD_BAD = [
+    ("height too small", ("height = 1.62", "height = 0.8"), "standing[0].height", "greater than or equal to 1"),
+    ("person height too large", ("start_after = 1.0\n", "start_after = 1.0\nheight = 2.5\n"), "person.height", "less than or equal to 2.2"),
+    ("arms out in a group", ("count = 3", "count = 3\narms_out = true"), "group[0].arms_out", "unknown key"),
+    ("group of one", ("count = 3", "count = 1"), "group[0].count", "greater than or equal to 2"),
+    ("count of the wrong type", ("count = 3", "count = 3.0"), "group[0].count", "valid integer"),
+    ("heights per member", ("count = 3", "count = 3\nheights = [1.6, 1.7]"), "group[0].heights", "2 heights given for a group of 3"),
+    ("spacing too small", ("count = 3", "count = 3\nspacing = 0.3"), "group[0].spacing", "would overlap"),
+    ("standing on the path", ("position = [2.0, -2.0]", "position = [2.0, -0.5]"), "standing[0].position", "from person.path"),
+    ("standing in a wall", ("position = [2.0, -2.0]", "position = [12.0, -2.8]"), "standing[0].position", "wall[0]"),
+    ("standing in the group", ("position = [2.0, -2.0]", "position = [8.5, 0.2]"), "group[0].position", "stands"),
+    ("standing on a bystander's path", ("position = [2.0, -2.0]", "position = [5.3, 1.0]"), "standing[0].position", "bystander[0].path"),
+    ("standing at the robot", ("position = [2.0, -2.0]", "position = [-1.2, -0.3]"), "standing[0].position", "robot"),
+]
+
+
+@pytest.mark.parametrize(("case", "edit", "key", "reason"), CROWD_BAD, ids=[c[0] for c in CROWD_BAD])
+def test_bad_crowd_is_rejected(tmp_path: Path, case: str, edit: tuple[str, str], key: str, reason: str) -> None:
+    assert_rejected(tmp_path, CROWD, case, edit, key, reason)
+
+
+def test_slalom_has_people_standing_still_and_a_group_clear_of_the_way() -> None:
+    from pfd.sim_drivers.people import extent_radius
+
+    course = load_course("slalom")
+    groups = {p.label for p in course.standing if p.member >= 0}
+    alone = [p for p in course.standing if p.member < 0]
+    assert groups and sum(p.member >= 0 for p in course.standing) >= 3 and len(alone) >= 2
+    assert any(p.arms_out for p in course.standing) and any(p.dark_clothes for p in course.standing)
+    for p in course.standing:
+        reach = extent_radius(p.height, p.arms_out, walking=False)
+        assert distances_to_polyline(p.position[None, :], course.person.path)[0] - reach >= 1.2
+        assert math.hypot(*(p.position - course.robot_pose.position)) - reach >= 1.2
+    # The person walks past the group: it is in front of the robot's camera near the end of the path.
+    members = np.array([p.position for p in course.standing if p.member >= 0])
+    assert members[:, 0].min() > course.person.path[-1, 0]

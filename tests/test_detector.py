@@ -1,9 +1,10 @@
-"""Detector tests on analytically rendered depth frames (exact ground truth) and on the real person.pcd."""
+"""Detector tests on analytically rendered depth frames (exact ground truth, tests/depth_scene.py) and on
+the real person.pcd; the real development set is in tests/test_real_captures.py."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from depth_scene import CAMERA_HEIGHT, Box, Cylinder, Ellipse, Sphere, noisy, person, render
+
 from pfd.config import DetectorConfig
 from pfd.drivers.interfaces import (
     KINECT_V1_REGISTERED,
@@ -19,117 +22,21 @@ from pfd.drivers.interfaces import (
     CameraIntrinsics,
     DepthFrame,
 )
-from pfd.perception.detector import BlobBox, detect_people, nearest_blob
+from pfd.perception.close_range import BlobBox, nearest_blob
+from pfd.perception.detector import PersonDetection, detect, detect_people
+from pfd.perception.floor import Floor
 from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
 
 PERSON_PCD = Path(__file__).parent / "data" / "person.pcd"
-CAMERA_HEIGHT = 1.3
-
-# --- A tiny analytic ray caster -----------------------------------------------------------------
-# World frame: X forward, Y left, Z up; the camera sits at (0, 0, h) looking along +X, pitched down by tilt.
-
-
-@dataclass(frozen=True)
-class Cylinder:
-    """A vertical cylinder (with its top cap) standing at (x, y)."""
-
-    x: float
-    y: float
-    radius: float
-    z0: float
-    z1: float
-
-
-@dataclass(frozen=True)
-class Sphere:
-    x: float
-    y: float
-    z: float
-    radius: float
-
-
-@dataclass(frozen=True)
-class Box:
-    """An axis-aligned box [x0, x1] x [y0, y1] x [z0, z1]."""
-
-    x0: float
-    x1: float
-    y0: float
-    y1: float
-    z0: float
-    z1: float
-
-
-def person(x: float, y: float, height: float = 1.75) -> list[Cylinder | Sphere]:
-    """Torso-and-legs cylinder up to the shoulders, and a round head on top."""
-    head_r = 0.11
-    return [Cylinder(x, y, 0.2, 0.0, height - 2.2 * head_r - 0.03), Sphere(x, y, height - head_r, head_r)]
-
-
-def _rays(intr: CameraIntrinsics, tilt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World-frame direction of each pixel's ray, scaled so that the optical z component is 1 (t = depth)."""
-    u = np.arange(intr.width) + intr.pixel_offset
-    v = np.arange(intr.height) + intr.pixel_offset
-    xo = ((u - intr.cx) / intr.fx)[None, :] * np.ones((intr.height, 1))
-    yo = ((v - intr.cy) / intr.fy)[:, None] * np.ones((1, intr.width))
-    c, s = math.cos(tilt), math.sin(tilt)
-    # optical x -> world (0, -1, 0); optical y -> (-sin, 0, -cos); optical z -> (cos, 0, -sin)
-    return c - s * yo, -xo, -s - c * yo
-
-
-def render(
-    shapes: list, intr: CameraIntrinsics = KINECT_V2_DEPTH, h: float = CAMERA_HEIGHT, tilt: float = 0.0, floor: bool = True
-) -> DepthFrame:
-    dx, dy, dz = _rays(intr, tilt)
-    best = np.full(dx.shape, np.inf)
-
-    def take(t: np.ndarray, ok: np.ndarray) -> None:
-        np.minimum(best, np.where(ok & (t > 1e-6), t, np.inf), out=best)
-
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if floor:
-            take(-h / dz, dz < 0)
-        for sh in shapes:
-            if isinstance(sh, Cylinder):
-                ox, oy = -sh.x, -sh.y
-                a = dx**2 + dy**2
-                b = 2 * (ox * dx + oy * dy)
-                cc = ox**2 + oy**2 - sh.radius**2
-                disc = b**2 - 4 * a * cc
-                t = (-b - np.sqrt(disc)) / (2 * a)
-                zt = h + t * dz
-                take(t, (disc >= 0) & (zt >= sh.z0) & (zt <= sh.z1))
-                tc = (sh.z1 - h) / dz
-                take(tc, (dx * tc + ox) ** 2 + (dy * tc + oy) ** 2 <= sh.radius**2)
-            elif isinstance(sh, Sphere):
-                ox, oy, oz = -sh.x, -sh.y, h - sh.z
-                a = dx**2 + dy**2 + dz**2
-                b = 2 * (ox * dx + oy * dy + oz * dz)
-                cc = ox**2 + oy**2 + oz**2 - sh.radius**2
-                disc = b**2 - 4 * a * cc
-                take((-b - np.sqrt(disc)) / (2 * a), disc >= 0)
-            else:
-                lo = np.full(dx.shape, -np.inf)
-                hi = np.full(dx.shape, np.inf)
-                for o, d, p0, p1 in ((0.0, dx, sh.x0, sh.x1), (0.0, dy, sh.y0, sh.y1), (h, dz, sh.z0, sh.z1)):
-                    t0, t1 = (p0 - o) / d, (p1 - o) / d
-                    lo = np.maximum(lo, np.where(d == 0, np.where((o >= p0) & (o <= p1), -np.inf, np.inf), np.minimum(t0, t1)))
-                    hi = np.minimum(hi, np.where(d == 0, np.where((o >= p0) & (o <= p1), np.inf, -np.inf), np.maximum(t0, t1)))
-                take(lo, lo <= hi)
-    depth = np.where(np.isfinite(best), best, np.nan).astype(np.float32)
-    return DepthFrame(t=0.0, depth_m=depth, intrinsics=intr)
-
-
-def noisy(frame: DepthFrame, seed: int = 0, sigma_1m: float = 0.0015, dropout: float = 0.02) -> DepthFrame:
-    """Kinect-like range noise growing with range squared, and missing pixels."""
-    rng = np.random.default_rng(seed)
-    d = frame.depth_m.astype(np.float64)
-    d = d + rng.normal(0.0, 1.0, d.shape) * sigma_1m * d**2
-    d[rng.random(d.shape) < dropout] = np.nan
-    return DepthFrame(t=frame.t, depth_m=d.astype(np.float32), intrinsics=frame.intrinsics)
-
 
 CFG = DetectorConfig()
+
+
+def off(p: PersonDetection, x: float, y: float) -> float:
+    """How far a detection's centre (the body's axis) is from where the person stands (m)."""
+    cx, cy = p.centre
+    return math.hypot(cx - x, cy - y)
+
 
 # --- Single person at several ranges and bearings -------------------------------------------------
 
@@ -143,7 +50,7 @@ def test_single_person_position(rng: float, bearing_deg: float) -> None:
     people = detect_people(frame, CAMERA_HEIGHT, CFG)
     assert len(people) == 1
     p = people[0]
-    assert math.hypot(p.x - px, p.y - py) < 0.05
+    assert off(p, px, py) < 0.05
     assert p.height == pytest.approx(1.75, abs=0.05)
     assert 0 < p.score <= 1 and p.n_points >= CFG.min_points / CFG.stride**2
     # The head centroid is in the optical frame: x right = -Y, z forward.
@@ -158,15 +65,16 @@ def test_other_resolution_and_strides(stride: int) -> None:
     frame = render(person(2.5, -0.4, 1.65), intr=KINECT_V1_REGISTERED)
     people = detect_people(frame, CAMERA_HEIGHT, DetectorConfig(stride=stride))
     assert len(people) == 1
-    assert math.hypot(people[0].x - 2.5, people[0].y + 0.4) < 0.05
+    assert off(people[0], 2.5, -0.4) < 0.05
     assert people[0].height == pytest.approx(1.65, abs=0.05)
 
 
-def test_plain_cylinder_is_located_at_its_axis() -> None:
-    """A flat-topped cylinder, as a simple simulator might draw a person: the axis, not the near surface."""
+def test_a_flat_topped_cylinder_is_not_a_person() -> None:
+    """A person-sized cylinder, as a simple simulator might draw a person: no head above shoulders."""
     frame = render([Cylinder(2.2, 0.3, 0.22, 0.0, 1.7)])
-    (p,) = detect_people(frame, CAMERA_HEIGHT, CFG)
-    assert math.hypot(p.x - 2.2, p.y - 0.3) < 0.05
+    found = detect(frame, Floor.from_mount(CAMERA_HEIGHT, 0.0), CFG)
+    assert found.people == []
+    assert any("no wider than the head" in r.reason for r in found.rejected)
 
 
 @pytest.mark.parametrize("tilt_deg", [-10.0, 8.0, 15.0])
@@ -174,7 +82,7 @@ def test_tilted_camera(tilt_deg: float) -> None:
     tilt = math.radians(tilt_deg)
     frame = render(person(2.6, 0.3), tilt=tilt)
     (p,) = detect_people(frame, CAMERA_HEIGHT, CFG, tilt=tilt)
-    assert math.hypot(p.x - 2.6, p.y - 0.3) < 0.05
+    assert off(p, 2.6, 0.3) < 0.05
     assert p.height == pytest.approx(1.75, abs=0.05)
 
 
@@ -182,7 +90,7 @@ def test_pixel_offset_convention_is_honoured() -> None:
     intr = CameraIntrinsics(320, 240, 200.0, 200.0, 160.0, 120.0, pixel_offset=0.5)
     frame = render(person(2.0, 0.5), intr=intr)
     (p,) = detect_people(frame, CAMERA_HEIGHT, DetectorConfig(stride=1))
-    assert math.hypot(p.x - 2.0, p.y - 0.5) < 0.05
+    assert off(p, 2.0, 0.5) < 0.05
 
 
 # --- Several people, occlusion, non-people ----------------------------------------------------------
@@ -193,8 +101,8 @@ def test_two_people_apart() -> None:
     people = detect_people(frame, CAMERA_HEIGHT, CFG)
     assert len(people) == 2
     near, far = people  # nearest first
-    assert math.hypot(near.x - 2.0, near.y - 0.6) < 0.05
-    assert math.hypot(far.x - 3.0, far.y + 0.5) < 0.05
+    assert off(near, 2.0, 0.6) < 0.05
+    assert off(far, 3.0, -0.5) < 0.05
 
 
 def test_two_people_shoulder_to_shoulder_are_split() -> None:
@@ -202,8 +110,8 @@ def test_two_people_shoulder_to_shoulder_are_split() -> None:
     frame = noisy(render(person(2.5, 0.23) + person(2.5, -0.23, 1.65)), seed=4)
     people = sorted(detect_people(frame, CAMERA_HEIGHT, CFG), key=lambda p: -p.y)
     assert len(people) == 2
-    assert math.hypot(people[0].x - 2.5, people[0].y - 0.23) < 0.08
-    assert math.hypot(people[1].x - 2.5, people[1].y + 0.23) < 0.08
+    assert off(people[0], 2.5, 0.23) < 0.08
+    assert off(people[1], 2.5, -0.23) < 0.08
 
 
 def test_low_obstacle_hiding_the_legs() -> None:
@@ -213,7 +121,7 @@ def test_low_obstacle_hiding_the_legs() -> None:
     frame = noisy(render([box] + person(px, py)), seed=5)
     people = detect_people(frame, CAMERA_HEIGHT, CFG)
     assert len(people) == 1
-    assert math.hypot(people[0].x - px, people[0].y - py) < 0.05
+    assert off(people[0], px, py) < 0.05
 
 
 @pytest.mark.parametrize("distance", [1.5, 2.5, 4.0])
@@ -235,13 +143,17 @@ def test_pillar_cut_by_the_top_edge_is_not_a_person() -> None:
     assert detect_people(frame, CAMERA_HEIGHT, CFG) == []
 
 
-def test_clusters_running_off_the_side_of_the_view_are_not_people() -> None:
-    """Half a person at the image's edge, and a wall's end in view for 0.5 m: both widths are unknown."""
-    edge = math.radians(35.0)  # the Kinect v2 depth camera sees +/- 35 deg
-    px, py = 2.0 * math.cos(edge), 2.0 * math.sin(edge)
-    wall_end = Box(3.0, 3.2, -3.0 * math.tan(edge) + 0.5, 5.0, 0.0, 2.0)  # 0.5 m of it inside the view on the right
-    frame = render(person(px, py) + [wall_end])
-    assert detect_people(frame, CAMERA_HEIGHT, CFG) == []
+@pytest.mark.parametrize("bearing_deg", [-33.0, 33.0])
+def test_a_person_cut_by_the_side_of_the_view_is_partial_and_a_wall_end_is_nobody(bearing_deg: float) -> None:
+    """The Kinect v2 sees +/- 35 deg: a person at 33 deg has an arm and a shoulder out of view but is kept,
+    flagged partial, so the whole field of view serves; a wall's end in view for 0.5 m is not a person."""
+    b = math.radians(bearing_deg)
+    px, py = 2.0 * math.cos(b), 2.0 * math.sin(b)
+    edge = math.radians(35.0)
+    wall_end = Box(3.0, 3.2, -3.0 * math.tan(edge) + 0.5, 5.0, 0.0, 2.0) if bearing_deg > 0 else Box(3.0, 3.2, -5.0, 3.0 * math.tan(edge) - 0.5, 0.0, 2.0)
+    frame = noisy(render(person(px, py) + [wall_end]), seed=12)
+    (p,) = detect_people(frame, CAMERA_HEIGHT, CFG)
+    assert p.partial and off(p, px, py) < 0.15
 
 
 def test_invalid_side_bands_count_as_the_edge_of_the_view() -> None:
@@ -255,18 +167,19 @@ def test_invalid_side_bands_count_as_the_edge_of_the_view() -> None:
         depth[::3, 20:24] = np.nan
         return detect_people(DepthFrame(0.0, depth, intr), CAMERA_HEIGHT, DetectorConfig(stride=1))
 
-    # A free-standing 0.45 m wide, 2 m tall panel is person-like for depth alone ...
-    assert len(seen(walker + [Box(2.5, 2.6, 0.8, 1.25, 0.0, 2.0)])) == 2
-    # ... but a wall whose visible 0.6 m end runs into the invalid band is not reported.
+    # A person whose side runs into the invalid band is kept, as partial ...
+    (edge,) = seen(person(2.0, 0.95))
+    assert edge.partial and abs(edge.y - 0.95) < 0.2
+    # ... and a wall whose visible 0.6 m end runs into it is not reported.
     people = seen(walker + [Box(2.5, 2.6, 0.8, 5.0, 0.0, 2.0)])
-    assert len(people) == 1 and math.hypot(people[0].x - 2.0, people[0].y + 0.3) < 0.05
+    assert len(people) == 1 and off(people[0], 2.0, -0.3) < 0.05 and not people[0].partial
 
 
 def test_person_next_to_a_wall() -> None:
     frame = noisy(render([Box(1.0, 4.0, 1.2, 1.4, 0.0, 2.6)] + person(2.5, 0.4)), seed=8)
     people = detect_people(frame, CAMERA_HEIGHT, CFG)
     assert len(people) == 1
-    assert math.hypot(people[0].x - 2.5, people[0].y - 0.4) < 0.05
+    assert off(people[0], 2.5, 0.4) < 0.05
 
 
 @pytest.mark.parametrize("intr", [KINECT_V2_DEPTH, KINECT_V2_DEPTH.scaled(2)], ids=["512x424", "256x212"])
@@ -279,8 +192,8 @@ def test_corridor_with_walls_and_low_boxes(intr: CameraIntrinsics) -> None:
     people = detect_people(frame, CAMERA_HEIGHT, CFG)
     assert len(people) == 2
     near, far = people
-    assert math.hypot(near.x - 2.0, near.y - 0.4) < 0.05 and near.height == pytest.approx(1.75, abs=0.05)
-    assert math.hypot(far.x - 3.2, far.y + 0.6) < 0.05 and far.height == pytest.approx(1.65, abs=0.05)
+    assert off(near, 2.0, 0.4) < 0.05 and near.height == pytest.approx(1.75, abs=0.05)
+    assert off(far, 3.2, -0.6) < 0.05 and far.height == pytest.approx(1.65, abs=0.05)
 
 
 def test_result_does_not_depend_on_the_depth_array_layout_or_on_earlier_frames() -> None:
@@ -303,6 +216,103 @@ def test_result_does_not_depend_on_the_depth_array_layout_or_on_earlier_frames()
     summary(render(person(2.0, 0.0), intr=KINECT_V1_REGISTERED))
     summary(frame, DetectorConfig(stride=3))
     assert summary(frame) == first
+
+def test_a_group_of_three_shoulder_to_shoulder_is_three_people() -> None:
+    """One cluster on the floor grid; the heads, with the shoulders' dip between them, split it."""
+    ys = (-0.5, 0.0, 0.5)
+    heights = (1.62, 1.85, 1.7)
+    shapes = [part for y, h in zip(ys, heights) for part in person(2.6, y, h)]
+    people = sorted(detect_people(noisy(render(shapes), seed=13), CAMERA_HEIGHT, CFG), key=lambda p: p.y)
+    assert len(people) == 3
+    for p, y, h in zip(people, ys, heights):
+        assert off(p, 2.6, y) < 0.08 and p.height == pytest.approx(h, abs=0.05)
+
+
+def test_a_person_with_arms_out_is_a_person() -> None:
+    """1.54 m from hand to hand: far beyond any footprint limit, but the head and shoulders are a person's."""
+    (p,) = detect_people(noisy(render(person(2.4, 0.2, arms_out=True)), seed=14), CAMERA_HEIGHT, CFG)
+    assert off(p, 2.4, 0.2) < 0.05 and p.height == pytest.approx(1.75, abs=0.05)
+
+
+def office_chair(x: float, y: float) -> list:
+    """An office chair 1.0 m tall facing the camera: star base, gas column, seat, armrests, backrest."""
+    return [
+        Box(x - 0.3, x + 0.3, y - 0.3, y + 0.3, 0.03, 0.09),
+        Cylinder(x, y, 0.03, 0.09, 0.42),
+        Box(x - 0.23, x + 0.23, y - 0.23, y + 0.23, 0.42, 0.48),
+        Box(x - 0.15, x + 0.15, y - 0.3, y - 0.25, 0.62, 0.66),
+        Box(x - 0.15, x + 0.15, y + 0.25, y + 0.3, 0.62, 0.66),
+        Box(x + 0.2, x + 0.25, y - 0.23, y + 0.23, 0.5, 1.0),
+    ]
+
+
+def robot(x: float, y: float, headed: bool) -> list:
+    """A person-sized service robot: a 0.45 m column, 1.35 m tall, or 1.05 m with a 0.25 m "head" on top."""
+    if not headed:
+        return [Box(x - 0.22, x + 0.22, y - 0.22, y + 0.22, 0.0, 1.35)]
+    return [Box(x - 0.22, x + 0.22, y - 0.22, y + 0.22, 0.0, 1.05), Box(x - 0.12, x + 0.12, y - 0.12, y + 0.12, 1.05, 1.35)]
+
+
+@pytest.mark.parametrize(
+    "what, shapes",
+    [
+        ("office chair", office_chair(2.0, 0.3)),
+        ("robot column", robot(2.5, -0.2, headed=False)),
+        ("robot with a head", robot(2.5, -0.2, headed=True)),
+        ("floor lamp", [Cylinder(2.2, 0.0, 0.025, 0.0, 1.7), Cylinder(2.2, 0.0, 0.15, 0.03, 0.05)]),
+        ("lamp with a shade", [Cylinder(2.2, 0.0, 0.025, 0.0, 1.5), Cylinder(2.2, 0.0, 0.18, 1.5, 1.75)]),
+        ("cabinet", [Box(3.0, 3.45, -0.4, 0.4, 0.0, 1.2)]),
+        ("coat stand", [Cylinder(2.3, 0.2, 0.02, 0.0, 1.75), Cylinder(2.3, 0.2, 0.2, 0.0, 0.03), Cylinder(2.3, 0.2, 0.22, 1.0, 1.6)]),
+        ("tall box", [Box(2.8, 3.1, 0.3, 0.8, 0.0, 1.6)]),
+    ],
+    ids=lambda v: v if isinstance(v, str) else "",
+)
+def test_furniture_poles_and_robots_are_not_people(what: str, shapes: list) -> None:
+    for distance_shift in (0.0, 1.2):
+        moved = [_shifted(s, distance_shift) for s in shapes]
+        found = detect(noisy(render(moved), seed=15), Floor.from_mount(CAMERA_HEIGHT, 0.0), CFG)
+        assert found.people == [], f"{what} at +{distance_shift} m taken for a person"
+
+
+def _shifted(shape: Cylinder | Box | Sphere | Ellipse, dx: float) -> Cylinder | Box | Sphere | Ellipse:
+    if isinstance(shape, Box):
+        return Box(shape.x0 + dx, shape.x1 + dx, shape.y0, shape.y1, shape.z0, shape.z1)
+    return replace(shape, x=shape.x + dx)
+
+
+def test_a_person_touching_a_desk_is_told_from_it() -> None:
+    """A 0.75 m desk with a monitor, the person's hip against its side: one cluster, but the desk is not
+    the person's, and the person is placed where they stand."""
+    desk = [Box(2.0, 2.8, -1.3, -0.3, 0.72, 0.75), Box(2.0, 2.05, -1.3, -0.3, 0.0, 0.72), Box(2.6, 2.65, -1.0, -0.5, 0.75, 1.15)]
+    people = detect_people(noisy(render(desk + person(2.4, -0.12)), seed=16), CAMERA_HEIGHT, CFG)
+    assert len(people) == 1 and off(people[0], 2.4, -0.12) < 0.06
+
+
+def test_mixed_pixels_between_a_person_and_the_wall_behind_do_not_join_them() -> None:
+    """Time-of-flight cameras mix near and far at depth edges: 20 % of the edge pixels get a depth
+    anywhere between the person and the wall 1 m behind. The person stays a person."""
+    frame = render([Box(3.3, 3.4, -3.0, 3.0, 0.0, 2.0)] + person(2.2, 0.1))
+    depth = frame.depth_m.astype(np.float64)
+    rng = np.random.default_rng(17)
+    right = np.zeros(depth.shape, dtype=bool)
+    right[:, :-1] = np.abs(np.diff(depth, axis=1)) > 0.3
+    rows, cols = np.nonzero(right & (rng.random(depth.shape) < 0.2))
+    blend = rng.random(len(rows))
+    depth[rows, cols] = (1 - blend) * depth[rows, cols] + blend * depth[rows, cols + 1]
+    mixed = noisy(DepthFrame(0.0, depth.astype(np.float32), frame.intrinsics), seed=18)
+    (p,) = detect_people(mixed, CAMERA_HEIGHT, CFG)
+    assert off(p, 2.2, 0.1) < 0.06
+
+
+def test_a_tall_person_at_the_follow_distance_is_left_to_the_close_range_blob() -> None:
+    """1.95 m tall, 0.9 m from the camera: the head is above the view, so the full-body detector cannot
+    measure them; the close-range blob finds them (the pipeline uses it near a tracked target)."""
+    frame = noisy(render(person(0.9, 0.05, 1.95)), seed=19)
+    found = detect(frame, Floor.from_mount(CAMERA_HEIGHT, 0.0), CFG)
+    assert found.people == [] and any("top of the image" in r.reason for r in found.rejected)
+    blob = nearest_blob(frame, CFG)
+    assert blob is not None and abs(blob.y - 0.05) < 0.1
+
 
 def test_short_and_floating_objects_are_not_people() -> None:
     shapes = [Box(2.0, 2.4, -0.2, 0.2, 0.0, 0.7), Box(3.0, 3.2, 0.5, 0.7, 1.2, 1.4)]  # a crate, a shelf item

@@ -41,7 +41,8 @@ from pfd.errors import (
     DeviceError,
     DeviceInitError,
 )
-from pfd.perception.detector import detect_people, nearest_blob
+from pfd.perception.close_range import nearest_blob
+from pfd.perception.detector import detect_people
 from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
 from pfd.sim_drivers.fake_pylibfreenect2 import (
     MAX_MM,

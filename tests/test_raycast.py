@@ -1,4 +1,5 @@
-"""Ray casting against hand-computed cases, plus a property test of the ray/convex-polygon interval."""
+"""Ray casting against hand-computed cases and brute-force references, property tests of the ray intervals, the
+tilted camera and the Kinect v2's artefacts."""
 
 from __future__ import annotations
 
@@ -13,23 +14,28 @@ from hypothesis import strategies as st
 from pfd.drivers.interfaces import KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.geometry import Pose2D, point_in_polygon
 from pfd.sim_drivers.course import load_course
+from pfd.config import PfdConfig
+from pfd.sim_drivers.people import DEFAULT_HEIGHT, HIP_WIDTH, LEG_RADIUS, PART_NAMES, PARTS, Crowd
 from pfd.sim_drivers.raycast import (
+    DARK_CLOTHING_DROPOUT,
+    EDGE_JUMP,
+    FLYING_PIXELS,
+    HAIR_DROPOUT,
     KINECT_V2_MAX_RANGE,
     KINECT_V2_MIN_RANGE,
-    PERSON_BODY_RADIUS,
-    PERSON_HEAD_TOP,
-    Cylinders,
+    Ellipses,
     Prisms,
     Scene,
     cast_scan,
-    ray_circle_intervals,
+    ray_ellipse_intervals,
     ray_prism_intervals,
     render_depth,
     scene_intervals,
 )
-from pfd.sim_drivers.world import S300_ANGLES, static_prisms
+from pfd.sim_drivers.world import S300_ANGLES, World
 
 CAMERA_HEIGHT = 1.3
+ARTEFACTS = {"flying_pixels": FLYING_PIXELS, "hair_dropout": HAIR_DROPOUT, "clothing_dropout": DARK_CLOTHING_DROPOUT}
 
 
 def box(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
@@ -62,16 +68,54 @@ def test_obstacle_lower_than_scan_plane_is_invisible_to_laser() -> None:
     assert cast_scan([0.0, 0.0], 0.0, [0.0], 0.1, low, 29.96)[0] == pytest.approx(1.0)
 
 
-def test_person_body_is_seen_by_laser_and_range_max_caps() -> None:
-    scene = scene_of([], people=[(3.0, 0.0)])
-    assert cast_scan([0.0, 0.0], 0.0, [0.0], 0.24, scene, 29.96)[0] == pytest.approx(3.0 - PERSON_BODY_RADIUS)
-    assert cast_scan([0.0, 0.0], 0.0, [0.0], 0.24, scene, 2.0)[0] == math.inf
+def test_person_legs_are_seen_by_laser_and_range_max_caps() -> None:
+    scene = scene_of([], people=[(3.0, 0.0)])  # standing, facing +x: the legs side by side across the beams
+    lateral, radius = (HIP_WIDTH / 2 - LEG_RADIUS) * DEFAULT_HEIGHT, LEG_RADIUS * DEFAULT_HEIGHT
+    at_leg = [math.atan2(lateral, 3.0), -math.atan2(lateral, 3.0)]
+    ranges = cast_scan([0.0, 0.0], 0.0, [*at_leg, 0.0], 0.24, scene, 29.96)
+    assert ranges[:2] == pytest.approx([math.hypot(3.0, lateral) - radius] * 2, abs=1e-12)
+    assert ranges[2] == math.inf  # straight between the legs
+    assert cast_scan([0.0, 0.0], 0.0, at_leg, 0.24, scene, 2.0)[0] == math.inf
 
 
-def test_ray_circle_interval() -> None:
-    s_in, s_out = ray_circle_intervals([0.0, 0.0], [[1.0, 0.0], [0.0, 1.0]], [[5.0, 0.0]], [1.0])
+def test_ray_ellipse_interval() -> None:
+    circle = Ellipses.circles([[5.0, 0.0]], 1.0, 0.0, 1.0)
+    s_in, s_out = ray_ellipse_intervals([0.0, 0.0], [[1.0, 0.0], [0.0, 1.0]], circle)
     assert (s_in[0, 0], s_out[0, 0]) == pytest.approx((4.0, 6.0))
     assert s_in[0, 1] > s_out[0, 1]
+    # An ellipse 2 m along its axis at 90 degrees (y) and 0.5 m across it (x): the ray along x crosses its width.
+    tall = Ellipses(*(np.array([v]) for v in (5.0, 0.0, 0.0, 1.0, 2.0, 0.5, 0.0, 1.0)), np.zeros(1, dtype=np.int8))
+    s_in, s_out = ray_ellipse_intervals([0.0, 0.0], [[1.0, 0.0], [0.0, 1.0], [1.0, 0.5]], tall)
+    assert (s_in[0, 0], s_out[0, 0]) == pytest.approx((4.5, 5.5))
+    assert s_in[0, 1] > s_out[0, 1]
+    assert s_in[0, 2] > s_out[0, 2]  # y = 0.5 x reaches 2.5 m off the axis at x = 5: outside
+
+
+ellipses = st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-np.pi, np.pi), st.floats(0.02, 3.0), st.floats(0.02, 3.0))
+
+
+@settings(max_examples=200, deadline=None)
+@given(e=ellipses, ox=st.floats(-10, 10), oy=st.floats(-10, 10), angle=st.floats(-np.pi, np.pi))
+def test_ray_ellipse_interval_property(e: tuple[float, ...], ox: float, oy: float, angle: float) -> None:
+    cx, cy, phi, a, b = e
+    shape = Ellipses(*(np.array([v]) for v in (cx, cy, math.cos(phi), math.sin(phi), a, b, 0.0, 1.0)), np.zeros(1, dtype=np.int8))
+
+    def inside(p: np.ndarray) -> np.ndarray:
+        q = p - [cx, cy]
+        u = q @ [math.cos(phi), math.sin(phi)]
+        v = q @ [-math.sin(phi), math.cos(phi)]
+        return (u / a) ** 2 + (v / b) ** 2 < 1.0
+
+    origin = np.array([ox, oy])
+    d = np.array([math.cos(angle), math.sin(angle)])
+    s_in, s_out = (float(x[0, 0]) for x in ray_ellipse_intervals(origin, d[None, :], shape))
+    if s_in > s_out:
+        assert not inside(origin + np.linspace(-30, 30, 20001)[:, None] * d).any()
+        return
+    if s_out - s_in > 1e-6:
+        assert inside(origin + (s_in + s_out) / 2 * d)
+    assert not inside(origin + (s_in - 1e-6) * d)
+    assert not inside(origin + (s_out + 1e-6) * d)
 
 
 def test_parallel_ray_outside_polygon_misses() -> None:
@@ -183,16 +227,16 @@ def person_heights(boxes: list[tuple[np.ndarray, float]], person: tuple[float, f
 
 def test_low_obstacle_hides_legs_but_not_head() -> None:
     h_clear = person_heights([], (3.0, 0.0))
-    assert h_clear.min() < 0.01 and h_clear.max() == pytest.approx(PERSON_HEAD_TOP, abs=0.01)
+    assert h_clear.min() < 0.01 and h_clear.max() == pytest.approx(DEFAULT_HEIGHT, abs=0.01)
 
     h = person_heights([(box(1.5, -0.3, 1.9, 0.3), 0.8)], (3.0, 0.0))
-    assert h.max() == pytest.approx(PERSON_HEAD_TOP, abs=0.01)  # the head is still visible
+    assert h.max() == pytest.approx(DEFAULT_HEIGHT, abs=0.01)  # the head is still visible
     # The legs are hidden below the sight line over the box's back top edge (z = 1.9 m, h = 0.8 m); it meets
-    # the body between its front (z = 2.82 m) and its silhouette (z = 3.0 m).
+    # the legs (side by side, their centres at z = 3.0 m) between their fronts and their silhouettes.
     def grazing(z: float) -> float:
         return CAMERA_HEIGHT - (CAMERA_HEIGHT - 0.8) * z / 1.9
 
-    assert grazing(3.0) - 0.01 < h.min() < grazing(3.0 - PERSON_BODY_RADIUS) + 0.01
+    assert grazing(3.0) - 0.01 < h.min() < grazing(3.0 - LEG_RADIUS * DEFAULT_HEIGHT) + 0.01
 
 
 def test_tall_obstacle_hides_person_entirely() -> None:
@@ -246,31 +290,39 @@ def test_noise_is_gaussian_and_seeded() -> None:
 # --- The optimised sensors against straightforward references -----------------------------------
 
 
-def reference_depth(pose: Pose2D, camera_height: float, intrinsics: CameraIntrinsics, scene: Scene, stride: int = 1) -> np.ndarray:
-    """Brute force: every object against every pixel, with no culling, blocks or caches."""
+def reference_depth(
+    pose: Pose2D, camera_height: float, intrinsics: CameraIntrinsics, scene: Scene, stride: int = 1, tilt: float = 0.0
+) -> np.ndarray:
+    """Brute force: every object against every pixel's own ray, with no culling, blocks or caches.
+
+    Pixel (v, u) of a camera pitched down by ``tilt`` looks along m = cos t - k sin t forward, -a leftward and
+    g = sin t + k cos t downward per metre of optical depth z."""
     intr = intrinsics.scaled(stride)
     a = (np.arange(intr.width) + intr.pixel_offset - intr.cx) / intr.fx
     k = (np.arange(intr.height) + intr.pixel_offset - intr.cy) / intr.fy
+    m, g = math.cos(tilt) - math.sin(tilt) * k, math.sin(tilt) + math.cos(tilt) * k
     c, s = math.cos(pose.theta), math.sin(pose.theta)
-    dirs = np.column_stack([c + a * s, s - a * c])  # the column rays, with unit forward component
+    aa, mm = np.broadcast_arrays(a[None, :], m[:, None])
+    dirs = np.column_stack([(aa * s + mm * c).ravel(), (aa * -c + mm * s).ravel()])  # (H*W, 2)
     p_in, p_out = ray_prism_intervals(pose.position, dirs, scene.prisms)
-    c_in, c_out = ray_circle_intervals(pose.position, dirs, scene.cylinders.centres, scene.cylinders.radii)
-    s_in = np.maximum(np.concatenate([p_in, c_in]), 0.0)
-    s_out = np.minimum(np.concatenate([p_out, c_out]), KINECT_V2_MAX_RANGE)
+    e_in, e_out = ray_ellipse_intervals(pose.position, dirs, scene.parts)
+    s_in = np.maximum(np.concatenate([p_in, e_in]), 0.0)
+    s_out = np.minimum(np.concatenate([p_out, e_out]), KINECT_V2_MAX_RANGE)
     hit = s_in <= s_out
-    bottom = np.concatenate([scene.prisms.bottom, scene.cylinders.bottom])[:, None]
-    top = np.concatenate([scene.prisms.top, scene.cylinders.top])[:, None]
-    # A row's ray is at height camera_height - k*z: the depths where it is inside an object's extent.
+    bottom = np.concatenate([scene.prisms.bottom, scene.parts.bottom])[:, None]
+    top = np.concatenate([scene.prisms.top, scene.parts.top])[:, None]
+    # A row's ray is at height camera_height - g*z: the depths where it is inside an object's extent.
     with np.errstate(divide="ignore", invalid="ignore"):
-        z_top, z_bottom = (camera_height - top) / k, (camera_height - bottom) / k
+        z_top, z_bottom = (camera_height - top) / g, (camera_height - bottom) / g
     level = (bottom <= camera_height) & (camera_height <= top)
-    lo = np.select([k > 0, k < 0], [z_top, z_bottom], np.where(level, -np.inf, np.inf))
-    hi = np.select([k > 0, k < 0], [z_bottom, z_top], np.where(level, np.inf, -np.inf))
-    near = np.maximum(np.where(hit, s_in, np.inf).astype(np.float32)[:, None, :], lo.astype(np.float32)[:, :, None])
-    far = np.minimum(np.where(hit, s_out, -np.inf).astype(np.float32)[:, None, :], hi.astype(np.float32)[:, :, None])
+    lo = np.select([g > 0, g < 0], [z_top, z_bottom], np.where(level, -np.inf, np.inf)).astype(np.float32)
+    hi = np.select([g > 0, g < 0], [z_bottom, z_top], np.where(level, np.inf, -np.inf)).astype(np.float32)
+    shape = (len(bottom), intr.height, intr.width)
+    near = np.maximum(np.where(hit, s_in, np.inf).astype(np.float32).reshape(shape), lo[:, :, None])
+    far = np.minimum(np.where(hit, s_out, -np.inf).astype(np.float32).reshape(shape), hi[:, :, None])
     objects = np.where(near <= far, near, np.float32(np.inf)).min(axis=0, initial=np.inf)
     with np.errstate(divide="ignore"):
-        floor = np.where(k > 0, camera_height / k, np.inf)
+        floor = np.where(g > 0, camera_height / g, np.inf)
     floor = np.where(floor <= KINECT_V2_MAX_RANGE, floor, np.inf).astype(np.float32)
     depth = np.minimum(floor[:, None], objects)
     depth[~((depth >= KINECT_V2_MIN_RANGE) & (depth <= KINECT_V2_MAX_RANGE))] = np.nan
@@ -294,45 +346,85 @@ prism_specs = st.lists(
 camera_angles = st.sampled_from([0.0, math.pi / 2, -math.pi / 2, math.pi]) | st.floats(-math.pi, math.pi)
 
 
-def random_scene(specs: list[tuple[np.ndarray, float, float]], people: list[tuple[float, float]]) -> Scene:
+people_specs = st.lists(
+    st.tuples(
+        st.floats(-5, 5),  # x
+        st.floats(-5, 5),  # y
+        st.floats(-math.pi, math.pi),  # heading
+        st.floats(1.0, 2.2),  # height
+        st.floats(0, 2 * math.pi),  # gait phase
+        st.sampled_from([0.0, 1.0]) | st.floats(0, 1),  # swing
+        st.booleans(),  # arms out
+    ),
+    max_size=3,
+)
+
+
+SCENES = {"specs": prism_specs, "people": people_specs, "x": st.floats(-6, 6), "y": st.floats(-6, 6), "theta": camera_angles}
+"""Random scenes seen from a random camera pose: the arguments of :func:`random_scene` and ``Pose2D(x, y, theta)``."""
+
+
+def random_scene(specs: list[tuple[np.ndarray, float, float]], people: list[tuple[float, ...]]) -> Scene:
     prisms = Prisms.from_polygons([p for p, _, _ in specs], [b for _, b, _ in specs], [b + h for _, b, h in specs])
-    return Scene(prisms, Cylinders.people(np.array(people, dtype=float).reshape(-1, 2)))
+    x, y, heading, height, phase, swing, arms_out = (np.array(v) for v in zip(*people)) if people else [np.zeros(0)] * 7
+    return Scene(prisms, Crowd.of(height, arms_out.astype(bool)).parts(x, y, heading, phase, swing))
 
 
 @settings(max_examples=150, deadline=None)
 @given(
-    specs=prism_specs,
-    people=st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), max_size=3),
-    x=st.floats(-6, 6),
-    y=st.floats(-6, 6),
-    theta=camera_angles,
+    **SCENES,
     height=st.sampled_from([CAMERA_HEIGHT, 0.4, 1.2, 1.6, 2.0]),
     stride=st.integers(2, 5),
 )
 def test_render_matches_brute_force(
-    specs: list[tuple[np.ndarray, float, float]], people: list[tuple[float, float]], x: float, y: float, theta: float, height: float, stride: int
+    specs: list[tuple[np.ndarray, float, float]], people: list[tuple[float, ...]], x: float, y: float, theta: float, height: float, stride: int
 ) -> None:
     scene = random_scene(specs, people)
     pose = Pose2D(x, y, theta)
     fast = render_depth(pose, height, KINECT_V2_DEPTH, scene, stride)
     np.testing.assert_array_equal(fast, reference_depth(pose, height, KINECT_V2_DEPTH, scene, stride))
+    # The exact general renderer (one ray per pixel) gives the same image, bit for bit, when the camera is level.
+    np.testing.assert_array_equal(render_depth(pose, height, KINECT_V2_DEPTH, scene, stride, per_pixel=True), fast)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(
-    specs=prism_specs,
-    people=st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), max_size=3),
-    x=st.floats(-6, 6),
-    y=st.floats(-6, 6),
-    theta=camera_angles,
-    height=st.sampled_from([0.24, 0.05, 1.0, 1.6]),
+    **SCENES,
+    height=st.sampled_from([CAMERA_HEIGHT, 0.4, 1.6]),
+    tilt_deg=st.sampled_from([0.0, 4.4, -10.0, 30.0]) | st.floats(-25, 40),
+    stride=st.integers(3, 6),
 )
-def test_scan_matches_brute_force(
-    specs: list[tuple[np.ndarray, float, float]], people: list[tuple[float, float]], x: float, y: float, theta: float, height: float
+def test_tilted_render_matches_brute_force(
+    specs: list[tuple[np.ndarray, float, float]],
+    people: list[tuple[float, ...]],
+    x: float,
+    y: float,
+    theta: float,
+    height: float,
+    tilt_deg: float,
+    stride: int,
 ) -> None:
     scene = random_scene(specs, people)
-    origin = np.array([x, y])
-    np.testing.assert_array_equal(cast_scan(origin, theta, S300_ANGLES, height, scene, 29.96), reference_scan(origin, theta, height, scene))
+    pose, tilt = Pose2D(x, y, theta), math.radians(tilt_deg)
+    fast = render_depth(pose, height, KINECT_V2_DEPTH, scene, stride, tilt=tilt, per_pixel=True)
+    np.testing.assert_array_equal(fast, reference_depth(pose, height, KINECT_V2_DEPTH, scene, stride, tilt))
+
+
+@pytest.mark.parametrize("tilt_deg", [4.4, 15.0, 30.0, -5.0])
+@pytest.mark.parametrize("stride", [1, 2])
+def test_tilted_render_of_a_bare_floor_gives_back_the_plane(tilt_deg: float, stride: int) -> None:
+    """Back-projected with the detector's convention (height = h - cos(t) y - sin(t) z), every pixel is on the floor."""
+    intr = KINECT_V2_DEPTH.scaled(stride)
+    tilt = math.radians(tilt_deg)
+    depth = render_depth(Pose2D(0.3, -0.2, 0.4), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene_of([]), stride, tilt=tilt).astype(float)
+    rows = (np.arange(intr.height) + intr.pixel_offset - intr.cy) / intr.fy
+    valid = np.isfinite(depth)
+    assert valid.mean() > (0.3 if tilt_deg > 0 else 0.1)
+    y = rows[:, None] * depth
+    heights = CAMERA_HEIGHT - math.cos(tilt) * y - math.sin(tilt) * depth
+    assert np.abs(heights[valid]).max() < 1e-3
+    # And the floor reaches as far as the range allows: the farthest valid pixel is near 4.5 m of depth.
+    assert np.nanmax(depth) > KINECT_V2_MAX_RANGE - 0.1
 
 
 @pytest.mark.parametrize("where", ["left edge", "right edge", "max range", "camera plane"])
@@ -363,11 +455,11 @@ def test_objects_at_the_edges_of_the_view_are_drawn(where: str) -> None:
 def test_builtin_courses_render_and_scan_like_brute_force(name: str) -> None:
     course = load_course(name)
     rng = np.random.default_rng(0)
-    scene = Scene(static_prisms(course))
+    world = World(course, PfdConfig(), 0)
     lo, hi = np.min([p.min(axis=0) for _, p, _ in course.footprints()], axis=0), np.max([p.max(axis=0) for _, p, _ in course.footprints()], axis=0)
     for i in range(12):
-        people = np.array([w.position(3.0 * i) for w in course.walkers])
-        scene_now = scene.with_people(people)
+        world.step(3.0 if i else 0.0)
+        scene_now = world.scene()
         x, y = rng.uniform(lo, hi)
         pose = Pose2D(x, y, rng.uniform(-math.pi, math.pi))
         stride = 1 if i == 0 else 2
@@ -376,16 +468,104 @@ def test_builtin_courses_render_and_scan_like_brute_force(name: str) -> None:
         np.testing.assert_array_equal(cast_scan(pose.position, pose.theta, S300_ANGLES, 0.24, scene_now, 29.96), reference_scan(pose.position, pose.theta, 0.24, scene_now))
 
 
+# --- The Kinect v2's artefacts ---------------------------------------------------------------------
+
+
+def person_before_wall(**crowd: bool) -> Scene:
+    """A person 2 m ahead facing the camera, a wall 1 m behind them."""
+    wall = Prisms.from_polygons([box(3.0, -3.0, 3.2, 3.0)], 0.0, 2.5)
+    return Scene(wall, Crowd.of([DEFAULT_HEIGHT], **crowd).parts([2.0], [0.0], [math.pi]))
+
+
+def test_flying_pixels_mix_the_two_sides_of_depth_edges() -> None:
+    scene = person_before_wall()
+    clean = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 2)
+    mixed = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 2, np.random.default_rng(1), flying_pixels=0.5)
+    changed = ~np.isclose(mixed, clean, rtol=0, atol=1e-6, equal_nan=True)
+    # The edge pixels: a 4-neighbour more than EDGE_JUMP of the nearer depth away (both with a return).
+    z = np.where(np.isfinite(clean), clean, np.nan)
+    edge = np.zeros(z.shape, dtype=bool)
+    for axis in (0, 1):
+        a, b = np.moveaxis(z, axis, 0)[:-1], np.moveaxis(z, axis, 0)[1:]
+        with np.errstate(invalid="ignore"):
+            jump = np.maximum(a, b) > (1 + EDGE_JUMP) * np.minimum(a, b)
+        np.moveaxis(edge, axis, 0)[:-1] |= jump
+        np.moveaxis(edge, axis, 0)[1:] |= jump
+    assert edge.sum() > 300  # the person's outline against the wall and the floor
+    assert not (changed & ~edge).any()  # only edge pixels move ...
+    assert changed.sum() == pytest.approx(0.5 * edge.sum(), rel=0.15)  # ... about the fraction asked for ...
+    # ... to between the person (about 2 m) and the wall (3 m) behind them.
+    between = mixed[changed & (clean > 2.5)]
+    assert len(between) > 50 and (between >= 1.8).all() and (between <= 3.0 + 1e-6).all()
+    assert 0.3 < np.mean(between < 2.5) < 0.7  # blended uniformly: about half nearer than the middle
+
+
+def seen(scene: Scene, keep: int) -> np.ndarray:
+    """The pixels (stride 2) that see the person's parts beyond the first ``keep``: where removing them changes the image."""
+    parts = scene.parts
+    less = Scene(scene.prisms, parts.take(np.arange(keep)))
+    image = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 2)
+    return ~np.isclose(image, render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, less, 2), equal_nan=True)
+
+
+def test_dark_hair_loses_a_fraction_of_the_head() -> None:
+    scene = person_before_wall()
+    head = seen(scene, PARTS - 1)
+    clean = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 2)
+    depth = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 2, np.random.default_rng(2), hair_dropout=0.3)
+    lost = np.isnan(depth) & ~np.isnan(clean)
+    assert head.sum() > 200
+    assert not (lost & ~head).any()
+    assert lost[head].mean() == pytest.approx(0.3, abs=0.06)
+    fair = person_before_wall(dark_hair=False)
+    assert not np.isnan(render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, fair, 2, np.random.default_rng(2), hair_dropout=0.3)[head]).any()
+
+
+def test_dark_clothes_lose_returns_only_where_they_are_seen() -> None:
+    dark = person_before_wall(dark_clothes=True, dark_hair=False)
+    clothes = seen(dark, 0) & ~seen(dark, PART_NAMES.index("neck"))  # legs, torso and arms: not the neck and head
+    clean = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, dark, 2)
+    depth = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, dark, 2, np.random.default_rng(3), clothing_dropout=0.5)
+    lost = np.isnan(depth) & ~np.isnan(clean)
+    assert clothes.sum() > 1000 and not (lost & ~clothes).any()
+    assert lost[clothes].mean() == pytest.approx(0.5, abs=0.05)
+    plain = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, person_before_wall(), 2, np.random.default_rng(3), clothing_dropout=0.5)
+    np.testing.assert_array_equal(plain, clean)
+
+
+def test_artefacts_are_deterministic_for_a_seed() -> None:
+    scene = person_before_wall(dark_clothes=True)
+    for stride, tilt in ((2, 0.0), (3, math.radians(6.0))):
+
+        def frame(seed: int) -> np.ndarray:
+            return render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, stride, np.random.default_rng(seed), 0.0015, 0.02, tilt=tilt, **ARTEFACTS)
+
+        first = frame(5)
+        np.testing.assert_array_equal(first, frame(5))
+        assert not np.array_equal(first, frame(6), equal_nan=True)
+    with pytest.raises(ValueError, match="random generator"):
+        render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 2, None, flying_pixels=0.2)
+
+
+def test_noise_grows_with_range_squared() -> None:
+    rng = np.random.default_rng(7)
+    for distance in (1.0, 2.0, 4.0):
+        scene = scene_of([(box(distance, -3.0, distance + 0.2, 3.0), 2.5)])
+        depth = render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 1, rng, depth_noise_m=0.002)
+        face = depth[60:200, 100:400]
+        assert np.nanstd(face) == pytest.approx(0.002 * distance**2, rel=0.05)
+
+
 @pytest.mark.slow
 def test_render_timing() -> None:
-    """Full 512x424 render within ~30 ms, stride 2 within a few ms, on a cluttered scene."""
+    """Full 512x424 render within ~30 ms, stride 2 within a few ms, on a cluttered scene with the artefacts."""
     boxes = [(box(x, y, x + 0.5, y + 0.5), 0.8) for x in (1.0, 2.0, 3.0) for y in (-1.5, 0.0, 1.5)]
     walls = [(box(-3.0, -2.5, 10.0, -2.4), 2.5), (box(-3.0, 2.4, 10.0, 2.5), 2.5)]
     scene = scene_of(boxes + walls, [(2.5, 0.8), (3.5, -0.9)])
     rng = np.random.default_rng(0)
     for stride, budget in ((1, 0.03), (2, 0.006)):
-        render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, stride, rng, 0.0015, 0.02)
+        render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, stride, rng, 0.0015, 0.02, **ARTEFACTS)
         t0 = time.perf_counter()
         for _ in range(20):
-            render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, stride, rng, 0.0015, 0.02)
+            render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, stride, rng, 0.0015, 0.02, **ARTEFACTS)
         assert (time.perf_counter() - t0) / 20 < budget

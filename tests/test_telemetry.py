@@ -158,7 +158,7 @@ def test_a_replay_with_the_recorded_detections_decides_the_same(sim_ticks: list[
     course = load_course("short")
     current: list[RecordedTick] = []
 
-    def recorded(frame: object) -> np.ndarray:
+    def recorded(frame: object, expected: object = None) -> np.ndarray:
         detections = current[0].detections_fk
         assert detections is not None, "the pipeline asked for a frame the run did not process"
         return detections

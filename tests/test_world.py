@@ -17,10 +17,11 @@ from pfd.sim_drivers.course import (
     load_course,
     walker_reach,
 )
-from pfd.sim_drivers.raycast import PERSON_BODY_RADIUS
+from pfd.sim_drivers.people import ARM_RADIUS, ARM_SWING, CHEST_DEPTH, HIP_WIDTH, LEG_RADIUS, PARTS, SHOULDER_WIDTH
 from pfd.sim_drivers.world import S300_RANGE_MAX, World
 
 CFG = PfdConfig()
+HEIGHT = 1.75
 
 
 def open_floor(
@@ -34,7 +35,7 @@ def open_floor(
         {
             "name": "open",
             "obstacle": list(obstacles),
-            "person": {"path": [[person_at, 0.0], [person_at + 10.0, 0.0]], "speed": 0.5, "start_after": start_after},
+            "person": {"path": [[person_at, 0.0], [person_at + 10.0, 0.0]], "speed": 0.5, "start_after": start_after, "height": HEIGHT},
             "robot": {"pose": list(robot)},
         }
     )
@@ -216,12 +217,21 @@ def reference_contacts(world: World) -> tuple[set[int], set[int]]:
         apart |= x.min() >= r.front or x.max() <= -r.rear or y.min() >= r.width / 2 or y.max() <= -r.width / 2
         if not apart:
             statics.add(i)
+    # People: the footprint parts (legs, torso, hanging arms), each ellipse's outline sampled finely, inside the
+    # rectangle; or a rectangle corner inside the ellipse, or the ellipse's centre inside the rectangle.
     people = set()
-    for j, p in enumerate(world.people_positions()):
-        x, y = pose.inverse_apply(p)
-        dx, dy = max(-r.rear - x, x - r.front, 0.0), max(abs(y) - r.width / 2, 0.0)
-        if dx * dx + dy * dy < PERSON_BODY_RADIUS**2:
-            people.add(j)
+    parts = world.scene().parts
+    angle = np.linspace(0.0, 2 * np.pi, 4096, endpoint=False)
+    for i in np.flatnonzero(world.crowd.footprint):
+        u, v = np.array([parts.ux[i], parts.uy[i]]), np.array([-parts.uy[i], parts.ux[i]])
+        centre = np.array([parts.cx[i], parts.cy[i]])
+        outline = centre + parts.a[i] * np.cos(angle)[:, None] * u + parts.b[i] * np.sin(angle)[:, None] * v
+        x, y = pose.inverse_apply(np.vstack([outline, centre])).T
+        inside = (-r.rear < x) & (x < r.front) & (np.abs(y) < r.width / 2)
+        q = corners - centre
+        corner_in = ((q @ u) / parts.a[i]) ** 2 + ((q @ v) / parts.b[i]) ** 2 < 1.0
+        if inside.any() or corner_in.any():
+            people.add(int(i) // PARTS)
     return statics, people
 
 
@@ -325,11 +335,12 @@ def test_collisions_use_where_people_really_walk() -> None:
     course = course_from_dict(
         {
             "name": "beside",
-            "person": {"path": [[10.0, 0.0], [20.0, 0.0]], "speed": 0.5, "wander": 0.3},
+            "person": {"path": [[10.0, 0.0], [20.0, 0.0]], "speed": 0.5, "wander": 0.3, "height": HEIGHT},
             "robot": {"pose": [15.0, -0.55, 0.0]},
         }
     )
-    reach = CFG.robot.width / 2 + PERSON_BODY_RADIUS
+    reach = CFG.robot.width / 2 + SHOULDER_WIDTH / 2 * HEIGHT  # the hanging arm's outer side
+    alongside = min(CFG.robot.front, CFG.robot.rear) - (ARM_SWING + ARM_RADIUS) * HEIGHT  # the whole arm beside the robot
     hit = 0
     for seed in range(6):
         world = World(course, CFG, seed)
@@ -340,7 +351,7 @@ def test_collisions_use_where_people_really_walk() -> None:
             x, y = world.person_position
             touching.append(world.in_collision)
             assert world.in_collision == bool(reference_contacts(world)[1])
-            if abs(x - 15.0) < CFG.robot.front:
+            if abs(x - 15.0) < alongside:
                 assert world.in_collision == (y + 0.55 < reach)
         hit += any(touching)
         assert world.collisions == sum(1 for now, before in zip(touching, [False, *touching]) if now and not before)
@@ -367,21 +378,26 @@ def test_scan_sees_what_covers_its_plane() -> None:
 def test_scan_sees_people_and_has_noise() -> None:
     world = World(open_floor(person_at=2.0), CFG, 0)
     scan = world.scan()
+    # Standing, facing along +x: the legs side by side, the beams between them see past.
+    lateral, radius = (HIP_WIDTH / 2 - LEG_RADIUS) * HEIGHT, LEG_RADIUS * HEIGHT
     ahead = int(np.argmin(np.abs(scan.angles)))
-    expected = 2.0 - PERSON_BODY_RADIUS - CFG.robot.laser_x
-    assert scan.ranges[ahead] == pytest.approx(expected, abs=5 * CFG.sim.laser_noise_m)
-    assert scan.ranges[ahead] != pytest.approx(expected, abs=1e-9)
+    assert np.isinf(scan.ranges[ahead])
+    for side in (1.0, -1.0):
+        at_leg = int(np.argmin(np.abs(scan.angles - side * math.atan2(lateral, 2.0 - CFG.robot.laser_x))))
+        expected = math.hypot(2.0 - CFG.robot.laser_x, lateral) - radius  # within 1 mm for a beam off the leg's centre
+        assert scan.ranges[at_leg] == pytest.approx(expected, abs=5 * CFG.sim.laser_noise_m + 1e-3)
+        assert scan.ranges[at_leg] != pytest.approx(expected, abs=1e-9)
 
 
 def test_depth_frame_from_the_camera_on_the_pan_axis() -> None:
     cfg = with_overrides(CFG, sim={"depth_noise_m": 0.0, "depth_dropout": 0.0})
-    world = World(open_floor(person_at=2.0, start_after=100.0), cfg, 0)
+    world = World(open_floor(person_at=2.0, start_after=100.0), cfg, 0, flying_pixels=0.0)
     world.step(0.5)
     frame = world.depth_frame(2)
     assert frame.depth_m.shape == (212, 256) and frame.intrinsics.width == 256
     assert frame.t == world.t and frame.sequence == 1
-    centre = frame.depth_m[90, 128]
-    assert centre == pytest.approx(2.0 - CFG.robot.kinect_x - PERSON_BODY_RADIUS, abs=0.01)
+    centre = frame.depth_m[112, 128]  # the back of the torso, about 1.2 m up
+    assert centre == pytest.approx(2.0 - CFG.robot.kinect_x - CHEST_DEPTH / 2 * HEIGHT, abs=0.01)
 
     world.command_pan_angle(math.pi / 2)
     world.step(2.0)

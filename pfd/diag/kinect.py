@@ -13,7 +13,9 @@ from pfd.config import PfdConfig
 from pfd.drivers.kinect import KinectCamera, KinectFrame
 from pfd.errors import DeviceTimeoutError
 from pfd.log import get_logger
-from pfd.perception.detector import detect_people, nearest_blob
+from pfd.perception.close_range import nearest_blob
+from pfd.perception.detector import detect
+from pfd.perception.floor import Floor
 
 log = get_logger("diag.kinect")
 
@@ -161,10 +163,14 @@ def _depth_stats(frame: KinectFrame) -> dict[str, Any]:
 
 
 def _people(frame: KinectFrame, cfg: PfdConfig) -> dict[str, Any]:
-    """What the detector sees in the frame (camera level at the configured height), and the nearest blob for close range."""
-    people = detect_people(frame, cfg.robot.camera_height, cfg.detector)
-    blob = nearest_blob(frame, cfg.detector)
+    """What the detector sees in the frame, the floor it fitted from the configured mount (camera height and
+    tilt), and the nearest blob for close range: a fitted floor far from the mount's says the mount is off."""
+    found = detect(frame, Floor.from_mount(cfg.robot.camera_height, cfg.robot.camera_tilt), cfg.detector)
+    people = found.people
+    blob = nearest_blob(frame, cfg.detector, tilt=found.floor.tilt)
     return {
+        "floor": found.floor.as_json(),
+        "floor_fit": found.floor.describe(),
         "people": [
             {
                 "x": round(p.x, 3),

@@ -339,11 +339,7 @@ class ReplaySource:
         if self._kind == "pcd":
             depth = depth_frame_from_pcd(read_pcd(path), self.intrinsics).depth_m
         else:
-            array = np.load(path, allow_pickle=False)
-            shape = (self.intrinsics.height, self.intrinsics.width)
-            if array.shape != shape or array.dtype.kind not in "fiu":
-                raise DataFormatError(f"{path}: a {array.dtype} array of shape {array.shape}; expected {shape} depth in metres")
-            depth = depth_to_metres(array, 1.0)
+            depth = read_npy_depth(path, self.intrinsics)
         depth.setflags(write=False)
         if len(self._files) <= REPLAY_CACHE_FRAMES:
             self._cache[index] = depth
@@ -376,25 +372,67 @@ def replay_files(path: str) -> tuple[list[Path], str, CameraIntrinsics | None]:
     return files, kind, intrinsics if intrinsics is not None or kind == "pcd" else KINECT_V2_DEPTH
 
 
+def read_npy_depth(path: Path, intrinsics: CameraIntrinsics) -> NDArray[np.float32]:
+    """One replayed .npy frame: depth in metres of the intrinsics' size, NaN where there is no data."""
+    try:
+        array = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise DataFormatError(f"{path}: not a readable .npy array ({exc})") from None
+    shape = (intrinsics.height, intrinsics.width)
+    if array.shape != shape or array.dtype.kind not in "fiu":
+        raise DataFormatError(f"{path}: a {array.dtype} array of shape {array.shape}; expected {shape} depth in metres")
+    return depth_to_metres(array, 1.0)
+
+
+INTRINSICS_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
+"""The keys an intrinsics object must have; ``pixel_offset`` is optional (0, the OpenNI convention)."""
+
+
 def read_intrinsics(path: Path) -> CameraIntrinsics | None:
     """intrinsics.json (width, height, fx, fy, cx, cy, optional pixel_offset), or None if there is none."""
     if not path.is_file():
         return None
+    return intrinsics_from_json(read_json_file(path), str(path))
+
+
+def read_json_file(path: Path) -> Any:
+    """A JSON file's content; a DataFormatError naming the file when it is missing or not JSON."""
     try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(str(path), "", f"cannot read it as JSON ({exc})") from None
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataFormatError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise DataFormatError(f"{path}: cannot read it as JSON ({exc})") from None
+
+
+def json_number(data: dict[str, Any], key: str, source: str, default: float | None = None) -> float:
+    """``data[key]`` as a finite number (``default`` when absent, if given); else a DataFormatError naming ``source`` and the key."""
+    if key not in data:
+        if default is None:
+            raise DataFormatError(f"{source}: {key}: required key is missing")
+        return default
+    value = data[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise DataFormatError(f"{source}: {key}: must be a finite number, not {value!r}")
+    return float(value)
+
+
+def intrinsics_from_json(data: object, source: str) -> CameraIntrinsics:
+    """An intrinsics object from JSON, checked: finite numbers, whole positive sizes, positive focal lengths.
+
+    Shared by replay folders (intrinsics.json) and depth captures (``--intrinsics``, manifests), so that one
+    set of rules says what a camera is; errors name ``source`` and the key.
+    """
     if not isinstance(data, dict):
-        raise ConfigError(str(path), "", "must hold one object with width, height, fx, fy, cx, cy")
-    try:
-        intrinsics = CameraIntrinsics(
-            int(data["width"]), int(data["height"]), float(data["fx"]), float(data["fy"]),
-            float(data["cx"]), float(data["cy"]), float(data.get("pixel_offset", 0.0)),
-        )
-    except KeyError as exc:
-        raise ConfigError(str(path), str(exc.args[0]), "required key is missing") from None
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(str(path), "", f"a value is not a number ({exc})") from None
-    if min(intrinsics.width, intrinsics.height) < 1 or not (intrinsics.fx > 0 and intrinsics.fy > 0):
-        raise ConfigError(str(path), "", "width, height, fx and fy must be positive")
-    return intrinsics
+        raise DataFormatError(f"{source}: must hold one object with {', '.join(INTRINSICS_KEYS)}")
+    values = {key: json_number(data, key, source) for key in INTRINSICS_KEYS}
+    for key in ("width", "height"):
+        if values[key] < 1 or values[key] != int(values[key]):
+            raise DataFormatError(f"{source}: {key}: must be a whole number of pixels of at least 1, not {data[key]!r}")
+    for key in ("fx", "fy"):
+        if values[key] <= 0:
+            raise DataFormatError(f"{source}: {key}: must be positive, not {data[key]!r}")
+    return CameraIntrinsics(
+        int(values["width"]), int(values["height"]), values["fx"], values["fy"], values["cx"], values["cy"],
+        json_number(data, "pixel_offset", source, 0.0),
+    )

@@ -49,7 +49,7 @@ class _RecordedDetections:
     def __init__(self) -> None:
         self.current: FloatArray | None = None
 
-    def __call__(self, frame: DepthFrame) -> FloatArray:
+    def __call__(self, frame: DepthFrame, expected: tuple[float, float] | None = None) -> FloatArray:
         return self.current if self.current is not None else np.zeros((0, 2))
 
 

@@ -1,64 +1,107 @@
-"""Depth-only person detection: level the depth image with the known mount, grid it on the floor, keep
-person-sized clusters, and locate each person by the head.
+"""Depth-only person detection: fit the floor, grid the points on it, find heads, judge each by its shape.
 
-The camera's height and tilt are known from the mount, so the floor needs no fitting: a point's height is
-``up . p + h`` with ``up = (0, -cos(tilt), -sin(tilt))`` in the optical frame (x right, y down, z forward).
-Points between the floor band and the ceiling band are binned on a ground-plane grid, connected cells
-form clusters, and a cluster counts as a person by its height, footprint and point count. A cluster cut by
-the top or a side edge of the view is not judged at all: its true height or width is unknown, and walls
-taller or wider than the view would otherwise pass. The position is taken from the head, because
-obstacles lower than the camera hide the legs while the head stays in view.
-Everything is vectorised over pixels and grid cells: clusters that cannot hold a person (low, too tall, cut
-by the edge of the view, without a head) are rejected from statistics of all cells at once, and Python
-loops only run over the few candidate clusters that remain.
+1. Every stride-th pixel is back-projected without the flying pixels at depth edges
+   (:mod:`pfd.perception.depth_points`), and the floor is fitted to the frame, starting from the
+   mount's height and tilt (:mod:`pfd.perception.floor`).
+2. Points between the floor and ceiling bands are binned on a ground-plane grid of ``cfg.cell``; the
+   occupied cells joined by 8-connectivity are clusters, and each cell keeps the height of its highest point.
+3. Heads are the local maxima of a cluster's height map of a person's height, at least HEAD_SEPARATION
+   apart with a neck-and-shoulders dip of HEAD_DIP between them (as PCL's ground-based detector splits
+   its clusters by heads): people standing together are one cluster with several heads.
+4. Each head claims the cluster's points nearest to it, within half of ``cfg.max_person_width`` of its
+   axis, higher points (arms out or raised) farther out and lower ones (hips and legs) closer in: a desk
+   or a wall the person touches is not the person's. The upper body is then judged by :func:`pfd.perception.person_shape.judge`; heads that
+   fail give their points to the others and those are judged again.
+5. A person is placed at the median of their points on the floor (the middle of the body as seen, robust
+   to arms and legs); one cut by a side of the image (head included, if a shoulder shows on the side in
+   view) is kept with ``partial`` set, so the whole field of view serves; one whose head leaves the top
+   of the image is left to :func:`pfd.perception.close_range.nearest_blob`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
 from pfd.config import DetectorConfig
-from pfd.drivers.interfaces import CameraIntrinsics, DepthFrame
+from pfd.drivers.interfaces import DepthFrame
 from pfd.geometry import FloatArray
+from pfd.perception.depth_points import Cloud, cloud, image_box
+from pfd.perception.floor import REFINE_SIZE, Floor, fit_floor, spread
+from pfd.perception.person_shape import HEAD_BAND, UpperBody, judge
 
 HEAD_SEPARATION = 0.3
-"""Two heads of one merged cluster are at least this far apart on the floor (m), as in PCL's sub-clustering."""
+"""Two heads of one cluster are at least this far apart on the floor (m)."""
+
+PEAK_RADIUS = 0.15
+"""A head is the highest point within this radius (m) of the height map: a tall neighbour's shoulder 0.3 m
+away may be higher than a short person's head."""
 
 HEAD_DIP = 0.15
 """Two height-map maxima are separate heads only if every path between them dips this much below the lower (m).
 
-Without the dip a flat-topped wall or a cylinder-like torso would be cut into several "people"."""
+Without the dip a flat-topped wall or a torso would be cut into several "people"."""
 
-MIN_VISIBLE_SPAN = 0.4
-"""A person's points span at least this much height (m): a person stands on the floor, and even behind a
-counter or with the legs out of view more than this shows. Small things on shelves and tables do not."""
+ARM_DROP = 0.5
+"""Points no lower than this below a head's top (m) are its person's out to ARM_REACH: arms out or raised."""
+
+ARM_REACH = 0.9
+"""How far from the head's axis (m) an arm is still the person's."""
+
+HIP_FRACTION = 0.6
+HIP_RADIUS = 0.3
+"""Below HIP_FRACTION of the person's height (the elbows' and hands' height and lower: hips, legs) the
+person's points are within HIP_RADIUS (m) of the axis: a desk or a chair beside them is not theirs."""
 
 SIDE_MARGIN = 0.01
-"""A cluster this close to a side edge of the view (fraction of the width) runs off it: registration leaves
-the edge ragged by a few pixels."""
+"""A cluster this close to a side edge of the view (fraction of the width) runs off it."""
 
-MAX_BODY_RADIUS = 0.3
-"""Largest radius (m) credited when moving from the seen surface of the head to its axis."""
+BODY_HALF_DEPTH = 0.1
+"""The body's axis lies this far (m) behind the middle of its visible surface, along the line of sight
+(half an adult's chest depth)."""
+
+NEAR_RADIUS = 0.45
+"""A tracked target's body is looked for within this radius (m) of where it is expected."""
+
+BODY_MIN_HEIGHT = 0.6
+"""The points at a tracked target's place are a body only if they reach this high (m): a person sitting
+or crouching does, a bag or a step does not."""
 
 SCORE_AREA = 0.25
-"""Visible body area (m^2) whose worth of points gives a full point-count score."""
+"""Visible body area (m^2) whose worth of points gives a full point-count score ..."""
+
+MIN_FILL = 0.6
+"""... of which a person shows at least this fraction (a person half out of view or behind a desk shows
+more): scraps of furniture and curtains far away are sparser."""
+
+RANGE_CUT_FRACTION = 0.01
+"""A candidate with this fraction of its points on a surface that runs on beyond ``cfg.max_range`` is cut
+by the range limit (a person's outline against a farther background is a depth jump, not a run-on)."""
+
+JUDGE_POINTS = 1500
+"""The shape of a person is judged on at most this many of their points, spread over them all: a person
+close by has ten times more, which tell nothing more about the shape and take ten times as long."""
+
+MAX_ROUNDS = 3
+"""Rounds of judging heads and handing the points of the failed ones to the others."""
 
 _CLUSTER_STRUCTURE = np.ones((3, 3), dtype=bool)  # 8-connectivity on the ground grid
-_BLOB_STRUCTURE = np.ones((3, 3, 3), dtype=bool)  # 26-connectivity in the voxel grid
 
 
 @dataclass(frozen=True, eq=False)
 class PersonDetection:
     """A detected person.
 
-    ``(x, y)`` is the ground position in the Kinect frame Fk (REP-103: x forward, y left), ``height`` the
-    top of the person above the floor, ``head`` the head centroid in the camera optical frame, ``bbox``
-    the half-open image box (row0, col0, row1, col1) in full-resolution pixels.
+    ``(x, y)`` is the middle of the visible body on the fitted floor, in the Kinect frame Fk (REP-103:
+    x forward, y left): the median of the person's points, as a depth camera sees them and as people
+    are annotated in depth captures; :attr:`centre` is the body's axis behind it. ``height`` is the top
+    of the person above the floor, ``head`` the head's centroid in the camera optical frame, ``bbox`` the
+    half-open image box (row0, col0, row1, col1) in full-resolution pixels. ``partial``: the body runs
+    off a side of the image, so the position is less certain.
     """
 
     x: float
@@ -68,6 +111,7 @@ class PersonDetection:
     n_points: int
     score: float
     bbox: tuple[int, int, int, int]
+    partial: bool = False
 
     @property
     def range(self) -> float:
@@ -78,171 +122,187 @@ class PersonDetection:
         """Bearing in Fk (positive to the left)."""
         return math.atan2(self.y, self.x)
 
-
-@dataclass(frozen=True)
-class BlobBox:
-    """The region :func:`nearest_blob` searches, in the camera optical frame (x right, y down, z forward).
-
-    ``min_points`` is counted at full resolution and scaled down with the detector's stride.
-    """
-
-    half_width: float = 0.6
-    y_min: float = -1.0
-    y_max: float = 1.0
-    z_min: float = 0.3
-    z_max: float = 2.0
-    min_points: int = 1000
-
-
-@dataclass(frozen=True, eq=False)
-class Blob:
-    """The nearest blob: centroid ground position ``(x, y)`` and ``bearing`` in Fk, centroid in the optical frame."""
-
-    x: float
-    y: float
-    bearing: float
-    centroid: FloatArray
-    depth: float
-    n_points: int
-    bbox: tuple[int, int, int, int]
+    @property
+    def centre(self) -> tuple[float, float]:
+        """Where the person stands (the body's axis on the floor, Fk): where the feet go, what to follow."""
+        r = self.range
+        if r <= 0:
+            return self.x, self.y
+        k = (r + BODY_HALF_DEPTH) / r
+        return self.x * k, self.y * k
 
     def as_json(self) -> dict[str, object]:
-        """Plain data for reports (metres, degrees)."""
+        """Plain data for reports (metres)."""
+        cx, cy = self.centre
         return {
             "x": round(self.x, 3),
             "y": round(self.y, 3),
-            "bearing_deg": round(math.degrees(self.bearing), 2),
-            "depth": round(self.depth, 3),
-            "centroid": [round(float(v), 3) for v in self.centroid],
+            "centre": [round(cx, 3), round(cy, 3)],
+            "height": round(self.height, 3),
+            "partial": self.partial,
+            "score": round(self.score, 3),
             "points": self.n_points,
             "bbox": list(self.bbox),
         }
 
-    def describe(self) -> str:
-        """One line for people: where the blob is and how big."""
-        side = "left" if self.bearing > 0 else "right"
-        return (
-            f"x={self.x:.2f} m, y={self.y:.2f} m in Fk, bearing {math.degrees(self.bearing):+.1f} deg ({side}), "
-            f"median depth {self.depth:.2f} m, {self.n_points} points"
-        )
+
+@dataclass(frozen=True)
+class Rejection:
+    """A head candidate that was judged not to be a person: where (Fk, m), how high, and why."""
+
+    x: float
+    y: float
+    top: float
+    reason: str
+
+    def as_json(self) -> dict[str, object]:
+        return {"x": round(self.x, 3), "y": round(self.y, 3), "top": round(self.top, 3), "reason": self.reason}
+
+
+@dataclass(frozen=True, eq=False)
+class Detections:
+    """What the detector found in one frame: the people, nearest first, the floor it measured them on, the
+    head candidates it turned down (to explain a miss), and the body found at a tracked target's expected
+    place when no person was (see :func:`detect`)."""
+
+    people: list[PersonDetection]
+    floor: Floor
+    rejected: list[Rejection] = field(default_factory=list)
+    near: tuple[float, float] | None = None
+
+
+def detect(frame: DepthFrame, prior: Floor, cfg: DetectorConfig, near: tuple[float, float] | None = None) -> Detections:
+    """People in a depth frame, on the floor fitted to the frame.
+
+    ``prior`` is the mount's floor (camera height and tilt), the bound of the fit and the floor used when
+    the fit is off (``cfg.floor_fit``) or too little floor is in view. Invalid depth (NaN, 0, negative,
+    inf) is ignored; the result may be empty.
+
+    ``near`` is where a tracked target is expected (Fk, the body's axis). When no person is found within
+    NEAR_RADIUS of it, the points standing there (a body of BODY_MIN_HEIGHT or more, within NEAR_RADIUS)
+    are reported as :attr:`Detections.near`, the axis behind their middle: a person bending, sitting or
+    too close for the head to be in view is not a person to the full-body tests, but is still there.
+    """
+    points = cloud(frame, cfg.stride, cfg.max_range)
+    if len(points.z) == 0:
+        return Detections([], prior)
+    floor = fit_floor(points.xyz(spread(len(points.z), REFINE_SIZE)), prior, cfg) if cfg.floor_fit else prior
+    rejected: list[Rejection] = []
+    people = _people(points, floor, cfg, np.shape(frame.depth_m), rejected)
+    body = None
+    if near is not None and all(math.dist(p.centre, near) > NEAR_RADIUS for p in people):
+        body = _body_near(points, floor, near, cfg)
+    return Detections(people, floor, rejected, body)
+
+
+def _body_near(points: Cloud, floor: Floor, near: tuple[float, float], cfg: DetectorConfig) -> tuple[float, float] | None:
+    """The axis of the body standing within NEAR_RADIUS of ``near`` (Fk), or None when too little is there."""
+    height = points.height(floor)
+    forward, left = points.on_floor(floor)
+    # Where the near surface of a body standing there would be: NEAR_RADIUS around the expected axis.
+    there = ((forward - near[0]) ** 2 + (left - near[1]) ** 2 <= NEAR_RADIUS**2) & (height >= cfg.min_point_height) & (height <= cfg.max_point_height)
+    if np.count_nonzero(there) < max(1, int(math.ceil(cfg.min_points / points.sensor_stride**2))):
+        return None
+    h = height[there]
+    if float(h.max()) < BODY_MIN_HEIGHT:
+        return None
+    x, y = float(np.median(forward[there])), float(np.median(left[there]))
+    r = math.hypot(x, y)
+    k = (r + BODY_HALF_DEPTH) / r if r > 0 else 1.0
+    return x * k, y * k
+
+
+def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, tilt: float = 0.0) -> list[PersonDetection]:
+    """People in a depth frame, nearest first, for a camera ``camera_height`` above the floor (m) pitched
+    ``tilt`` (rad, positive looking down): :func:`detect` with that prior."""
+    return detect(frame, Floor.from_mount(camera_height, tilt), cfg).people
 
 
 @dataclass(frozen=True)
-class _Rays:
-    """Back-projection factors of a subsampled image: optical x / z per column and y / z per row."""
+class _Points:
+    """The points kept for clustering (indices into the cloud) with their floor coordinates and grid cells."""
 
-    x: NDArray[np.float32]
-    y: NDArray[np.float32]
-    column: NDArray[np.int32]  # column index of every pixel (flattened)
-    focal_area: float  # fx * fy of the subsampled image: pixels per m^2 at 1 m
-    x_bound: float  # the largest |x / z|
-
-
-_RAY_CACHE: dict[tuple[CameraIntrinsics, int, int, int], _Rays] = {}
-_RAY_CACHE_SIZE = 16
+    index: NDArray[np.intp]
+    height: NDArray[np.float32]
+    forward: NDArray[np.float32]
+    left: NDArray[np.float32]
+    cell: NDArray[np.intp]  # flat index into the cropped ground grid
+    grid: tuple[int, int]  # shape of the cropped grid
+    origin: tuple[float, float]  # (forward, left) of the grid's corner
 
 
-def _strides(frame: DepthFrame, sensor_stride: int) -> tuple[int, int]:
-    """(step over the frame's pixels, total step over sensor pixels) for a stride given in sensor pixels."""
-    step = max(1, round(sensor_stride / frame.decimation))
-    return step, step * frame.decimation
+def _grid(points: Cloud, floor: Floor, cfg: DetectorConfig) -> _Points | None:
+    height = points.height(floor)
+    index = np.flatnonzero((height >= cfg.min_point_height) & (height <= cfg.max_point_height))
+    f, l = points.on_floor(floor, index)
+    ahead = f > 0
+    if not ahead.all():
+        index, f, l = index[ahead], f[ahead], l[ahead]
+    if len(index) == 0:
+        return None
+    h = height[index]
+    cell = cfg.cell
+    ix = np.floor(f / cell).astype(np.intp)
+    iy = np.floor(l / cell).astype(np.intp)
+    x0, y0 = int(ix.min()), int(iy.min())
+    ix -= x0
+    iy -= y0
+    grid = (int(ix.max()) + 1, int(iy.max()) + 1)
+    return _Points(index, h, f, l, ix * grid[1] + iy, grid, (x0 * cell, y0 * cell))
 
 
-def _rays(intrinsics: CameraIntrinsics, stride: int, rows: int, cols: int) -> _Rays:
-    """The (cached, read-only) back-projection factors of the image subsampled by ``stride`` to rows x cols."""
-    key = (intrinsics, stride, rows, cols)
-    rays = _RAY_CACHE.get(key)
-    if rays is None:
-        intr = intrinsics.scaled(stride)
-        xf = ((np.arange(cols) + intr.pixel_offset - intr.cx) / intr.fx).astype(np.float32)
-        yf = ((np.arange(rows) + intr.pixel_offset - intr.cy) / intr.fy).astype(np.float32)
-        column = np.tile(np.arange(cols, dtype=np.int32), rows)
-        for a in (xf, yf, column):
-            a.flags.writeable = False
-        rays = _Rays(xf, yf, column, intr.fx * intr.fy, float(np.abs(xf).max()) if cols else 0.0)
-        if len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
-            _RAY_CACHE.clear()
-        _RAY_CACHE[key] = rays
-    return rays
+def _people(points: Cloud, floor: Floor, cfg: DetectorConfig, shape: tuple[int, ...], rejected: list[Rejection]) -> list[PersonDetection]:
+    kept = _grid(points, floor, cfg)
+    if kept is None:
+        return []
+    n_cells = kept.grid[0] * kept.grid[1]
+    counts = np.bincount(kept.cell, minlength=n_cells)
+    hmax = np.full(n_cells, -np.inf, dtype=np.float32)
+    np.maximum.at(hmax, kept.cell, kept.height)
+    hmap = hmax.reshape(kept.grid)
+    labels, n_labels = ndimage.label(hmap > -np.inf, structure=_CLUSTER_STRUCTURE)
+    lab = labels.ravel()
+    # Clusters worth a look: a cell of a person's height, and enough points for one person.
+    person_high = (hmax >= cfg.min_person_height) & (hmax <= cfg.max_person_height)
+    hopeful = np.zeros(n_labels + 1, dtype=bool)
+    hopeful[lab[person_high]] = True
+    hopeful[0] = False
+    total = np.bincount(lab, weights=counts, minlength=n_labels + 1)
+    min_points = max(1, int(math.ceil(cfg.min_points / points.sensor_stride**2)))
+    candidates = np.flatnonzero(hopeful & (total >= min_points))
+    if len(candidates) == 0:
+        return []
+    radius = max(1, int(round(HEAD_SEPARATION / cfg.cell)))
+    point_label = lab[kept.cell]
+    slices = ndimage.find_objects(labels)
+    people: list[PersonDetection] = []
+    for k in candidates.tolist():
+        sl = slices[k - 1]
+        inside = labels[sl] == k
+        local = np.where(inside, hmap[sl], np.float32(-np.inf))
+        pi, pj = _peaks(local, max(1, int(round(PEAK_RADIUS / cfg.cell))), cfg)
+        if len(pi) == 0:
+            continue
+        heads = _heads(local, pi, pj, radius)
+        members = np.flatnonzero(point_label == k)
+        people.extend(_judge_heads(points, kept, members, heads, (sl[0].start, sl[1].start), cfg, shape, min_points, rejected))
+    people.sort(key=lambda p: p.range)
+    return [p for p in people if p.range <= cfg.max_range]
 
 
-def _subsample(frame: DepthFrame, stride: int) -> NDArray[np.float32]:
-    """Every stride-th pixel of the depth image as a contiguous float32 array (not to be written to)."""
-    return np.ascontiguousarray(np.asarray(frame.depth_m)[::stride, ::stride], dtype=np.float32)
-
-
-@dataclass(frozen=True)
-class _Levelled:
-    """Per-pixel geometry of the subsampled image (float32, shape of the subsampled image)."""
-
-    valid: NDArray[np.bool_]
-    x: NDArray[np.float32]  # optical x
-    y: NDArray[np.float32]  # optical y
-    z: NDArray[np.float32]  # optical z (depth)
-    height: NDArray[np.float32]  # above the floor
-    forward: NDArray[np.float32]  # Fk x
-    left: NDArray[np.float32]  # Fk y
-    focal_area: float  # fx * fy of the subsampled image: pixels per m^2 at 1 m
-
-
-def _level(frame: DepthFrame, stride: int, camera_height: float, tilt: float, max_range: float) -> _Levelled:
-    """Back-project every stride-th pixel and express it in floor coordinates; invalid pixels get depth 0."""
-    depth = _subsample(frame, stride)
-    rays = _rays(frame.intrinsics, stride, *depth.shape)
-    valid = (depth > 0) & (depth <= max_range)
-    z = np.where(valid, depth, np.float32(0))
-    x = rays.x[None, :] * z
-    y = rays.y[:, None] * z
-    c, s = math.cos(tilt), math.sin(tilt)
-    height = camera_height - c * y - s * z
-    forward = c * z - s * y
-    return _Levelled(valid, x, y, z, height, forward, -x, rays.focal_area)
-
-
-def _bbox(flat: NDArray[np.intp], cols: int, stride: int, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
-    """Half-open full-resolution box around flat indices of the subsampled image."""
-    r, c = np.divmod(flat, cols)
-    return (
-        int(r.min()) * stride,
-        int(c.min()) * stride,
-        min(int(r.max()) * stride + stride, shape[0]),
-        min(int(c.max()) * stride + stride, shape[1]),
-    )
-
-
-def _major_extent(forward: NDArray[np.float32], left: NDArray[np.float32]) -> float:
-    """Extent of a footprint along its principal axis (m): orientation-free, unlike a bounding box."""
-    n = len(forward)
-    if n < 2:
-        return 0.0
-    # pts = column_stack([forward, left]) - its mean, with the column means summed in order as
-    # pts.mean(axis=0) does, but without the cost of reducing and updating strided columns.
-    f = forward.astype(np.float64)
-    l = left.astype(np.float64)
-    pts = np.empty((n, 2), dtype=np.float64)
-    np.subtract(f, np.cumsum(f)[-1] / n, out=pts[:, 0])
-    np.subtract(l, np.cumsum(l)[-1] / n, out=pts[:, 1])
-    _, vecs = np.linalg.eigh(pts.T @ pts)
-    proj = pts @ vecs[:, -1]
-    return float(proj.max() - proj.min())
-
-
-def _peaks(hmap: NDArray[np.float32], radius: int, min_height: float) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+def _peaks(hmap: NDArray[np.float32], radius: int, cfg: DetectorConfig) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Grid cells of the local maxima (within ``radius`` cells) of one cluster's height map (-inf outside the
-    cluster) that are at least ``min_height`` high, in raster order."""
+    cluster) of a person's height, in raster order."""
     local_max = ndimage.maximum_filter(hmap, size=2 * radius + 1, mode="constant", cval=-np.inf)
-    return np.nonzero((hmap == local_max) & (hmap >= min_height))
+    return np.nonzero((hmap == local_max) & (hmap >= cfg.min_person_height) & (hmap <= cfg.max_person_height))
 
 
 def _heads(hmap: NDArray[np.float32], ci: NDArray[np.intp], cj: NDArray[np.intp], radius: int) -> list[tuple[int, int]]:
-    """Grid cells of the separate heads in one cluster's height map, from its :func:`_peaks` ``ci, cj``.
+    """Grid cells of the separate heads among the peaks ``ci, cj`` of one cluster's height map, highest first.
 
-    Candidates are local maxima at least HEAD_SEPARATION (``radius`` cells) apart, highest first; a lower
-    candidate joins a higher one when both stay connected above (its height - HEAD_DIP), i.e. there is no
-    neck-and-shoulders dip between them.
+    Candidates are at least HEAD_SEPARATION (``radius`` cells) apart; a lower candidate joins a higher one
+    when both stay connected above (its height - HEAD_DIP), i.e. there is no neck-and-shoulders dip between.
     """
-    if len(ci) < 2:
-        return [(int(i), int(j)) for i, j in zip(ci, cj)]
     order = np.argsort(-hmap[ci, cj], kind="stable")
     r2 = radius * radius
     peaks: list[tuple[int, int]] = []
@@ -250,349 +310,121 @@ def _heads(hmap: NDArray[np.float32], ci: NDArray[np.intp], cj: NDArray[np.intp]
         if all((i - pi) ** 2 + (j - pj) ** 2 >= r2 for pi, pj in peaks):
             peaks.append((i, j))
     heads = peaks[:1]
-    quantum = 0.02  # connectivity labellings are shared between candidates of nearly equal height
-    labellings: dict[int, NDArray[np.int32]] = {}
     for p in peaks[1:]:
-        key = int(math.floor((float(hmap[p]) - HEAD_DIP) / quantum))
-        if key not in labellings:
-            labellings[key] = ndimage.label(hmap >= key * quantum, structure=_CLUSTER_STRUCTURE)[0]
-        lab = labellings[key]
+        lab = ndimage.label(hmap >= float(hmap[p]) - HEAD_DIP, structure=_CLUSTER_STRUCTURE)[0]
         if all(lab[p] != lab[h] for h in heads):
             heads.append(p)
     return heads
 
 
-@dataclass(frozen=True)
-class _Kept:
-    """The points kept for clustering, in pixel order: flat pixel indices into the subsampled image, their
-    columns and floor coordinates, and what :func:`_person` needs to know about the image."""
-
-    pixels: NDArray[np.intp]
-    column: NDArray[np.int32]
-    height: NDArray[np.float32]
-    forward: NDArray[np.float32]
-    left: NDArray[np.float32]
-    depth: NDArray[np.float32]  # the whole subsampled depth image, flattened
-    rays: _Rays
-    cols: int  # width of the subsampled image
-    sides: tuple[int, int]  # first and last column of the subsampled image that hold any depth
-    margin: int  # SIDE_MARGIN in columns
-
-
-def _keep(frame: DepthFrame, stride: int, camera_height: float, tilt: float, cfg: DetectorConfig, half: float) -> _Kept | None:
-    """The points of :func:`_level` between the floor and ceiling bands and inside the ground grid."""
-    depth = _subsample(frame, stride)
-    rows, cols = depth.shape
-    rays = _rays(frame.intrinsics, stride, rows, cols)
-    valid = (depth > 0) & (depth <= cfg.max_range)
-    c, s = math.cos(tilt), math.sin(tilt)
-    # Invalid pixels are left as they are (NaN, inf, ...) rather than zeroed: no point of theirs is kept.
-    with np.errstate(invalid="ignore", over="ignore"):
-        x = rays.x[None, :] * depth
-        y = rays.y[:, None] * depth
-        if c == 1.0 and s == 0.0:  # level: the same values as below, without the products
-            height = camera_height - y
-            forward = depth
-            keep = valid & (height >= cfg.min_point_height)  # forward = depth > 0
-        else:
-            height = camera_height - c * y - s * depth
-            forward = c * depth - s * y
-            keep = valid & (height >= cfg.min_point_height)
-            keep &= forward >= 0
-    keep &= height <= cfg.max_point_height
-    keep &= forward < half
-    # |x| < half holds for every valid pixel when the field of view is narrow enough (with a margin for
-    # the single-precision rounding of x and of the comparison).
-    if not rays.x_bound * cfg.max_range * (1.0 + 1e-6) < half * (1.0 - 1e-6):
-        keep &= np.abs(x) < half
-    flat = np.flatnonzero(keep)
-    if len(flat) == 0:
-        return None
-    # The side edges of the view are the outermost columns holding any depth: registered Kinect v1 images
-    # have invalid bands at their sides. (The floor spans every column, so this stays at the true edge
-    # otherwise. The top edge stays row 0: above people there is often nothing in range.)
-    with_depth = np.flatnonzero(valid.any(axis=0))  # not empty: some pixel is kept
-    sides = (int(with_depth[0]), int(with_depth[-1]))
-    return _Kept(
-        pixels=flat,
-        column=rays.column[flat],
-        height=height.ravel()[flat],
-        forward=forward.ravel()[flat],
-        left=-x.ravel()[flat],
-        depth=depth.ravel(),
-        rays=rays,
-        cols=cols,
-        sides=sides,
-        margin=int(round(SIDE_MARGIN * cols)),
-    )
-
-
-def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, tilt: float = 0.0) -> list[PersonDetection]:
-    """People in a depth frame, nearest first.
-
-    ``camera_height`` is the optical centre above the floor (m) and ``tilt`` the camera's pitch, positive
-    looking down (rad). Invalid depth (NaN, 0, negative, inf) is ignored; the result may be empty.
-    """
-    stride, sensor_stride = _strides(frame, cfg.stride)
-    cell = cfg.cell
-    n_fwd = int(math.ceil(cfg.max_range / cell))
-    n_left = 2 * n_fwd
-    half = n_fwd * cell
-    kept = _keep(frame, stride, camera_height, tilt, cfg, half)
-    if kept is None:
-        return []
-    # Both are >= 0 already: forward >= 0, and left > -half in the arithmetic used for left + half.
-    ix = np.minimum((kept.forward / cell).astype(np.intp), n_fwd - 1)
-    iy = np.minimum(((kept.left + half) / cell).astype(np.intp), n_left - 1)
-    # Only the part of the ground grid holding points is built; the crop keeps the clusters' raster order.
-    ix -= int(ix.min())
-    iy -= int(iy.min())
-    grid_shape = (int(ix.max()) + 1, int(iy.max()) + 1)
-    width = grid_shape[1]
-    cells = ix * width + iy
-
-    counts = np.bincount(cells, minlength=grid_shape[0] * width)
-    hmax = np.full(len(counts), -np.inf, dtype=np.float32)
-    np.maximum.at(hmax, cells, kept.height)
-    occupied = np.flatnonzero(counts)
-    open_cell, head_cell = _cell_hopes(kept, cells, hmax, grid_shape, occupied, cfg)
-    if not (open_cell.any() and head_cell.any()):
-        return []
-    labels, n_labels = ndimage.label(counts.reshape(grid_shape) > 0, structure=_CLUSTER_STRUCTURE)
-    lab_flat = labels.ravel()
-    occupied_label = lab_flat[occupied]
-    hopeful = np.zeros(n_labels + 1, dtype=bool)
-    hopeful[occupied_label[open_cell]] = True
-    headed = np.zeros(n_labels + 1, dtype=bool)
-    headed[occupied_label[head_cell]] = True
-    points = np.bincount(occupied_label, weights=counts[occupied], minlength=n_labels + 1)
-    min_points = max(1, int(math.ceil(cfg.min_points / sensor_stride**2)))
-    candidates = np.flatnonzero(hopeful & headed & (points >= min_points))
-    if len(candidates) == 0:
-        return []
-
-    # The points of the candidate clusters (indices into the kept points), and their labels.
-    is_candidate = np.zeros(n_labels + 1, dtype=bool)
-    is_candidate[candidates] = True
-    candidate_cell = np.zeros(len(counts), dtype=bool)
-    candidate_cell[occupied[is_candidate[occupied_label]]] = True
-    chosen = np.flatnonzero(candidate_cell[cells])
-    chosen_label = lab_flat[cells[chosen]] if len(candidates) > 1 else None
-    radius = max(1, int(round(HEAD_SEPARATION / cell)))
-    groups: list[NDArray[np.intp]] = []
-    for k in candidates:
-        members = chosen if chosen_label is None else chosen[chosen_label == k]
-        cluster_cells = occupied[occupied_label == k]
-        ci, cj = np.divmod(cluster_cells, width)
-        # The first head is the highest cell (the first of equals, in raster order). When every other
-        # cell of head height is nearer to it than ``radius``, all other peaks are suppressed by it.
-        tops = hmax[cluster_cells]
-        t = int(np.argmax(tops))
-        tall = tops >= cfg.min_person_height
-        if not np.any((ci[tall] - ci[t]) ** 2 + (cj[tall] - cj[t]) ** 2 >= radius * radius):
-            groups.append(members)
-            continue
-        sl = (slice(int(ci.min()), int(ci.max()) + 1), slice(int(cj.min()), int(cj.max()) + 1))
-        inside = labels[sl] == k
-        hmap = np.where(inside, hmax.reshape(grid_shape)[sl], np.float32(-np.inf))
-        pi, pj = _peaks(hmap, radius, cfg.min_person_height)
-        # Every part of the cluster holds its head, a peak: when all peaks are too tall, so are all parts.
-        if float(hmap[pi, pj].min()) > cfg.max_person_height:
-            continue
-        heads = _heads(hmap, pi, pj, radius)
-        if len(heads) < 2:
-            groups.append(members)
-            continue
-        # Split between heads: each occupied cell goes to the nearest head on the floor.
-        hi = np.array([h[0] for h in heads])
-        hj = np.array([h[1] for h in heads])
-        ii, jj = np.nonzero(inside)
-        owner_grid = np.full(inside.shape, -1, dtype=np.intp)
-        owner_grid[ii, jj] = np.argmin((ii[:, None] - hi) ** 2 + (jj[:, None] - hj) ** 2, axis=1)
-        owner = owner_grid[ix[members] - sl[0].start, iy[members] - sl[1].start]
-        groups.extend(members[owner == m] for m in range(len(heads)))
-
-    people = [
-        p
-        for g in groups
-        if len(g) >= min_points and (p := _person(kept, g, cfg, stride, np.shape(frame.depth_m))) is not None
-    ]
-    people.sort(key=lambda p: p.range)
-    return people
-
-
-def _cell_hopes(
-    kept: _Kept,
-    cells: NDArray[np.intp],
-    hmax: NDArray[np.float32],
-    grid_shape: tuple[int, int],
-    occupied: NDArray[np.intp],
+def _judge_heads(
+    points: Cloud,
+    kept: _Points,
+    members: NDArray[np.intp],
+    heads: list[tuple[int, int]],
+    corner: tuple[int, int],
     cfg: DetectorConfig,
-) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """Which occupied cells may be the top of a person, and which may be a person's head.
-
-    :func:`_person` judges a part of a cluster (the whole cluster, or its share around one head) by the
-    tallest point of the part, and a part is made of whole grid cells. So a part is rejected whenever the
-    cell holding its top is closed: that top is outside the person heights, or the head band below it
-    reaches the first image row within the cell itself, or the cell holds a point at a side edge of the
-    view. Each part also holds its head, a peak of the cluster's height map at least min_person_height
-    high, and its top is no lower than that. A cluster without an open cell or without a possible head
-    yields nobody and needs no head analysis. The tests are exact or err towards keeping a cluster, so
-    the result is that of judging every cluster in full.
-    """
-    h = hmax[occupied]
-    top = h.astype(np.float64)  # _person compares in double precision
-    open_cell = (top >= cfg.min_person_height) & (top <= cfg.max_person_height)
-    # The kept points are in pixel order, so those in the first image row come first.
-    n_first = int(np.searchsorted(kept.pixels, kept.cols))
-    if n_first > 0:
-        row_top = np.full(len(hmax), -np.inf, dtype=np.float32)
-        np.maximum.at(row_top, cells[:n_first], kept.height[:n_first])
-        open_cell &= row_top[occupied].astype(np.float64) < top * (1.0 - cfg.head_fraction)
-    col = kept.column
-    at_side = (col <= kept.sides[0] + kept.margin) | (col >= kept.sides[1] - kept.margin)
-    side_cells = cells[at_side]
-    if len(side_cells) > 0:
-        side_cell = np.zeros(len(hmax), dtype=bool)
-        side_cell[side_cells] = True
-        open_cell &= ~side_cell[occupied]
-    # A peak is no lower than its 8 neighbours, and occupied neighbours belong to the same cluster. (The
-    # peaks' own threshold is applied as _peaks does, in single precision.)
-    head_cell = (h == ndimage.maximum_filter(hmax.reshape(grid_shape), size=3, mode="constant", cval=-np.inf).ravel()[occupied]) & (h >= cfg.min_person_height)
-    head_cell &= top <= cfg.max_person_height
-    return open_cell, head_cell
-
-
-def _mean(a: NDArray[np.floating]) -> np.floating:
-    """``a.mean()`` of a non-empty 1-D array, the same value without numpy's per-call overhead."""
-    return a.dtype.type(float(np.add.reduce(a)) / len(a))
-
-
-def _std(a: NDArray[np.floating]) -> np.floating:
-    """``np.std(a)`` of a non-empty 1-D array, the same value without numpy's per-call overhead."""
-    d = a - _mean(a)
-    d *= d
-    return np.sqrt(_mean(d))
-
-
-def _person(kept: _Kept, g: NDArray[np.intp], cfg: DetectorConfig, stride: int, shape: tuple[int, ...]) -> PersonDetection | None:
-    """Judge one cluster (indices ``g`` into the kept points) and locate it, or None if it is not a person."""
-    h = kept.height[g]
-    top = float(h.max())
-    if not cfg.min_person_height <= top <= cfg.max_person_height or top - float(h.min()) < MIN_VISIBLE_SPAN:
-        return None
-    head_band = h >= top * (1.0 - cfg.head_fraction)  # never empty: it holds the top
-    pix = kept.pixels[g]
-    cols = kept.cols
-    head_pix = pix[head_band]
-    # A top in the first image row is cut off: the true height is unknown, and anything from a person to a
-    # wall taller than the field of view looks like this.
-    if head_pix[0] < cols:  # pixel order: the first is the highest in the image
-        return None
-    # Likewise a cluster running off the side of the view: its width is unknown, and a wall's end or a
-    # door frame at the edge of the view would look person-sized.
-    c = kept.column[g]
-    c_min, c_max = int(c.min()), int(c.max())
-    if c_min <= kept.sides[0] + kept.margin or c_max >= kept.sides[1] - kept.margin:
-        return None
-    fwd, lft = kept.forward[g], kept.left[g]
-    extent = _major_extent(fwd, lft)
-    if extent > cfg.max_person_width:
-        return None
-
-    # The head's points in the optical frame (x = -left), as _level computes them.
-    head_fwd, head_lft = fwd[head_band], lft[head_band]
-    z = kept.depth[head_pix]
-    y = kept.rays.y[head_pix // cols] * z
-    head = np.array([_mean(-head_lft), _mean(y), _mean(z)], dtype=np.float64)
-    # The camera sees the near surface of the head; move from that surface's centroid to the head's axis.
-    # A round cross-section of radius r sampled evenly across has a lateral std of r / sqrt(3) and its
-    # surface centroid pi/4 * r in front of the axis (for a sphere the same estimate gives 0.68 r, true 2/3 r).
-    gx, gy = float(_mean(head_fwd)), float(_mean(head_lft))
-    dist = math.hypot(gx, gy)
-    ux, uy = (gx / dist, gy / dist) if dist > 0 else (1.0, 0.0)
-    lateral = head_fwd * -uy + head_lft * ux
-    radius = min(math.sqrt(3.0) * float(_std(lateral)), MAX_BODY_RADIUS)
-    gx += math.pi / 4 * radius * ux
-    gy += math.pi / 4 * radius * uy
-
-    rng = max(math.sqrt(float(head.dot(head))), 1e-3)  # np.linalg.norm(head)
-    expected = SCORE_AREA * kept.rays.focal_area / rng**2
-    fill = min(1.0, len(g) / max(expected, 1.0))
-    score = fill * (1.0 - 0.5 * extent / cfg.max_person_width)
-    return PersonDetection(
-        x=gx,
-        y=gy,
-        height=top,
-        head=head,
-        n_points=int(len(g)),
-        score=float(score),
-        bbox=(
-            int(pix[0]) // cols * stride,  # pixel order: the first and last are in the top and bottom rows
-            c_min * stride,
-            min(int(pix[-1]) // cols * stride + stride, shape[0]),
-            min(c_max * stride + stride, shape[1]),
-        ),
-    )
-
-
-def nearest_blob(frame: DepthFrame, cfg: DetectorConfig, box: BlobBox = BlobBox(), tilt: float = 0.0) -> Blob | None:
-    """The nearest connected blob inside ``box``: the fallback for a person too close for :func:`detect_people`.
-
-    At close range the head is cut by the image's top edge and the floor is out of view, so the full-body
-    tests cannot apply; what remains is "the big thing right in front". Points are voxelised at
-    ``cfg.cell``, voxels are joined by 26-connectivity, and among blobs of at least ``box.min_points``
-    (scaled by 1/stride^2) the one with the smallest median depth wins. Its ground position needs only
-    the tilt, not the camera height. Returns None when no blob is big enough.
-    """
-    stride, sensor_stride = _strides(frame, cfg.stride)
-    lev = _level(frame, stride, 0.0, tilt, box.z_max)
-    keep = (
-        lev.valid
-        & (lev.z >= box.z_min)
-        & (np.abs(lev.x) <= box.half_width)
-        & (lev.y >= box.y_min)
-        & (lev.y <= box.y_max)
-    )
-    flat = np.flatnonzero(keep)
-    min_points = max(1, int(math.ceil(box.min_points / sensor_stride**2)))
-    if len(flat) < min_points:
-        return None
-    x, y, z = lev.x.ravel()[flat], lev.y.ravel()[flat], lev.z.ravel()[flat]
+    shape: tuple[int, ...],
+    min_points: int,
+    rejected: list[Rejection],
+) -> list[PersonDetection]:
+    """The people among one cluster's heads: each claims its points, is judged, and the failed give way."""
     cell = cfg.cell
-    dims = (
-        int(math.ceil(2 * box.half_width / cell)) + 1,
-        int(math.ceil((box.y_max - box.y_min) / cell)) + 1,
-        int(math.ceil(box.z_max / cell)) + 1,
-    )
-    vi = np.clip(((x + box.half_width) / cell).astype(np.intp), 0, dims[0] - 1)
-    vj = np.clip(((y - box.y_min) / cell).astype(np.intp), 0, dims[1] - 1)
-    vk = np.clip((z / cell).astype(np.intp), 0, dims[2] - 1)
-    voxels = np.ravel_multi_index((vi, vj, vk), dims)
-    occupied = np.zeros(math.prod(dims), dtype=bool)
-    occupied[voxels] = True
-    labels, _ = ndimage.label(occupied.reshape(dims), structure=_BLOB_STRUCTURE)
-    point_label = labels.ravel()[voxels]
-    sizes = np.bincount(point_label)
-    best: tuple[float, NDArray[np.intp]] | None = None
-    for k in np.flatnonzero(sizes >= min_points):
-        members = np.flatnonzero(point_label == k)
-        depth = float(np.median(z[members]))
-        if best is None or depth < best[0]:
-            best = (depth, members)
-    if best is None:
-        return None
-    depth, members = best
-    centroid = np.array([x[members].mean(), y[members].mean(), z[members].mean()], dtype=np.float64)
-    c, s = math.cos(tilt), math.sin(tilt)
-    gx = c * centroid[2] - s * centroid[1]
-    gy = -centroid[0]
-    return Blob(
-        x=float(gx),
-        y=float(gy),
-        bearing=math.atan2(gy, gx),
-        centroid=centroid,
-        depth=depth,
-        n_points=int(len(members)),
-        bbox=_bbox(flat[members], lev.z.shape[1], stride, np.shape(frame.depth_m)),
+    f, l, h = kept.forward[members], kept.left[members], kept.height[members]
+    axes = np.array([[kept.origin[0] + (i + corner[0] + 0.5) * cell, kept.origin[1] + (j + corner[1] + 0.5) * cell] for i, j in heads])
+    tops = np.array([float(h.max()) for _ in heads])  # refined per head below
+    body_radius = cfg.max_person_width / 2
+    alive = list(range(len(heads)))
+    found: dict[int, PersonDetection] = {}
+    for _ in range(MAX_ROUNDS):
+        if not alive:
+            break
+        d2 = (f[:, None] - axes[alive, 0]) ** 2 + (l[:, None] - axes[alive, 1]) ** 2  # (n, heads alive)
+        nearest = np.argmin(d2, axis=1)
+        dist = np.sqrt(d2[np.arange(len(f)), nearest])
+        failed: dict[int, str] = {}
+        found.clear()
+        for m, k in enumerate(alive):
+            own = nearest == m
+            top = float(h[own & (dist <= 2 * cell)].max(initial=-np.inf))  # the head's own cell and around it
+            if not math.isfinite(top):
+                failed[k] = "no points left"
+                continue
+            tops[k] = top
+            reach = np.where(h >= top - ARM_DROP, ARM_REACH, np.where(h >= HIP_FRACTION * top, body_radius, HIP_RADIUS))
+            mine = own & (dist <= reach)
+            sel = members[mine]
+            if len(sel) < min_points:
+                failed[k] = f"{len(sel)} points"
+                continue
+            person = _person(points, kept, sel, axes[k], top, cfg, shape)
+            if isinstance(person, str):
+                failed[k] = person
+            else:
+                found[k] = person
+        if not failed:
+            break
+        rejected.extend(Rejection(float(axes[k, 0]), float(axes[k, 1]), float(tops[k]), why) for k, why in failed.items())
+        alive = [k for k in alive if k not in failed]
+    return list(found.values())
+
+
+def _person(
+    points: Cloud,
+    kept: _Points,
+    sel: NDArray[np.intp],
+    axis: FloatArray,
+    top: float,
+    cfg: DetectorConfig,
+    shape: tuple[int, ...],
+) -> PersonDetection | str:
+    """Judge the points ``sel`` (indices into the kept points) claimed by the head at ``axis``: the person,
+    or why it is not one."""
+    h = kept.height[sel]
+    keep = h <= top  # a higher point belongs to a neighbour's arm over this head
+    sel, h = sel[keep], h[keep]
+    f, l = kept.forward[sel], kept.left[sel]
+    if not cfg.min_person_height <= top <= cfg.max_person_height:
+        return f"{top:.2f} m tall"
+    pix = points.pixels[kept.index[sel]]
+    cols = points.shape[1]
+    row, col = pix // cols, pix % cols
+    head = h >= top - HEAD_BAND
+    if int(row[head].min()) == 0:
+        return "cut by the top of the image"  # its height is unknown
+    if points.range_cut is not None and np.count_nonzero(points.range_cut[kept.index[sel]]) >= RANGE_CUT_FRACTION * len(sel):
+        return "runs beyond the range limit"  # its shape in range is a cut, not its own
+    margin = int(round(SIDE_MARGIN * cols))
+    at_left = col <= points.sides[0] + margin  # optical x grows to the image's right, Fk's y to the left
+    at_right = col >= points.sides[1] - margin
+    dist = math.hypot(float(axis[0]), float(axis[1]))
+    ux, uy = (axis[0] / dist, axis[1] / dist) if dist > 0 else (1.0, 0.0)
+    lateral = ux * l - uy * f  # across the line of sight, increasing to the left
+    radial = ux * f + uy * l
+    bottom = row >= points.bottom - 1
+    seen_above = float(h[bottom].max()) if bottom.any() else 0.0
+    sub = spread(len(h), JUDGE_POINTS)
+    if len(sub) < len(h):  # the shape needs no more points; keep the top among them
+        sub = np.append(sub, int(np.argmax(h)))
+    body = judge(h[sub], lateral[sub], radial[sub], cut_left=bool(at_left.any()), cut_right=bool(at_right.any()), seen_above=seen_above)
+    if not isinstance(body, UpperBody):
+        return body
+    cloud_index = kept.index[sel[head]]
+    centroid = np.array([points.x[cloud_index].mean(), points.y[cloud_index].mean(), points.z[cloud_index].mean()], dtype=np.float64)
+    x, y = float(np.median(f)), float(np.median(l))
+    rng = max(float(np.linalg.norm(centroid)), 1e-3)
+    expected = SCORE_AREA * points.rays.focal_area / rng**2
+    fill = min(1.0, len(sel) / max(expected, 1.0))
+    partial = bool(at_left.any() or at_right.any())
+    if fill < MIN_FILL and not partial and seen_above == 0.0:  # a body cut by the image shows less
+        return f"{len(sel)} points: too few for a person {rng:.1f} m away"
+    return PersonDetection(
+        x=x,
+        y=y,
+        height=top,
+        head=centroid,
+        n_points=int(len(sel)),
+        score=float(fill * (0.5 if partial else 1.0)),
+        bbox=image_box(pix, points.shape, points.stride, shape),
+        partial=partial,
     )

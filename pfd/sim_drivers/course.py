@@ -1,7 +1,10 @@
 """Courses for the simulated world: obstacles, walls, the person's marked path, bystanders, robot start.
 
 A :class:`Walker` is the description of someone walking a marked path; a :class:`Gait` is one seeded
-realisation of how they actually walk it (wandering a little off the marks, swaying with their steps).
+realisation of how they actually walk it (wandering a little off the marks, swaying with their steps, their
+legs and arms swinging). A :class:`Standing` person stands still; a group of people standing shoulder to
+shoulder is read as one such person per member. Everyone has a stature, given by the course or drawn from
+the course's own seed (the same people in every trial on it), and a pose (arms down or out).
 
 A course is read from a TOML file (see docs/courses.md) and validated strictly, because a course that is
 physically impossible (a path through a box, a robot starting inside a wall, a concave obstacle the
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import math
 import sys
+import zlib
 from bisect import bisect_right
 from dataclasses import dataclass, field
 from importlib import resources
@@ -35,7 +39,15 @@ from pfd.geometry import (
     point_in_polygon,
     segments_intersect,
 )
-from pfd.sim_drivers.raycast import PERSON_BODY_RADIUS
+from pfd.sim_drivers.people import (
+    DEFAULT_HEIGHT,
+    HEIGHT_LIMITS,
+    extent_radius,
+    footprint_radius,
+    group_positions,
+    random_height,
+    shoulder_width,
+)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -58,6 +70,10 @@ STRIDE_LENGTH = 1.2
 """Distance walked in one full left-right sway cycle, two steps (m)."""
 SWAY_TAPER = 0.6
 """The sway builds up over the first step and dies down over the last (m)."""
+GROUP_SPACING = 0.55
+"""Default distance (m) between the centres of neighbours in a group standing shoulder to shoulder."""
+MAX_GROUP = 12
+"""Most people a ``[[group]]`` may hold."""
 GAIT_SPACING = 0.02
 """A gait is tabulated about this often along the marked path (m), and interpolated in between."""
 _HEADING_SMOOTHING = 0.25
@@ -172,7 +188,8 @@ class Walker:
     """Someone walking a polyline at constant speed, starting after ``start_after`` and then standing at its end.
 
     ``wander`` and ``sway`` (m) describe how far off the marks they actually walk (see :class:`Gait`); the
-    methods here give the marked path itself.
+    methods here give the marked path itself. ``height`` is their stature (m), ``arms_out`` holds their arms
+    out sideways, ``dark_hair`` and ``dark_clothes`` lose depth returns (see :mod:`pfd.sim_drivers.people`).
     """
 
     path: FloatArray
@@ -180,6 +197,10 @@ class Walker:
     start_after: float = 0.0
     wander: float = 0.0
     sway: float = 0.0
+    height: float = DEFAULT_HEIGHT
+    arms_out: bool = False
+    dark_hair: bool = True
+    dark_clothes: bool = False
     _cum: FloatArray = field(init=False, repr=False)
     # The same as Python floats, for the scalar lookups the simulation makes every physics step.
     _cum_list: list[float] = field(init=False, repr=False)
@@ -198,6 +219,7 @@ class Walker:
             value = getattr(self, key)
             if not 0.0 <= value <= MAX_WANDER:
                 raise ValueError(f"{key} must be between 0 and {MAX_WANDER} m, got {value}")
+        _check_height(self.height)
         object.__setattr__(self, "path", _frozen(self.path))
         object.__setattr__(self, "_cum", cumulative_length(self.path))
         object.__setattr__(self, "_cum_list", self._cum.tolist())
@@ -242,6 +264,44 @@ class Walker:
     def finished(self, t: float) -> bool:
         """Whether the walker has reached the end of the path."""
         return t >= self.end_time
+
+
+def _check_height(height: float) -> None:
+    if not HEIGHT_LIMITS[0] <= height <= HEIGHT_LIMITS[1]:
+        raise ValueError(f"height must be between {HEIGHT_LIMITS[0]} and {HEIGHT_LIMITS[1]} m, got {height}")
+
+
+@dataclass(frozen=True, eq=False)
+class Standing:
+    """Someone standing still at ``position`` facing ``heading`` (rad), with a stature and pose as a :class:`Walker`'s.
+
+    ``label`` names where the course gives them (``standing[0]``, or ``group[1]`` with ``member`` 0, 1, ...).
+    """
+
+    position: FloatArray
+    heading: float = 0.0
+    height: float = DEFAULT_HEIGHT
+    arms_out: bool = False
+    dark_hair: bool = True
+    dark_clothes: bool = False
+    label: str = "standing"
+    member: int = -1
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.heading):
+            raise ValueError(f"heading must be finite, got {self.heading}")
+        _check_height(self.height)
+        object.__setattr__(self, "position", _frozen(np.asarray(self.position, dtype=float).reshape(1, 2)).reshape(2))
+
+    @property
+    def who(self) -> str:
+        """How messages name them: "the person at standing[0]" or "member 2 of group[1]"."""
+        return f"the person at {self.label}" if self.member < 0 else f"member {self.member + 1} of {self.label}"
+
+    @property
+    def key(self) -> str:
+        """The course key that places them."""
+        return f"{self.label}.position"
 
 
 def walker_reach(walker: Walker) -> float:
@@ -309,6 +369,7 @@ class Gait:
             limit = WANDER_LIMIT * walker.wander
             wander = limit * np.tanh(_WANDER_GAIN * walker.wander * process / limit) * _taper(s, length, WANDER_TAPER)
         sway = np.zeros(n + 1)
+        phase = 0.0
         if walker.sway > 0:
             phase = rng.uniform(0.0, 2.0 * np.pi)
             sway = walker.sway * np.sin(2.0 * np.pi * s / STRIDE_LENGTH + phase) * _taper(s, length, SWAY_TAPER)
@@ -323,11 +384,16 @@ class Gait:
         """Signed sway offset at each row (m, positive to the left)."""
         self.path = _frozen(marked + wander[:, None] * normals)
         """The path walked, without the sway, at each row."""
+        self.heading = _frozen_1d(np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0])))
+        """The way the walker faces at each row (rad, unwrapped): the marked path's smoothed direction."""
         walked = marked + (wander + sway)[:, None] * normals
         self._exact = walker.wander == 0 and walker.sway == 0
         self._n = n
         self._inv_ds = n / length
         self._xs, self._ys = walked[:, 0].tolist(), walked[:, 1].tolist()
+        self._headings = self.heading.tolist()
+        self._phase = phase
+        self._taper_length = min(SWAY_TAPER, length / 2)
 
     def position_xy(self, t: float) -> tuple[float, float]:
         """Where the walker's body centre is at time ``t``, as plain floats."""
@@ -342,6 +408,23 @@ class Gait:
     def position(self, t: float) -> FloatArray:
         """Where the walker's body centre is at time ``t``."""
         return np.array(self.position_xy(t))
+
+    def pose(self, t: float) -> tuple[float, float, float, float, float]:
+        """At time ``t``, as plain floats: the body centre (x, y), the heading (rad), the gait phase (rad, 0 when
+        the left leg is furthest forward; it is a quarter cycle ahead of the sway, which is furthest left while
+        the left leg is under the body) and the swing (0 standing, 1 walking; building up over the first step
+        and dying down over the last, like the sway)."""
+        x, y = self.position_xy(t)
+        s = self.walker.distance_walked(t)
+        u = s * self._inv_ds
+        i = min(int(u), self._n - 1)
+        f = min(u - i, 1.0)
+        h = self._headings
+        heading = h[i] + f * (h[i + 1] - h[i])
+        phase = 2.0 * math.pi * s / STRIDE_LENGTH + self._phase
+        ramp = min(s, self.walker.length - s) / self._taper_length
+        swing = math.sin(0.5 * math.pi * min(max(ramp, 0.0), 1.0)) ** 2
+        return x, y, heading, phase, swing
 
     def finished(self, t: float) -> bool:
         """Whether the walker has reached the end of the path (the same as :meth:`Walker.finished`)."""
@@ -359,11 +442,18 @@ class Course:
     robot_pose: Pose2D
     bystanders: tuple[Walker, ...] = ()
     source: str = ""
+    standing: tuple[Standing, ...] = ()
+    seed: int = 0
 
     @property
     def walkers(self) -> tuple[Walker, ...]:
         """The target person first, then the bystanders."""
         return (self.person, *self.bystanders)
+
+    @property
+    def people(self) -> tuple[Walker | Standing, ...]:
+        """Everyone: the walkers (the target person first), then the people standing still."""
+        return (*self.walkers, *self.standing)
 
     def footprints(self) -> list[tuple[str, FloatArray, float]]:
         """Every static footprint as (label like ``obstacle[1]`` or ``wall[0]``, polygon, height)."""
@@ -394,12 +484,38 @@ class _WallModel(_Strict):
     thickness: float = Field(0.1, gt=0, le=2)
 
 
-class _WalkerModel(_Strict):
+_Height = Annotated[float, Field(ge=HEIGHT_LIMITS[0], le=HEIGHT_LIMITS[1])]
+
+
+class _PersonModel(_Strict):
+    height: _Height | None = None
+    dark_hair: bool = True
+    dark_clothes: bool = False
+
+
+class _WalkerModel(_PersonModel):
     path: list[_Point]
     speed: float = Field(gt=0, le=5)
     start_after: float = Field(0.0, ge=0, le=3600)
     wander: float = Field(0.0, ge=0, le=MAX_WANDER)
     sway: float = Field(0.0, ge=0, le=MAX_WANDER)
+    arms_out: bool = False
+
+
+class _StandingModel(_PersonModel):
+    position: _Point
+    heading: float = 0.0
+    arms_out: bool = False
+
+
+class _GroupModel(_Strict):
+    position: _Point
+    heading: float = 0.0
+    count: int = Field(ge=2, le=MAX_GROUP)
+    spacing: float = Field(GROUP_SPACING, gt=0, le=3)
+    heights: list[_Height] | None = None
+    dark_hair: bool = True
+    dark_clothes: bool = False
 
 
 class _RobotModel(_Strict):
@@ -408,11 +524,14 @@ class _RobotModel(_Strict):
 
 class _CourseModel(_Strict):
     name: str = Field(min_length=1)
+    seed: int | None = Field(None, ge=0)
     obstacle: list[_ObstacleModel] = []
     wall: list[_WallModel] = []
     person: _WalkerModel
     robot: _RobotModel
     bystander: list[_WalkerModel] = []
+    standing: list[_StandingModel] = []
+    group: list[_GroupModel] = []
 
 
 # --- Geometric checks ---------------------------------------------------------------------
@@ -457,20 +576,80 @@ def _check_clearances(source: str, course: Course, robot_width: float) -> None:
     for i, walker in enumerate(course.bystanders):
         label, d = _closest_footprint(walker.path, parts)
         reach = walker_reach(walker)
-        if d < PERSON_BODY_RADIUS + reach:
+        body = footprint_radius(walker.height)
+        if d < body + reach:
             why = f", and {reach:.2f} m more for their wander and sway" if reach > 0 else ""
-            raise CourseError(source, f"bystander[{i}].path", f"walks through {label} (passes {d:.2f} m from it{why})")
+            raise CourseError(
+                source, f"bystander[{i}].path", f"walks through {label} (passes {d:.2f} m from it; a body needs {body:.2f} m{why})"
+            )
     label, d = _closest_footprint(course.robot_pose.position[None, :], parts)
     if d < robot_width / 2:
         raise CourseError(source, "robot.pose", f"the robot starts inside (or within half its width of) {label}")
+    _check_standing(source, course, robot_width, parts)
 
 
-def _walker(m: _WalkerModel) -> Walker:
-    return Walker(np.array(m.path), m.speed, m.start_after, m.wander, m.sway)
+def _check_standing(source: str, course: Course, robot_width: float, parts: list[tuple[str, FloatArray, float]]) -> None:
+    """People standing still must have room, keep clear of each other and of everyone's way."""
+    standing = course.standing
+    extents = [extent_radius(p.height, p.arms_out, walking=False) for p in standing]
+    for p, extent in zip(standing, extents):
+        label, d = _closest_footprint(p.position[None, :], parts)
+        if d < extent:
+            raise CourseError(source, p.key, f"{p.who} stands {d:.2f} m from {label}; they need {extent:.2f} m")
+    for j, q in enumerate(standing):
+        for i, p in enumerate(standing[:j]):
+            need = extents[i] + extents[j]
+            d = float(np.hypot(*(p.position - q.position)))
+            if d < need:
+                key = f"{q.label}.spacing" if p.label == q.label else q.key
+                raise CourseError(source, key, f"{q.who} stands {d:.2f} m from {p.who}; side by side they need {need:.2f} m")
+    person = course.person
+    for p, extent in zip(standing, extents):
+        d = float(distances_to_polyline(p.position[None, :], person.path)[0])
+        reach = walker_reach(person)
+        need = max(robot_width / 2 + PERSON_PATH_MARGIN + footprint_radius(p.height, walking=False), footprint_radius(person.height) + extent) + reach
+        if d < need:
+            raise CourseError(source, p.key, f"{p.who} stands {d:.2f} m from person.path; the person and the robot following them need {need:.2f} m")
+        for i, walker in enumerate(course.bystanders):
+            d = float(distances_to_polyline(p.position[None, :], walker.path)[0])
+            need = footprint_radius(walker.height) + walker_reach(walker) + extent
+            if d < need:
+                raise CourseError(source, p.key, f"{p.who} stands {d:.2f} m from bystander[{i}].path; they need {need:.2f} m to pass")
+        d = float(np.hypot(*(p.position - course.robot_pose.position)))
+        need = robot_width / 2 + footprint_radius(p.height, walking=False)
+        if d < need:
+            raise CourseError(source, p.key, f"{p.who} stands {d:.2f} m from the robot's start; it needs {need:.2f} m")
+
+
+def _walker(m: _WalkerModel, height: float) -> Walker:
+    return Walker(np.array(m.path), m.speed, m.start_after, m.wander, m.sway, height, m.arms_out, m.dark_hair, m.dark_clothes)
+
+
+def _standing(source: str, m: _CourseModel, seed: int) -> tuple[Standing, ...]:
+    """The people standing alone and the members of each group, in file order."""
+    out = []
+    for i, p in enumerate(m.standing):
+        height = p.height if p.height is not None else random_height(seed, (2, i))
+        out.append(Standing(np.array(p.position), p.heading, height, p.arms_out, p.dark_hair, p.dark_clothes, f"standing[{i}]"))
+    for g, group in enumerate(m.group):
+        if group.heights is not None and len(group.heights) != group.count:
+            raise CourseError(source, f"group[{g}].heights", f"{len(group.heights)} heights given for a group of {group.count}")
+        heights = group.heights or [random_height(seed, (3, g, k)) for k in range(group.count)]
+        widest = max(shoulder_width(h) for h in heights)
+        if group.spacing < widest:
+            raise CourseError(
+                source, f"group[{g}].spacing", f"{group.spacing:.2f} m is less than the widest member's shoulders ({widest:.2f} m): they would overlap"
+            )
+        for k, xy in enumerate(group_positions(group.position, group.heading, group.count, group.spacing)):
+            out.append(Standing(xy, group.heading, heights[k], False, group.dark_hair, group.dark_clothes, f"group[{g}]", k))
+    return tuple(out)
 
 
 def course_from_dict(data: dict[str, Any], source: str = "<course>", robot_width: float = RobotConfig().width) -> Course:
-    """Validate a dict (as read from TOML) into a Course; ``robot_width`` sets the clearance the person's path needs."""
+    """Validate a dict (as read from TOML) into a Course; ``robot_width`` sets the clearance the person's path needs.
+
+    People whose ``height`` is not given get one drawn from the course's ``seed`` (by default one made from its
+    name), each from a stream of their own."""
     try:
         m = _CourseModel.model_validate(data)
     except ValidationError as exc:
@@ -484,14 +663,21 @@ def course_from_dict(data: dict[str, Any], source: str = "<course>", robot_width
     for key, walker in [("person", m.person), *((f"bystander[{i}]", b) for i, b in enumerate(m.bystander))]:
         if problem := path_problem(walker.path):
             raise CourseError(source, f"{key}.path", problem)
+    seed = m.seed if m.seed is not None else zlib.crc32(m.name.encode("utf-8"))
+
+    def height(walker: _WalkerModel, key: tuple[int, ...]) -> float:
+        return walker.height if walker.height is not None else random_height(seed, key)
+
     course = Course(
         name=m.name,
         obstacles=tuple(Obstacle(np.array(o.polygon), o.height) for o in m.obstacle),
         walls=tuple(Wall(np.array(w.points), w.height, w.thickness) for w in m.wall),
-        person=_walker(m.person),
+        person=_walker(m.person, height(m.person, (0,))),
         robot_pose=Pose2D(*m.robot.pose),
-        bystanders=tuple(_walker(b) for b in m.bystander),
+        bystanders=tuple(_walker(b, height(b, (1, i))) for i, b in enumerate(m.bystander)),
         source=source,
+        standing=_standing(source, m, seed),
+        seed=seed,
     )
     _check_clearances(source, course, robot_width)
     return course

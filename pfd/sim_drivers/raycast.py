@@ -1,17 +1,24 @@
-"""Ray casting in the 2.5-D simulated world: convex vertical prisms, vertical cylinders and a flat floor.
+"""Ray casting in the 2.5-D simulated world: convex vertical prisms, vertical elliptic cylinders and a flat floor.
 
-Every object is a 2-D footprint (a convex polygon or a circle) extruded between a bottom and a top height.
-Both sensors cast rays from a single point, so everything reduces to 2-D ray intervals [s_in, s_out] per
-object followed by a per-height test: the laser keeps the objects whose extent covers its scan plane, and
-the depth camera (tilt 0) turns each image column into one horizontal ray whose height falls linearly
-with depth along each image row.
+Every object is a 2-D footprint (a convex polygon or an ellipse) extruded between a bottom and a top height:
+the static obstacles and walls are prisms, the parts of people (legs, torso, arms, neck, head; see
+:mod:`pfd.sim_drivers.people`) elliptic cylinders. Both sensors cast rays from a single point, so everything
+reduces to 2-D ray intervals [s_in, s_out] per object followed by a per-height test: the laser keeps the
+objects whose extent covers its scan plane; a level depth camera turns each image column into one horizontal
+ray whose height falls linearly with depth along each image row, and a pitched one (whose pixels in a column
+do not share a horizontal ray) casts one ray per pixel of each object's image block.
 
-All work is vectorised over objects and rays. Dot products are plain sums of products (``np.einsum``, not a
-BLAS matrix product, whose fused multiply-adds vary with the array shapes), so every ray's interval is the
-same to the last bit however many rays or objects are computed together: culling objects out of view or
-rendering only part of them changes nothing. The renderer skips the prisms outside the camera's view and
-restricts each remaining object to the image block it can cover; everything that depends only on the camera
-model or on the static prisms is computed once and cached.
+All work is vectorised over objects and rays. Dot products are plain sums of products (``np.einsum`` or
+elementwise products, not a BLAS matrix product, whose fused multiply-adds vary with the array shapes), so
+every ray's interval is the same to the last bit however many rays or objects are computed together: culling
+objects out of view or rendering only part of them changes nothing. The renderer skips the objects outside
+the camera's view and restricts each remaining object to the image block it can cover; the level renderer
+fills all blocks in a few batched array operations rather than one object at a time; everything that depends
+only on the camera model or on the static prisms is computed once and cached.
+
+The depth image then gets the Kinect v2's artefacts, each drawn from the caller's generator: mixed ("flying")
+pixels at depth edges, missing returns on dark hair and dark clothing, dropout, and noise growing with the
+square of the range.
 """
 
 from __future__ import annotations
@@ -25,24 +32,33 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.special import ndtri
 
 from pfd.drivers.interfaces import CameraIntrinsics
 from pfd.geometry import FloatArray, Pose2D, as_points
-
-PERSON_BODY_RADIUS = 0.18
-"""Radius of a simulated person's body cylinder (m)."""
-PERSON_BODY_TOP = 1.50
-"""The body cylinder stands from the floor to this height (m)."""
-PERSON_HEAD_RADIUS = 0.10
-"""Radius of the head cylinder on top of the body (m)."""
-PERSON_HEAD_TOP = 1.75
-"""The head cylinder spans PERSON_BODY_TOP up to this height (m)."""
 
 KINECT_V2_MIN_RANGE = 0.5
 """Closest depth the Kinect v2 reports (m); nearer pixels are NaN."""
 KINECT_V2_MAX_RANGE = 4.5
 """Farthest depth the Kinect v2 reports reliably (m); farther pixels are NaN."""
 
+MATERIAL_PLAIN = 0
+"""A surface that returns the camera's infrared light normally."""
+MATERIAL_HAIR = 1
+"""Dark hair: absorbs the Kinect v2's infrared, so part of it gives no return."""
+MATERIAL_DARK = 2
+"""Dark clothing: likewise, on a fraction of its pixels."""
+
+FLYING_PIXELS = 0.2
+"""Fraction of the pixels at a depth edge that a Kinect v2 reports at a depth between the two surfaces (a time-of-
+flight pixel straddling the edge mixes both returns; libfreenect2's edge filter removes most, not all)."""
+EDGE_JUMP = 0.1
+"""Neighbouring pixels whose depths differ by more than this fraction of the nearer one straddle a depth edge
+(far more than the floor's or a wall's step between neighbouring pixels at stride 2 within 4.5 m)."""
+HAIR_DROPOUT = 0.3
+"""Fraction of the pixels on dark hair with no return."""
+DARK_CLOTHING_DROPOUT = 0.4
+"""Fraction of the pixels on dark clothing with no return."""
 
 def _readonly(a: ArrayLike, dtype: Any = float) -> NDArray[Any]:
     out = np.array(a, dtype=dtype)
@@ -181,52 +197,91 @@ class Prisms:
 _CULL_MARGIN = 1e-6
 """Objects are culled only when this far (m, roughly) outside a sensor's view, far beyond rounding error."""
 
-
 @dataclass(frozen=True, eq=False)
-class Cylinders:
-    """Vertical cylinders standing between a bottom and a top height."""
+class Ellipses:
+    """Vertical elliptic cylinders: a footprint ellipse with semi-axis ``a`` along the unit vector (ux, uy) and
+    ``b`` across it, centred on (cx, cy), standing between a bottom and a top height. A circle is an ellipse
+    with a == b (its direction does not matter). ``material`` (MATERIAL_*) says how it returns infrared."""
 
-    centres: FloatArray  # (C, 2)
-    radii: FloatArray  # (C,)
-    bottom: FloatArray  # (C,)
-    top: FloatArray  # (C,)
+    cx: FloatArray  # (E,)
+    cy: FloatArray
+    ux: FloatArray
+    uy: FloatArray
+    a: FloatArray
+    b: FloatArray
+    bottom: FloatArray
+    top: FloatArray
+    material: NDArray[np.int8]
 
     @classmethod
-    def people(cls, positions: ArrayLike) -> Cylinders:
-        """A body and a head cylinder for each person standing at ``positions`` (N, 2)."""
-        p = np.asarray(positions, dtype=float).reshape(-1, 2)
-        centres = np.concatenate([p, p])
-        centres.setflags(write=False)
-        return cls(centres, *_person_extents(len(p)))
+    def circles(cls, centres: ArrayLike, radii: ArrayLike, bottoms: ArrayLike, tops: ArrayLike, material: ArrayLike = MATERIAL_PLAIN) -> Ellipses:
+        """Vertical cylinders on circles of ``radii`` about ``centres`` (N, 2)."""
+        c = np.asarray(centres, dtype=float).reshape(-1, 2)
+        n = len(c)
+        r = np.broadcast_to(np.asarray(radii, dtype=float), (n,))
+        return cls(
+            *(_readonly(x) for x in (c[:, 0], c[:, 1], np.ones(n), np.zeros(n), r, r)),
+            *(_readonly(np.broadcast_to(np.asarray(x, dtype=float), (n,))) for x in (bottoms, tops)),
+            _readonly(np.broadcast_to(np.asarray(material), (n,)), np.int8),
+        )
 
     def __len__(self) -> int:
-        return len(self.radii)
+        return len(self.a)
+
+    @property
+    def centres(self) -> FloatArray:
+        """(E, 2)."""
+        return np.column_stack([self.cx, self.cy])
+
+    def take(self, idx: NDArray[np.intp]) -> Ellipses:
+        """The ellipses at ``idx``, in that order."""
+        return Ellipses(*(getattr(self, f)[idx] for f in _ELLIPSE_FIELDS))
+
+    @cached_property
+    def _inverse_axes(self) -> tuple[FloatArray, FloatArray]:
+        return 1.0 / self.a, 1.0 / self.b
+
+    @cached_property
+    def _covering_cache(self) -> dict[float, Ellipses]:
+        return {}
+
+    def covering(self, height: float) -> Ellipses:
+        """The ellipses whose vertical extent includes ``height`` (cached per height)."""
+        out = self._covering_cache.get(height)
+        if out is None:
+            covers = (self.bottom <= height) & (height <= self.top)
+            out = self if covers.all() else self.take(np.flatnonzero(covers))
+            self._covering_cache[height] = out
+        return out
+
+    def _in_view(self, ox: float, oy: float, c: float, s: float, a_first: float, a_last: float, max_range: float) -> NDArray[np.bool_]:
+        """Ellipses that may meet a camera's view (see :meth:`Prisms._in_view`), by their bounding circles."""
+        w = np.array([[c, s], [-c, -s], [a_first * c - s, a_first * s + c], [s - a_last * c, -c - a_last * s]])
+        b = np.array([max_range, 0.0, 0.0, 0.0]) + w @ [ox, oy]
+        reach = np.maximum(self.a, self.b) * np.hypot(w[:, 0], w[:, 1])[:, None]  # (4, E)
+        beyond = w[:, 0, None] * self.cx + w[:, 1, None] * self.cy - b[:, None] - reach
+        return ~np.any(beyond > _CULL_MARGIN, axis=0)
 
 
-@lru_cache(maxsize=16)
-def _person_extents(n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Radii, bottoms and tops of n body cylinders followed by n head cylinders (shared, read-only)."""
-    return (
-        _readonly(np.repeat([PERSON_BODY_RADIUS, PERSON_HEAD_RADIUS], n)),
-        _readonly(np.repeat([0.0, PERSON_BODY_TOP], n)),
-        _readonly(np.repeat([PERSON_BODY_TOP, PERSON_HEAD_TOP], n)),
-    )
+_ELLIPSE_FIELDS = ("cx", "cy", "ux", "uy", "a", "b", "bottom", "top", "material")
 
-
-_NO_CYLINDERS = Cylinders.people(np.zeros((0, 2)))
+NO_ELLIPSES = Ellipses.circles(np.zeros((0, 2)), 1.0, 0.0, 0.0)
+"""An empty set of ellipses."""
 
 
 @dataclass(frozen=True, eq=False)
 class Scene:
-    """Everything rays can hit besides the floor: static prisms and (moving) cylinders."""
+    """Everything rays can hit besides the floor: static prisms and (moving) elliptic cylinders."""
 
     prisms: Prisms
-    cylinders: Cylinders = _NO_CYLINDERS
+    parts: Ellipses = NO_ELLIPSES
 
-    def with_people(self, positions: ArrayLike) -> Scene:
-        """The same static prisms with people standing at ``positions``."""
-        return Scene(self.prisms, Cylinders.people(positions))
+    def with_people(self, positions: ArrayLike, headings: ArrayLike = 0.0, heights: ArrayLike | None = None) -> Scene:
+        """The same static prisms with people standing still at ``positions`` (N, 2), facing ``headings``
+        (rad), of ``heights`` (m; default :data:`pfd.sim_drivers.people.DEFAULT_HEIGHT`)."""
+        from pfd.sim_drivers.people import standing_people  # the person model builds on these primitives
 
+        return Scene(self.prisms, standing_people(positions, headings, heights))
 
 def _signed_area(poly: FloatArray) -> float:
     x, y = poly[:, 0], poly[:, 1]
@@ -266,17 +321,92 @@ def _in_order(values: FloatArray, edges: _EdgeGroups) -> FloatArray:
     out[edges.order] = values
     return out
 
-
-def _circle_intervals(ox: float, oy: float, d: FloatArray, centres: FloatArray, radii: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Intervals (C, R) of the rays (ox, oy) + s*d, d (2, R), inside the circles; NaN (which fails every
+def _ellipse_intervals(ox: float, oy: float, d: FloatArray, e: Ellipses) -> tuple[FloatArray, FloatArray]:
+    """Intervals (E, R) of the rays (ox, oy) + s*d, d (2, R), inside the ellipses; NaN (which fails every
     comparison) where a ray misses."""
-    oc = np.array([ox, oy]) - centres  # (C, 2)
-    a = np.einsum("kr,kr->r", d, d)  # dx*dx + dy*dy
-    minus_b = -np.einsum("ck,kr->cr", oc, d)
-    c = (np.einsum("ck,ck->c", oc, oc) - radii * radii)[:, None]
+    inv_a, inv_b = e._inverse_axes
+    pu, pv, c = _ellipse_origin(ox, oy, e)
+    return _quadratic_intervals(pu[:, None], pv[:, None], c[:, None], e.ux[:, None], e.uy[:, None], inv_a[:, None], inv_b[:, None], d[0], d[1])
+
+
+def _ellipse_origin(ox: float, oy: float, e: Ellipses) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The rays' origin in each ellipse's frame scaled to a unit circle (pu, pv), and pu^2 + pv^2 - 1."""
+    inv_a, inv_b = e._inverse_axes
+    px, py = ox - e.cx, oy - e.cy
+    pu = (px * e.ux + py * e.uy) * inv_a
+    pv = (py * e.ux - px * e.uy) * inv_b
+    return pu, pv, pu * pu + pv * pv - 1.0
+
+
+def _quadratic_intervals(
+    pu: FloatArray, pv: FloatArray, c: FloatArray, ux: FloatArray, uy: FloatArray, inv_a: FloatArray, inv_b: FloatArray, dx: FloatArray, dy: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """|p + s*q|^2 = 1 in an ellipse's unit-circle frame, q the ray's direction there: the roots (NaN on a miss).
+    Elementwise over broadcast arguments, so every ray-ellipse pair gets the same bits however it is batched."""
+    du = ux * dx
+    du += uy * dy
+    du *= inv_a
+    dv = ux * dy
+    dv -= uy * dx
+    dv *= inv_b
+    qq = du * du
+    qq += dv * dv
+    minus_b = pu * du
+    minus_b += pv * dv
+    np.negative(minus_b, out=minus_b)
+    disc = minus_b * minus_b
+    disc -= qq * c
     with np.errstate(invalid="ignore"):
-        root = np.sqrt(minus_b * minus_b - a * c)  # NaN where the discriminant is negative
-    return (minus_b - root) / a, (minus_b + root) / a
+        root = np.sqrt(disc, out=disc)  # NaN where the discriminant is negative
+    s_in = minus_b - root
+    s_in /= qq
+    s_out = np.add(minus_b, root, out=minus_b)
+    s_out /= qq
+    return s_in, s_out
+
+
+def _ellipse_pair_intervals(
+    ox: float, oy: float, d: FloatArray, e: Ellipses, part: NDArray[np.intp], ray: NDArray[np.intp], shape: tuple[int, int]
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`_ellipse_intervals` (E, R) computed only for the ellipse-ray pairs (part, ray); NaN elsewhere."""
+    inv_a, inv_b = e._inverse_axes
+    pu, pv, c = _ellipse_origin(ox, oy, e)
+    s_in, s_out = np.full(shape, np.nan), np.full(shape, np.nan)
+    if len(part):
+        at = part * shape[1] + ray
+        i, o = _quadratic_intervals(pu[part], pv[part], c[part], e.ux[part], e.uy[part], inv_a[part], inv_b[part], d[0, ray], d[1, ray])
+        s_in.reshape(-1)[at] = i
+        s_out.reshape(-1)[at] = o
+    return s_in, s_out
+
+
+def _column_intervals(
+    ox: float, oy: float, c: float, s: float, d: FloatArray, a: FloatArray, e: Ellipses, max_range: float
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`_ellipse_intervals` for a level camera's column rays d (slopes ``a``), computed only for the
+    columns each ellipse's bounding circle can meet within ``max_range`` (the others miss: NaN).
+
+    A column ray (1, -a) in the camera's frame passes within R of a centre (f, l) iff
+    (f^2 - R^2) a^2 + 2 l f a + l^2 - R^2 <= 0; a circle reaching behind the camera may meet any column."""
+    vx, vy = e.cx - ox, e.cy - oy
+    f, l = vx * c + vy * s, vy * c - vx * s
+    r = np.maximum(e.a, e.b) * (1 + 1e-9) + 1e-9
+    ahead = f > r
+    width = len(a)
+    c0 = np.zeros(len(e), dtype=np.intp)
+    c1 = np.full(len(e), width, dtype=np.intp)
+    if ahead.any():
+        fa, la, ra = f[ahead], l[ahead], r[ahead]
+        k = fa * fa - ra * ra
+        half = ra * np.sqrt(np.maximum(fa * fa + la * la - ra * ra, 0.0)) / k
+        mid = -la * fa / k
+        c0[ahead] = np.maximum(np.searchsorted(a, mid - half - 1e-9) - 1, 0)
+        c1[ahead] = np.minimum(np.searchsorted(a, mid + half + 1e-9, side="right") + 1, width)
+    count = np.maximum(c1 - c0, 0)
+    count[(f + r < 0) | (f - r > max_range)] = 0  # behind the camera or out of range
+    part = np.repeat(np.arange(len(e)), count)
+    col = np.arange(len(part)) + np.repeat(c0 - (np.cumsum(count) - count), count)
+    return _ellipse_pair_intervals(ox, oy, d, e, part, col, (len(e), width))
 
 
 def _point(origin: ArrayLike) -> tuple[float, float]:
@@ -300,11 +430,10 @@ def ray_prism_intervals(origin: ArrayLike, directions: ArrayLike, prisms: Prisms
     return _in_order(s_in, edges), _in_order(s_out, edges)
 
 
-def ray_circle_intervals(origin: ArrayLike, directions: ArrayLike, centres: ArrayLike, radii: ArrayLike) -> tuple[FloatArray, FloatArray]:
-    """Intervals of rays o + s*d inside circles; ``(s_in, s_out)`` each (C, R), ``(inf, -inf)`` on a miss."""
+def ray_ellipse_intervals(origin: ArrayLike, directions: ArrayLike, ellipses: Ellipses) -> tuple[FloatArray, FloatArray]:
+    """Intervals of rays o + s*d inside elliptic footprints; ``(s_in, s_out)`` each (E, R), ``(inf, -inf)`` on a miss."""
     ox, oy, d = _xy(origin, directions)
-    centres = np.asarray(centres, dtype=float).reshape(-1, 2)
-    return _misses_as_empty(*_circle_intervals(ox, oy, d, centres, np.asarray(radii, dtype=float).reshape(-1)))
+    return _misses_as_empty(*_ellipse_intervals(ox, oy, d, ellipses))
 
 
 def _misses_as_empty(s_in: FloatArray, s_out: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -316,14 +445,12 @@ def _misses_as_empty(s_in: FloatArray, s_out: FloatArray) -> tuple[FloatArray, F
 def scene_intervals(origin: ArrayLike, directions: ArrayLike, scene: Scene) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Ray intervals against every object of a scene: ``(s_in, s_out)`` (N, R) and the objects' bottom, top (N,)."""
     p_in, p_out = ray_prism_intervals(origin, directions, scene.prisms)
-    ox, oy, d = _xy(origin, directions)
-    cyl = scene.cylinders
-    c_in, c_out = _misses_as_empty(*_circle_intervals(ox, oy, d, cyl.centres, cyl.radii))
+    e_in, e_out = ray_ellipse_intervals(origin, directions, scene.parts)
     return (
-        np.concatenate([p_in, c_in]),
-        np.concatenate([p_out, c_out]),
-        np.concatenate([scene.prisms.bottom, cyl.bottom]),
-        np.concatenate([scene.prisms.top, cyl.top]),
+        np.concatenate([p_in, e_in]),
+        np.concatenate([p_out, e_out]),
+        np.concatenate([scene.prisms.bottom, scene.parts.bottom]),
+        np.concatenate([scene.prisms.top, scene.parts.top]),
     )
 
 
@@ -343,26 +470,28 @@ def cast_scan(origin: ArrayLike, heading: float, angles: ArrayLike, height: floa
     ox, oy = _point(origin)
     ranges = np.full(len(beam), np.inf)
     edges = scene.prisms._covering(height)
-    cyl = scene.cylinders
-    parts = [_edge_intervals(edges, ox, oy, d)] if len(edges) else []
-    if len(cyl):
-        covers = (cyl.bottom <= height) & (height <= cyl.top)
-        if covers.all():
-            parts.append(_circle_intervals(ox, oy, d, cyl.centres, cyl.radii))
-        elif covers.any():
-            parts.append(_circle_intervals(ox, oy, d, cyl.centres[covers], cyl.radii[covers]))
-    for s_in, s_out in parts:
+    parts = scene.parts.covering(height)
+    found = [_edge_intervals(edges, ox, oy, d)] if len(edges) else []
+    if len(parts):
+        # Only the beams within each part's bounding circle's angular extent (all of them from inside it).
+        vx, vy = parts.cx - ox, parts.cy - oy
+        dist = np.hypot(vx, vy)
+        r = np.maximum(parts.a, parts.b) * (1 + 1e-9) + 1e-9
+        half = np.where(dist > r, np.arcsin(np.minimum(r / np.maximum(dist, 1e-300), 1.0)), np.pi) + 1e-9
+        off = np.abs(np.remainder(beam[None, :] - np.arctan2(vy, vx)[:, None] + np.pi, 2 * np.pi) - np.pi)
+        part, ray = np.nonzero(off <= half[:, None])
+        found.append(_ellipse_pair_intervals(ox, oy, d, parts, part, ray, (len(parts), len(beam))))
+    for s_in, s_out in found:
         hit = (s_in <= s_out) & (s_out >= 0)
         np.minimum(ranges, np.min(np.where(hit, np.maximum(s_in, 0.0), np.inf), axis=0), out=ranges)
     ranges[ranges > range_max] = np.inf
     return ranges
 
-
 # --- Depth camera -------------------------------------------------------------------------
 
 
 def _vertical_windows(k: FloatArray, camera_height: float, bottom: FloatArray, top: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Per object and row, the depths [lo, hi] where the row's ray height h = camera_height - k*s is in [bottom, top]."""
+    """Per object and row, the depths [lo, hi] where the row's ray height h = camera_height - k*z is in [bottom, top]."""
     with np.errstate(divide="ignore", invalid="ignore"):
         s_top = (camera_height - top)[:, None] / k  # depth where the ray crosses the top
         s_bottom = (camera_height - bottom)[:, None] / k
@@ -374,7 +503,7 @@ def _vertical_windows(k: FloatArray, camera_height: float, bottom: FloatArray, t
 
 
 class _CameraModel:
-    """What a render needs that depends only on the (subsampled) intrinsics and the range limit."""
+    """What a render needs that depends only on the (subsampled) intrinsics, the range limit and the tilt."""
 
     def __init__(self, intr: CameraIntrinsics, max_range: float) -> None:
         self.width, self.height = intr.width, intr.height
@@ -382,28 +511,41 @@ class _CameraModel:
         self.k = _readonly((np.arange(intr.height) + intr.pixel_offset - intr.cy) / intr.fy)  # downward slope of each row
         self.a_first, self.a_last = float(self.a[0]), float(self.a[-1])
         self.max_range = max_range
-        self._floors: dict[float, NDArray[np.float32]] = {}
-        self._windows: dict[tuple[float, tuple[float, ...], tuple[float, ...]], tuple[NDArray[np.float32], ...]] = {}
+        self._rows: dict[float, tuple[FloatArray, FloatArray]] = {}
+        self._floors: dict[tuple[float, float], NDArray[np.float32]] = {}
+        self._windows: dict[tuple[float, float, tuple[float, ...], tuple[float, ...]], tuple[NDArray[Any], ...]] = {}
 
-    def floor(self, camera_height: float) -> NDArray[np.float32]:
+    def rows(self, tilt: float) -> tuple[FloatArray, FloatArray]:
+        """Per row, how far a ray goes forward (m) and down (g) per metre of optical depth, for a camera pitched
+        down by ``tilt``: m = cos t - k sin t, g = sin t + k cos t (exactly 1 and k when level)."""
+        out = self._rows.get(tilt)
+        if out is None:
+            c, s = math.cos(tilt), math.sin(tilt)
+            out = (_readonly(c - s * self.k), _readonly(s + c * self.k))
+            self._rows[tilt] = out
+        return out
+
+    def floor(self, camera_height: float, tilt: float = 0.0) -> NDArray[np.float32]:
         """The depth image of the bare floor (inf beyond max_range and above the horizon), read-only."""
-        img = self._floors.get(camera_height)
+        key = (camera_height, tilt)
+        img = self._floors.get(key)
         if img is None:
+            g = self.rows(tilt)[1]
             with np.errstate(divide="ignore"):
-                floor = np.where(self.k > 0, camera_height / self.k, np.inf)
+                floor = np.where(g > 0, camera_height / g, np.inf)
             floor = np.where(floor <= self.max_range, floor, np.inf).astype(np.float32)
             img = _readonly(np.repeat(floor[:, None], self.width, axis=1), np.float32)
             if len(self._floors) > 16:
                 self._floors.clear()
-            self._floors[camera_height] = img
+            self._floors[key] = img
         return img
 
-    def windows(self, camera_height: float, bottom: FloatArray, top: FloatArray) -> tuple[NDArray[Any], ...]:
+    def windows(self, camera_height: float, tilt: float, bottom: FloatArray, top: FloatArray) -> tuple[NDArray[Any], ...]:
         """Per object and row (N, H): the float32 vertical window (lo, hi) and whether lo <= hi, read-only and cached."""
-        key = (camera_height, tuple(bottom.tolist()), tuple(top.tolist()))
+        key = (camera_height, tilt, tuple(bottom.tolist()), tuple(top.tolist()))
         out = self._windows.get(key)
         if out is None:
-            lo, hi = _vertical_windows(self.k, camera_height, bottom, top)
+            lo, hi = _vertical_windows(self.rows(tilt)[1], camera_height, bottom, top)
             lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
             out = tuple(_readonly(x, x.dtype) for x in (lo32, hi32, lo32 <= hi32))
             if len(self._windows) > 64:
@@ -418,27 +560,35 @@ def _camera_model(intrinsics: CameraIntrinsics, stride: int, max_range: float) -
 
 
 class _Scratch(threading.local):
-    """Per-thread work buffers for rendering, so large temporaries are not allocated afresh for every frame."""
+    """A per-thread depth buffer, so the image being rendered is not allocated afresh for every frame."""
 
     def __init__(self) -> None:
-        self.size = 0
-        self.f32: tuple[NDArray[np.float32], ...] = ()
-        self.mask = np.empty(0, dtype=bool)
+        self.buffer = np.empty(0, dtype=np.float32)
 
-    def get(self, size: int) -> tuple[tuple[NDArray[np.float32], ...], NDArray[np.bool_]]:
-        if size > self.size:
-            self.size = size
-            self.f32 = tuple(np.empty(size + 2, dtype=np.float32) for _ in range(3))
-            self.mask = np.empty(size, dtype=bool)
-        return self.f32, self.mask
+    def get(self, size: int) -> NDArray[np.float32]:
+        if size > len(self.buffer):
+            self.buffer = np.empty(size, dtype=np.float32)
+        return self.buffer[:size]
 
 
 _SCRATCH = _Scratch()
+
+_NORMAL_QUANTILES = _readonly(ndtri((np.arange(65536) + 0.5) / 65536), np.float32)
+"""Standard normal quantiles of 65536 equiprobable bins: a 16-bit uniform draw indexes one Gaussian sample
+(within 4.3 sigma, at a small fraction of the cost of drawing Gaussians one by one)."""
+
+
+def _standard_normal(rng: np.random.Generator, n: int) -> NDArray[np.float32]:
+    """n standard normal float32 samples, 16 random bits each."""
+    bits = rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]
+    return np.take(_NORMAL_QUANTILES, bits)
 
 
 def _bernoulli_positions(rng: np.random.Generator, n: int, p: float) -> NDArray[np.intp]:
     """Sorted indices of the successes among n independent Bernoulli(p) trials, drawn as geometric gaps
     (about n*p draws instead of n)."""
+    if n == 0 or p <= 0.0:
+        return np.zeros(0, dtype=np.intp)
     if p >= 1.0:
         return np.arange(n)
     mean = n * p
@@ -460,78 +610,335 @@ def render_depth(
     dropout: float = 0.0,
     min_range: float = KINECT_V2_MIN_RANGE,
     max_range: float = KINECT_V2_MAX_RANGE,
+    *,
+    tilt: float = 0.0,
+    flying_pixels: float = 0.0,
+    hair_dropout: float = 0.0,
+    clothing_dropout: float = 0.0,
+    edge_jump: float = EDGE_JUMP,
+    per_pixel: bool = False,
 ) -> NDArray[np.float32]:
-    """A depth image (optical z, metres, NaN where invalid) from a level camera posed in the world.
+    """A depth image (optical z, metres, NaN where invalid) from a camera posed in the world.
 
-    ``camera_pose_f0`` is Fk in F0 (x along the optical axis). Every ``stride``-th pixel is rendered, matching
-    ``intrinsics.scaled(stride)``. Surfaces beyond ``max_range`` give no return. Noise needs ``rng``: a
-    ``dropout`` fraction of pixels missing, Gaussian noise with sigma = depth_noise_m * z^2 on the others,
-    then NaN outside [min_range, max_range].
+    ``camera_pose_f0`` is Fk in F0 (x along the optical axis, level); the camera is pitched down by ``tilt``
+    (rad) about its x-y axis. A level camera is rendered column by column, a tilted one (or any, with
+    ``per_pixel``) with one ray per pixel of each object's image block: the two give the same image at tilt 0.
+    Every ``stride``-th pixel is rendered, matching ``intrinsics.scaled(stride)``. Surfaces beyond
+    ``max_range`` give no return.
+
+    The Kinect v2's artefacts need ``rng`` and are all off by default (the world turns them on with the
+    defaults of this module): ``flying_pixels``, the fraction of the pixels at a depth edge (a neighbour more
+    than ``edge_jump`` times the nearer depth away) given a depth mixed between the two sides, uniformly;
+    ``hair_dropout`` and ``clothing_dropout``, the fractions of the pixels on MATERIAL_HAIR and MATERIAL_DARK
+    parts with no return; ``dropout``, the fraction of all pixels missing; Gaussian noise with sigma =
+    depth_noise_m * z^2; then NaN outside [min_range, max_range].
     """
-    if (depth_noise_m > 0 or dropout > 0) and rng is None:
-        raise ValueError("depth noise and dropout need a random generator")
+    if (depth_noise_m > 0 or dropout > 0 or flying_pixels > 0 or hair_dropout > 0 or clothing_dropout > 0) and rng is None:
+        raise ValueError("depth noise, dropout and the Kinect artefacts need a random generator")
     cam = _camera_model(intrinsics, int(stride), float(max_range))
-    camera_height = float(camera_height)
-    c, s = math.cos(camera_pose_f0.theta), math.sin(camera_pose_f0.theta)
-    d = np.empty((2, cam.width))  # column rays with unit forward component: the ray parameter is z
+    camera_height, tilt = float(camera_height), float(tilt)
+    marks_wanted = hair_dropout > 0 or clothing_dropout > 0
+    if tilt == 0.0 and not per_pixel:
+        depth, marked = _render_level(camera_pose_f0, camera_height, cam, scene, marks_wanted)
+    else:
+        if not cam.rows(tilt)[0].min() > 0:
+            raise ValueError(f"a camera tilted by {math.degrees(tilt):.1f} deg sees rows pointing straight up or down")
+        depth, marked = _render_per_pixel(camera_pose_f0, camera_height, cam, scene, tilt, marks_wanted)
+    flat = depth.reshape(-1)
+    if flying_pixels > 0 and rng is not None:
+        _mix_edges(depth, rng, flying_pixels, edge_jump)
+    if depth_noise_m > 0 and rng is not None:
+        out = _standard_normal(rng, len(flat))
+        out *= np.float32(depth_noise_m)
+        out *= flat
+        out *= flat
+        with np.errstate(invalid="ignore"):
+            out += flat  # no return: inf + -inf = nan, as invalid as inf
+    else:
+        out = flat.copy()
+    if rng is not None:
+        out[_bernoulli_positions(rng, len(out), dropout)] = np.nan
+        for material, fraction in ((MATERIAL_HAIR, hair_dropout), (MATERIAL_DARK, clothing_dropout)):
+            if fraction > 0:
+                idx = marked.get(material, np.zeros(0, dtype=np.intp))
+                out[idx[_bernoulli_positions(rng, len(idx), fraction)]] = np.nan
+    with np.errstate(invalid="ignore"):
+        bad = np.less(out, min_range)
+        bad |= out > max_range
+    np.copyto(out, np.float32(np.nan), where=bad)
+    return out.reshape(cam.height, cam.width)
+
+
+def _mix_edges(depth: NDArray[np.float32], rng: np.random.Generator, fraction: float, jump: float) -> None:
+    """Flying pixels, in place: a ``fraction`` of the pixels with a neighbour (left, right, above, below) more
+    than ``jump`` times the nearer depth away get a depth uniformly between their own and that neighbour's."""
+    rows, width = depth.shape
+    flat = depth.reshape(-1)
+    factor = np.float32(1.0 + jump)
+    targets, partners = [], []
+    for a, b, step in ((depth[:, :-1], depth[:, 1:], 1), (depth[:-1, :], depth[1:, :], width)):
+        near = np.minimum(a, b)
+        far = np.maximum(a, b)
+        near *= factor
+        edge = far > near
+        edge &= far < np.inf  # both sides must return
+        p = np.flatnonzero(edge)
+        if step == 1:
+            p += p // (width - 1)  # (rows, width - 1) layout to the image's
+        targets += [p, p + step]
+        partners += [p + step, p]
+    pixel, first = np.unique(np.concatenate(targets), return_index=True)
+    partner = np.concatenate(partners)[first]
+    chosen = _bernoulli_positions(rng, len(pixel), fraction)
+    pixel, partner = pixel[chosen], partner[chosen]
+    own = flat[pixel]
+    other = flat[partner]
+    flat[pixel] = own + rng.random(len(pixel), dtype=np.float32) * (other - own)
+
+
+def _winners(flat: NDArray[np.float32], marked: list[tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.int8]]]) -> dict[int, NDArray[np.intp]]:
+    """The pixels each marked material won after all objects are drawn, sorted, per material."""
+    masks: dict[int, NDArray[np.bool_]] = {}
+    for pix, value, material in marked:
+        won = flat[pix] == value
+        won &= value < np.inf
+        for m in np.unique(material).tolist():
+            mask = masks.setdefault(m, np.zeros(len(flat), dtype=bool))
+            mask[pix[won & (material == m)]] = True
+    return {m: np.flatnonzero(mask) for m, mask in masks.items()}
+
+
+_NARROW = 24
+"""Small blocks are batched, narrow ones (limbs, heads) apart from wider ones when that saves padding ..."""
+_BATCH_AREA = 4096
+"""... and blocks of more pixels than this (walls, near obstacles) are drawn one by one, in place."""
+_MERGE_PADDING = 16384
+"""Padding this many pixels costs about as much as one more batch of blocks."""
+
+
+def _render_level(
+    pose: Pose2D, camera_height: float, cam: _CameraModel, scene: Scene, marks_wanted: bool
+) -> tuple[NDArray[np.float32], dict[int, NDArray[np.intp]]]:
+    """The clean depth image (inf: no return) of a level camera, column by column, in the thread's scratch buffer."""
+    width, max_range = cam.width, cam.max_range
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    d = np.empty((2, width))  # column rays with unit forward component: the ray parameter is z
     np.multiply(cam.a, s, out=d[0])
     d[0] += c
     np.multiply(cam.a, -c, out=d[1])
     d[1] += s
-    ox, oy = float(camera_pose_f0.x), float(camera_pose_f0.y)
-    size = cam.width * cam.height
-    (buf_a, buf_b, buf_d), mask = _SCRATCH.get(size)
-    depth = buf_d[:size].reshape(cam.height, cam.width)
+    ox, oy = float(pose.x), float(pose.y)
+    buffer = _SCRATCH.get((cam.height + 1) * width)  # a row of slack for the batched blocks' padding
+    depth = buffer[: cam.height * width].reshape(cam.height, width)
     np.copyto(depth, cam.floor(camera_height))
 
-    prisms, cyl = scene.prisms, scene.cylinders
+    prisms, parts = scene.prisms, scene.parts
     edges = prisms._subset(prisms._in_view(ox, oy, c, s, cam.a_first, cam.a_last, max_range))
+    # Each of the people's parts only against the columns its bounding circle can meet.
     p_in, p_out = _edge_intervals(edges, ox, oy, d)
-    c_in, c_out = _circle_intervals(ox, oy, d, cyl.centres, cyl.radii)
-    s_in, s_out = np.concatenate([p_in, c_in]), np.concatenate([p_out, c_out])
+    e_in, e_out = _column_intervals(ox, oy, c, s, d, cam.a, parts, max_range)
+    s_in, s_out = np.concatenate([p_in, e_in]), np.concatenate([p_out, e_out])
     np.maximum(s_in, 0.0, out=s_in)
     np.minimum(s_out, max_range, out=s_out)
     hit = s_in <= s_out
     seen = np.flatnonzero(hit.any(axis=1))
-    if len(seen):
-        lo, hi, valid = cam.windows(camera_height, np.concatenate([edges.bottom, cyl.bottom])[seen], np.concatenate([edges.top, cyl.top])[seen])
-        hit = hit[seen]
-        near_h = np.where(hit, s_in[seen], np.inf).astype(np.float32)  # (n, W)
-        far_h = np.where(hit, s_out[seen], -np.inf).astype(np.float32)
-        # Each object only touches the block of rows and columns it can cover.
-        rows = (lo <= far_h.max(axis=1)[:, None]) & (hi >= near_h.min(axis=1)[:, None]) & valid
-        visible = rows.any(axis=1)
-        c0 = hit.argmax(axis=1)
-        c1 = cam.width - hit[:, ::-1].argmax(axis=1)
-        r0 = rows.argmax(axis=1)
-        r1 = cam.height - rows[:, ::-1].argmax(axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            for j, r0_, r1_, c0_, c1_ in zip(*(x[visible].tolist() for x in (np.arange(len(seen)), r0, r1, c0, c1))):
-                block = depth[r0_:r1_, c0_:c1_]
-                shape, n = block.shape, block.size
-                near, far, ok = buf_a[:n].reshape(shape), buf_b[:n].reshape(shape), mask[:n].reshape(shape)
-                np.maximum(near_h[j, None, c0_:c1_], lo[j, r0_:r1_, None], out=near)
-                np.minimum(far_h[j, None, c0_:c1_], hi[j, r0_:r1_, None], out=far)
-                np.less_equal(near, far, out=ok)  # the ray's window is open: the surface is here
-                # near / 1 = near where it is; near / 0 = inf or nan (near >= 0) elsewhere, which fmin ignores.
-                np.divide(near, ok, out=far)
-                np.fmin(block, far, out=block)
+    if not len(seen):
+        return depth, {}
+    bottom, top = np.concatenate([edges.bottom, parts.bottom])[seen], np.concatenate([edges.top, parts.top])[seen]
+    lo, hi, valid = cam.windows(camera_height, 0.0, bottom, top)
+    hit = hit[seen]
+    near_h = np.where(hit, s_in[seen], np.inf).astype(np.float32)  # (n, W)
+    far_h = np.where(hit, s_out[seen], -np.inf).astype(np.float32)
+    # Each object only touches the block of rows and columns it can cover.
+    rows = (lo <= far_h.max(axis=1)[:, None]) & (hi >= near_h.min(axis=1)[:, None]) & valid
+    j = np.flatnonzero(rows.any(axis=1))
+    rows, hit = rows[j], hit[j]
+    c0 = hit.argmax(axis=1)
+    c1 = width - hit[:, ::-1].argmax(axis=1)
+    r0 = rows.argmax(axis=1)
+    r1 = cam.height - rows[:, ::-1].argmax(axis=1)
+    material = None
+    if marks_wanted:
+        material = np.concatenate([np.zeros(len(edges), dtype=np.int8), parts.material])[seen][j]
+    marked = _fill_blocks(buffer, width, near_h, far_h, lo, hi, j, r0, r1, c0, c1, material)
+    return depth, _winners(buffer, marked) if marked else {}
 
+
+def _fill_blocks(
+    flat: NDArray[np.float32],
+    width: int,
+    near_h: NDArray[np.float32],
+    far_h: NDArray[np.float32],
+    lo: NDArray[np.float32],
+    hi: NDArray[np.float32],
+    j: NDArray[np.intp],
+    r0: NDArray[np.intp],
+    r1: NDArray[np.intp],
+    c0: NDArray[np.intp],
+    c1: NDArray[np.intp],
+    material: NDArray[np.int8] | None,
+) -> list[tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.int8]]]:
+    """Draw objects ``j`` into the image ``flat`` (row-major, ``width`` wide, with a row of slack at its end), each within its block of rows
+    [r0, r1) and columns [c0, c1): pixel (r, c) of object j is at max(near_h[j, c], lo[j, r]) if that is at
+    most min(far_h[j, c], hi[j, r]). Large blocks are drawn in place one by one; the small ones (people's parts)
+    are batched by width, each batch as one stack of block rows padded to a common width, so the cost is a few
+    array operations per batch rather than per object. Returns
+    the pixels and depths of the objects with a material (``material`` != 0), to find the pixels they won."""
+    marked = []
+    w, h = c1 - c0, r1 - r0
+    large = w * h > _BATCH_AREA
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for i in np.flatnonzero(large).tolist():
+            jj, r0_, r1_, c0_, c1_ = int(j[i]), int(r0[i]), int(r1[i]), int(c0[i]), int(c1[i])
+            near = np.maximum(near_h[jj, None, c0_:c1_], lo[jj, r0_:r1_, None])
+            far = np.minimum(far_h[jj, None, c0_:c1_], hi[jj, r0_:r1_, None])
+            ok = near <= far
+            np.divide(near, ok, out=near)  # near / 1 = near where the surface is; inf or nan (fmin ignores it) elsewhere
+            block = flat.reshape(-1, width)[r0_:r1_, c0_:c1_]
+            np.fmin(block, near, out=block)
+            if material is not None and material[i]:
+                pix = np.arange(r0_, r1_)[:, None] * width + np.arange(c0_, c1_)
+                marked.append((pix, near, np.full((r1_ - r0_, 1), material[i], dtype=np.int8)))
+        small = np.flatnonzero(~large)
+        if not len(small):
+            return marked
+        w, h, j, r0, c0 = w[small], h[small], j[small], r0[small], c0[small]
+        material = material[small] if material is not None else None
+        # Columns past the image's edge read inf (no surface) and write into the next row, which that leaves alone.
+        groups = _buckets(w, h, width)
+        pad = max(size for _, size in groups)
+        near_p = np.full((len(near_h), width + pad), np.inf, dtype=np.float32)
+        near_p[:, :width] = near_h
+        far_p = np.full((len(far_h), width + pad), -np.inf, dtype=np.float32)
+        far_p[:, :width] = far_h
+        for sel, size in groups:
+            jj, hh = j[sel], h[sel]
+            cols = c0[sel, None] + np.arange(size)  # columns past an object's own block hold no surface of it
+            obj = np.repeat(np.arange(len(sel)), hh)
+            rr = np.arange(len(obj)) + np.repeat(r0[sel] - (np.cumsum(hh) - hh), hh)  # each stacked row's image row
+            near = np.repeat(near_p[jj[:, None], cols], hh, axis=0)
+            np.maximum(near, lo[jj[obj], rr][:, None], out=near)
+            far = np.repeat(far_p[jj[:, None], cols], hh, axis=0)
+            np.minimum(far, hi[jj[obj], rr][:, None], out=far)
+            ok = near <= far
+            np.divide(near, ok, out=near)
+            pix = np.repeat(cols, hh, axis=0)
+            pix += (rr * width)[:, None]
+            np.fmin.at(flat, pix.reshape(-1), near.reshape(-1))  # flat indices: far faster than 2-D ones
+            if material is not None:
+                m = material[sel][obj]
+                keep = np.flatnonzero(m)
+                if len(keep):
+                    marked.append((pix[keep], near[keep], m[keep, None]))
+    return marked
+
+
+def _buckets(w: NDArray[np.intp], h: NDArray[np.intp], width: int) -> list[tuple[NDArray[np.intp], int]]:
+    """Blocks of widths ``w`` and heights ``h`` grouped for batching: (indices, padded width) per group. All in
+    one group padded to the widest, unless splitting off the narrow ones (at most _NARROW wide) saves more than
+    _MERGE_PADDING pixels of padding (padding costs less than another batch)."""
+    widest = min(int(w.max()), width)
+    narrow = w <= _NARROW
+    if widest > _NARROW and narrow.any() and int(h[narrow].sum()) * (widest - _NARROW) > _MERGE_PADDING:
+        return [(np.flatnonzero(narrow), _NARROW), (np.flatnonzero(~narrow), widest)]
+    return [(np.arange(len(w)), widest)]
+
+
+def _slopes(f: FloatArray, l: FloatArray) -> tuple[float, float] | None:
+    """The range of leftward slopes l/f of points of a footprint in the camera's yaw frame, or None when it
+    reaches behind the camera's vertical plane (then every column may see it)."""
+    if not f.min() > 1e-9:
+        return None
+    slope = l / f
+    return float(slope.min()), float(slope.max())
+
+
+def _render_per_pixel(
+    pose: Pose2D, camera_height: float, cam: _CameraModel, scene: Scene, tilt: float, marks_wanted: bool
+) -> tuple[NDArray[np.float32], dict[int, NDArray[np.intp]]]:
+    """The clean depth image of a camera pitched down by ``tilt``: one ray per pixel of each object's block.
+
+    A pixel (row r, column c) looks along m_r forward and -a_c leftward per metre of depth z (see
+    :meth:`_CameraModel.rows`), falling g_r: the 2-D interval of that ray is in units of z, and an object's
+    block is bounded by its forward distance (z = forward / m_r) and by the slopes -a_c / m_r its footprint
+    subtends."""
+    width, max_range = cam.width, cam.max_range
+    m, _ = cam.rows(tilt)
+    m_lo, m_hi = float(m.min()), float(m.max())
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    ox, oy = float(pose.x), float(pose.y)
+    depth = _SCRATCH.get(width * cam.height).reshape(cam.height, width)
+    np.copyto(depth, cam.floor(camera_height, tilt))
+    a_first = min(cam.a_first / m_lo, cam.a_first / m_hi)  # the slopes of the outermost pixels
+    a_last = max(cam.a_last / m_lo, cam.a_last / m_hi)
+
+    reach = max_range * m_hi  # the farthest forward a pixel's ray gets within max_range of depth
+    prisms, parts = scene.prisms, scene.parts
+    pi = np.flatnonzero(prisms._in_view(ox, oy, c, s, a_first, a_last, reach)) if len(prisms) else np.zeros(0, dtype=np.intp)
+    ei = np.flatnonzero(parts._in_view(ox, oy, c, s, a_first, a_last, reach)) if len(parts) else np.zeros(0, dtype=np.intp)
+    bottom = np.concatenate([prisms.bottom[pi], parts.bottom[ei]])
+    top = np.concatenate([prisms.top[pi], parts.top[ei]])
+    if not len(bottom):
+        return depth, {}
+    lo, hi, valid = cam.windows(camera_height, tilt, bottom, top)
     flat = depth.reshape(-1)
-    out = np.full((cam.height, cam.width), np.nan, dtype=np.float32)
-    returns = np.less(flat, np.inf, out=mask[:size])  # the rest (inf) have no return: NaN
-    z = flat[returns]
-    if depth_noise_m > 0 and rng is not None:
-        noisy = rng.standard_normal(len(z), dtype=np.float32)
-        noisy *= np.float32(depth_noise_m)
-        noisy *= z
-        noisy *= z
-        noisy += z
-    else:
-        noisy = z
-    if dropout > 0 and rng is not None:
-        noisy[_bernoulli_positions(rng, len(noisy), dropout)] = np.nan
-    with np.errstate(invalid="ignore"):
-        noisy[(noisy < min_range) | (noisy > max_range)] = np.nan
-    out.reshape(-1)[returns] = noisy
-    return out
+    marked = []
+    objects = [(True, int(i)) for i in pi] + [(False, int(i)) for i in ei]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for row, (is_prism, i) in enumerate(objects):
+            if is_prism:
+                v = prisms.vertices[i] - (ox, oy)
+                f, l = v[:, 0] * c + v[:, 1] * s, v[:, 1] * c - v[:, 0] * s
+                f_min, f_max, slopes = float(f.min()), float(f.max()), _slopes(f, l)
+            else:
+                vx, vy = parts.cx[i] - ox, parts.cy[i] - oy
+                fc, lc, radius = vx * c + vy * s, vy * c - vx * s, max(parts.a[i], parts.b[i])
+                f_min, f_max = float(fc - radius), float(fc + radius)
+                slopes = None
+                if f_min > 1e-9:
+                    bearing, half = math.atan2(lc, fc), math.asin(min(radius / math.hypot(fc, lc), 1.0))
+                    slopes = (math.tan(bearing - half), math.tan(bearing + half))
+            if f_max <= 0:
+                continue
+            # Rows whose window can meet depths in [f_min, f_max] / m (loosely: the pixels decide exactly).
+            near_z = max(f_min, 0.0) / m * (1 - 1e-6) - 1e-6
+            far_z = np.minimum(f_max / m * (1 + 1e-6) + 1e-6, max_range)
+            rows = np.flatnonzero(valid[row] & (lo[row] <= far_z) & (hi[row] >= near_z))
+            if not len(rows):
+                continue
+            r0, r1 = int(rows[0]), int(rows[-1]) + 1
+            c0, c1 = 0, width
+            if slopes is not None:
+                mb = m[r0:r1]
+                a_lo = min(-slopes[1] * float(mb.min()), -slopes[1] * float(mb.max()))
+                a_hi = max(-slopes[0] * float(mb.min()), -slopes[0] * float(mb.max()))
+                c0 = max(int(np.searchsorted(cam.a, a_lo - 1e-6)) - 1, 0)
+                c1 = min(int(np.searchsorted(cam.a, a_hi + 1e-6, side="right")) + 1, width)
+                if c0 >= c1:
+                    continue
+            mr, ab = m[r0:r1, None], cam.a[None, c0:c1]
+            d = np.empty((2, r1 - r0, c1 - c0))
+            np.multiply(ab, s, out=d[0])
+            d[0] += mr * c
+            np.multiply(ab, -c, out=d[1])
+            d[1] += mr * s
+            d = d.reshape(2, -1)
+            if is_prism:
+                s_in, s_out = _edge_intervals(prisms._subset(np.arange(len(prisms)) == i), ox, oy, d)
+            else:
+                s_in, s_out = _ellipse_intervals(ox, oy, d, parts.take(np.array([i])))
+            np.maximum(s_in, 0.0, out=s_in)
+            np.minimum(s_out, max_range, out=s_out)
+            hit = s_in <= s_out
+            near = np.where(hit, s_in, np.inf).astype(np.float32).reshape(r1 - r0, c1 - c0)
+            far = np.where(hit, s_out, -np.inf).astype(np.float32).reshape(r1 - r0, c1 - c0)
+            np.maximum(near, lo[row, r0:r1, None], out=near)
+            np.minimum(far, hi[row, r0:r1, None], out=far)
+            ok = near <= far
+            np.divide(near, ok, out=near)
+            block = depth[r0:r1, c0:c1]
+            np.fmin(block, near, out=block)
+            if marks_wanted and not is_prism and parts.material[i]:
+                pix = (np.arange(r0, r1)[:, None] * width + np.arange(c0, c1)).reshape(-1)
+                marked.append((pix, near.reshape(-1), np.full(len(pix), parts.material[i], dtype=np.int8)))
+    return depth, _winners(flat, marked) if marked else {}

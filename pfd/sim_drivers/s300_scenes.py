@@ -129,7 +129,7 @@ def person_scene(
     beams = _beams(len(S300_ANGLES))
 
     def scene(scan_number: int, t: float) -> NDArray[np.uint16]:
-        person = raycast.Cylinders(np.array([path(t)], dtype=float), radii, bottom, top)
+        person = raycast.Ellipses.circles(np.array([path(t)], dtype=float), radii, bottom, top)
         return words_from_ranges(_cast(raycast.Scene(prisms, person), (0.0, 0.0), beams))
 
     return scene

@@ -4,7 +4,10 @@ Ground truth (robot pose, pan angle, people) lives here next to what the robot's
 (drifting odometry, noisy scans and depth frames), so an evaluation can compare the two. Everything is
 deterministic for a seed; each noise source draws from its own stream so that, for example, rendering at a
 different stride does not change the odometry. The people walk their seeded gaits (wandering off their
-marked paths and swaying as the course says), drawn from a stream of their own, one per walker.
+marked paths and swaying as the course says), drawn from a stream of their own, one per walker; the people
+standing still stand where the course puts them. Everyone is built of parts (:mod:`pfd.sim_drivers.people`)
+that face the way they walk and swing their legs and arms with their gait; the robot touches a person when
+its footprint meets their legs, torso or hanging arms.
 """
 
 from __future__ import annotations
@@ -13,13 +16,18 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
 from pfd.config import PfdConfig
 from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry
 from pfd.geometry import FloatArray, Pose2D
-from pfd.sim_drivers.course import Course, Gait
+from pfd.sim_drivers.course import Course, Gait, Walker
+from pfd.sim_drivers.people import PARTS, Crowd, footprint_radius
 from pfd.sim_drivers.raycast import (
-    PERSON_BODY_RADIUS,
+    DARK_CLOTHING_DROPOUT,
+    FLYING_PIXELS,
+    HAIR_DROPOUT,
+    Ellipses,
     Prisms,
     Scene,
     cast_scan,
@@ -78,6 +86,25 @@ def _arc(x: float, y: float, theta: float, v: float, omega: float, dt: float) ->
     return x + r * (math.sin(theta + dth) - math.sin(theta)), y - r * (math.cos(theta + dth) - math.cos(theta)), theta + dth
 
 
+def rectangle_meets_ellipses(corners: FloatArray, e: Ellipses) -> NDArray[np.bool_]:
+    """Whether a convex quadrilateral (4, 2), corners in order, overlaps the interior of each ellipse footprint.
+
+    In an ellipse's frame scaled to the unit circle the quadrilateral is a parallelogram: they overlap iff it
+    holds the origin or one of its edges passes closer than 1 to it.
+    """
+    px = corners[:, 0] - e.cx[:, None]  # (E, 4)
+    py = corners[:, 1] - e.cy[:, None]
+    ux, uy = e.ux[:, None], e.uy[:, None]
+    qx = (px * ux + py * uy) / e.a[:, None]
+    qy = (py * ux - px * uy) / e.b[:, None]
+    ex, ey = np.roll(qx, -1, axis=1) - qx, np.roll(qy, -1, axis=1) - qy
+    cross = qx * ey - qy * ex
+    inside = np.all(cross > 0, axis=1) | np.all(cross < 0, axis=1)
+    t = np.clip(-(qx * ex + qy * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+    gap = (qx + t * ex) ** 2 + (qy + t * ey) ** 2
+    return inside | (gap.min(axis=1) < 1.0)
+
+
 def static_prisms(course: Course) -> Prisms:
     """The course's obstacles and wall segments as prisms standing on the floor."""
     parts = course.footprints()
@@ -87,9 +114,22 @@ def static_prisms(course: Course) -> Prisms:
 class World:
     """A course with its people moving, a commanded differential-drive robot and its sensors."""
 
-    def __init__(self, course: Course, cfg: PfdConfig, seed: int, t0: float = 0.0) -> None:
-        """``t0`` is the world's start time on the clock its readings are stamped with (the course starts there)."""
+    def __init__(
+        self,
+        course: Course,
+        cfg: PfdConfig,
+        seed: int,
+        t0: float = 0.0,
+        *,
+        flying_pixels: float = FLYING_PIXELS,
+        hair_dropout: float = HAIR_DROPOUT,
+        clothing_dropout: float = DARK_CLOTHING_DROPOUT,
+    ) -> None:
+        """``t0`` is the world's start time on the clock its readings are stamped with (the course starts there).
+        The depth frames have the Kinect v2's artefacts (see :func:`~pfd.sim_drivers.raycast.render_depth`) in
+        these amounts, besides the configured noise and dropout."""
         self.course = course
+        self._artefacts = {"flying_pixels": flying_pixels, "hair_dropout": hair_dropout, "clothing_dropout": clothing_dropout}
         self.cfg = cfg
         odom_seed, laser_seed, depth_seed, walk_seed = np.random.SeedSequence(seed).spawn(4)
         self._odom_rng = np.random.default_rng(odom_seed)
@@ -126,12 +166,22 @@ class World:
         self._clear_budget2 = -1.0  # squared distance the robot may move before the clearances are recomputed
         self._near: list[int] = []  # prisms close enough to be tested every step
         self._step_count = 0
+        people = course.people
+        self._crowd = Crowd.of(
+            [p.height for p in people], [p.arms_out for p in people], [p.dark_hair for p in people], [p.dark_clothes for p in people]
+        )
+        self._standing_xy = [(float(p.position[0]), float(p.position[1])) for p in course.standing]
+        self._standing_pose = [(x, y, float(p.heading), 0.0, 0.0) for (x, y), p in zip(self._standing_xy, course.standing)]
+        # Squared distance from the robot's centre within which a person's parts may touch its footprint.
+        self._reach2 = [
+            (self._robot_radius + footprint_radius(p.height, walking=isinstance(p, Walker)) + _SEPARATION_EPS) ** 2 for p in people
+        ]
         self._people_xy = self._walker_positions()
         self._people_at = -1  # step count at which self._people_array and self._scene_now were made
         self._people_array = np.zeros((0, 2))
         self._scene_now = self._scene
         self._touching_static: frozenset[int] = frozenset()
-        self._touching_people: tuple[bool, ...] = (False,) * len(self._gaits)
+        self._touching_people: tuple[bool, ...] = (False,) * len(people)
         self._collisions = 0
         self._scan_seq = self._frame_seq = 0
 
@@ -226,13 +276,16 @@ class World:
         self._pan = angle
 
     def _walker_positions(self) -> list[tuple[float, float]]:
-        return [g.position_xy(self._t - self._t0) for g in self._gaits]
+        """Everyone's position now: the walkers' (the target person first), then the people standing still."""
+        return [g.position_xy(self._t - self._t0) for g in self._gaits] + self._standing_xy
 
     def _people_now(self) -> FloatArray:
         """Everyone's position now, (N, 2), the target person first (shared: do not modify)."""
         if self._people_at != self._step_count:
+            t = self._t - self._t0
+            poses = np.array([g.pose(t) for g in self._gaits] + self._standing_pose).reshape(-1, 5)
             self._people_array = np.array(self._people_xy).reshape(-1, 2)
-            self._scene_now = self._scene.with_people(self._people_array)
+            self._scene_now = Scene(self._scene.prisms, self._crowd.parts(*poses.T))
             self._people_at = self._step_count
         return self._people_array
 
@@ -285,16 +338,16 @@ class World:
                 idx = np.array(unclear)
                 touching = frozenset(idx[self._footprint_overlaps(pose, idx)].tolist())
 
-        r = self.cfg.robot
-        reach = self._robot_radius + PERSON_BODY_RADIUS + _SEPARATION_EPS
-        if any((px - x) ** 2 + (py - y) ** 2 <= reach * reach for px, py in self._people_xy):
+        near = [i for i, ((px, py), reach2) in enumerate(zip(self._people_xy, self._reach2)) if (px - x) ** 2 + (py - y) ** 2 <= reach2]
+        people = (False,) * len(self._people_xy)
+        if near:
             pose = self.robot_pose if pose is None else pose
-            rel = pose.inverse_apply(np.array(self._people_xy))
-            ddx = np.maximum(np.maximum(-r.rear - rel[:, 0], rel[:, 0] - r.front), 0.0)
-            ddy = np.maximum(np.abs(rel[:, 1]) - r.width / 2, 0.0)
-            people = tuple((ddx * ddx + ddy * ddy < PERSON_BODY_RADIUS**2).tolist())
-        else:
-            people = (False,) * len(self._people_xy)
+            self._people_now()
+            idx = (np.array(near)[:, None] * PARTS + np.arange(PARTS)).reshape(-1)
+            idx = idx[self._crowd.footprint[idx]]
+            hits = rectangle_meets_ellipses(pose.apply(self._corners), self._scene_now.parts.take(idx))
+            touched = set((idx[hits] // PARTS).tolist())
+            people = tuple(i in touched for i in range(len(people)))
         if touching or people != self._touching_people or self._touching_static:
             new_people = sum(1 for now, before in zip(people, self._touching_people) if now and not before)
             self._collisions += len(touching - self._touching_static) + new_people
@@ -377,7 +430,7 @@ class World:
         return np.array(self._people_xy[0])
 
     def people_positions(self) -> FloatArray:
-        """Where everyone stands now, (N, 2), the target person first."""
+        """Where everyone stands now, (N, 2): the walkers (the target person first), then the people standing still."""
         return self._people_now().copy()
 
     @property
@@ -401,8 +454,13 @@ class World:
         """Dead-reckoned pose (drifting with a per-run bias and white noise) and the measured twist."""
         return Odometry(self._t, Pose2D(*self._odom), self._odom_v, self._odom_omega)
 
+    @property
+    def crowd(self) -> Crowd:
+        """Everyone's statures, poses and materials, in the order of :meth:`people_positions`."""
+        return self._crowd
+
     def scene(self) -> Scene:
-        """What the sensors can see now: the static prisms and everyone standing where they are."""
+        """What the sensors can see now: the static prisms and everyone's parts where they are."""
         self._people_now()
         return self._scene_now
 
@@ -420,7 +478,7 @@ class World:
         return LaserScan(self._t, S300_ANGLES, ranges, S300_RANGE_MAX, self._scan_seq)
 
     def depth_frame(self, stride: int = 1) -> DepthFrame:
-        """A Kinect v2 depth frame now, every ``stride``-th pixel."""
+        """A Kinect v2 depth frame now, every ``stride``-th pixel, from the camera pitched as configured."""
         s = self.cfg.sim
         depth = render_depth(
             self.camera_pose,
@@ -431,6 +489,8 @@ class World:
             self._depth_rng,
             depth_noise_m=s.depth_noise_m,
             dropout=s.depth_dropout,
+            tilt=self.cfg.robot.camera_tilt,
+            **self._artefacts,
         )
         depth.setflags(write=False)
         self._frame_seq += 1

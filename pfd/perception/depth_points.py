@@ -1,0 +1,175 @@
+"""A depth image as points: back-projection of every stride-th pixel, without the pixels at depth edges.
+
+At a depth edge a time-of-flight camera reports "flying" pixels, mixtures of the near and the far surface
+(libfreenect2 filters only part of them), and a structured-light camera smears its edges: either way a
+trail of points fills the gap between a person and the wall behind them and joins the two on the floor
+grid. Every pixel whose depth jumps from its neighbours' by more than ``EDGE_JUMP`` of its own depth is
+dropped when it is so from both its neighbours along a row or a column: a point floating in the gap,
+not on the silhouette of either surface.
+Pure and cached per camera model: the back-projection factors are computed once per intrinsics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pfd.drivers.interfaces import CameraIntrinsics, DepthFrame
+from pfd.perception.floor import Floor
+
+RANGE_CUT_JUMP = 0.15
+"""A pixel beyond the range limit within this depth (m) of its neighbour in range is the same surface."""
+
+EDGE_JUMP = 0.04
+"""A neighbour this much farther or nearer, relative to the pixel's depth per sensor pixel of stride,
+marks a depth edge (0.04: 8 cm at 1 m at stride 2; a floor 4 m away steps 7 cm a row at stride 2)."""
+
+
+@dataclass(frozen=True)
+class Rays:
+    """Back-projection factors of a subsampled image: optical x / z per column and y / z per row."""
+
+    x: NDArray[np.float32]
+    y: NDArray[np.float32]
+    focal_area: float  # fx * fy of the subsampled image: pixels per m^2 at 1 m
+
+
+_RAY_CACHE: dict[tuple[CameraIntrinsics, int, int, int], Rays] = {}
+_RAY_CACHE_SIZE = 16
+
+
+def strides(frame: DepthFrame, sensor_stride: int) -> tuple[int, int]:
+    """(step over the frame's pixels, total step over sensor pixels) for a stride given in sensor pixels."""
+    step = max(1, round(sensor_stride / frame.decimation))
+    return step, step * frame.decimation
+
+
+def rays(intrinsics: CameraIntrinsics, stride: int, rows: int, cols: int) -> Rays:
+    """The (cached, read-only) back-projection factors of the image subsampled by ``stride`` to rows x cols."""
+    key = (intrinsics, stride, rows, cols)
+    found = _RAY_CACHE.get(key)
+    if found is None:
+        intr = intrinsics.scaled(stride)
+        xf = ((np.arange(cols) + intr.pixel_offset - intr.cx) / intr.fx).astype(np.float32)
+        yf = ((np.arange(rows) + intr.pixel_offset - intr.cy) / intr.fy).astype(np.float32)
+        for a in (xf, yf):
+            a.flags.writeable = False
+        found = Rays(xf, yf, intr.fx * intr.fy)
+        if len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
+            _RAY_CACHE.clear()
+        _RAY_CACHE[key] = found
+    return found
+
+
+def subsample(frame: DepthFrame, stride: int) -> NDArray[np.float32]:
+    """Every stride-th pixel of the depth image as a contiguous float32 array (not to be written to)."""
+    return np.ascontiguousarray(np.asarray(frame.depth_m)[::stride, ::stride], dtype=np.float32)
+
+
+def flying_pixels(depth: NDArray[np.float32], jump: float) -> NDArray[np.bool_]:
+    """Pixels whose depth differs by more than ``jump`` times their own from both neighbours along a row or
+    along a column: points floating between a near and a far surface. The silhouette's own pixels have
+    a neighbour on their surface and are kept. Invalid pixels (NaN, inf) compare false."""
+    out = np.zeros(depth.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        limit = jump * depth
+        step = np.abs(np.diff(depth, axis=1))  # step[:, j] between columns j and j + 1
+        out[:, 1:-1] = (step[:, :-1] > limit[:, 1:-1]) & (step[:, 1:] > limit[:, 1:-1])
+        step = np.abs(np.diff(depth, axis=0))
+        out[1:-1] |= (step[:-1] > limit[1:-1]) & (step[1:] > limit[1:-1])
+    return out
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """The usable points of a subsampled depth image, in pixel (raster) order."""
+
+    pixels: NDArray[np.intp]  # flat indices into the subsampled image
+    x: NDArray[np.float32]  # optical frame (x right, y down, z forward)
+    y: NDArray[np.float32]
+    z: NDArray[np.float32]
+    shape: tuple[int, int]  # of the subsampled image
+    stride: int  # over the frame's pixels
+    sensor_stride: int  # over the sensor's pixels
+    rays: Rays
+    sides: tuple[int, int]  # first and last column holding any depth: the view's true side edges
+    bottom: int  # last row holding any depth: the view's true bottom edge
+    range_cut: NDArray[np.bool_] | None = None  # per point: next to the same surface beyond max_range (None: nowhere)
+
+    @property
+    def row(self) -> NDArray[np.intp]:
+        return self.pixels // self.shape[1]
+
+    @property
+    def column(self) -> NDArray[np.intp]:
+        return self.pixels % self.shape[1]
+
+    def xyz(self, index: NDArray[np.intp] | slice = slice(None)) -> NDArray[np.float32]:
+        """(N, 3) points (those at ``index``)."""
+        return np.column_stack([self.x[index], self.y[index], self.z[index]])
+
+    def height(self, floor: Floor) -> NDArray[np.float32]:
+        """Each point's height above ``floor``."""
+        ux, uy, uz = (np.float32(v) for v in floor.up)
+        return np.float32(floor.height) + ux * self.x + uy * self.y + uz * self.z
+
+    def on_floor(self, floor: Floor, index: NDArray[np.intp] | slice = slice(None)) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """The forward and left coordinates on ``floor`` (REP-103) of the points (those at ``index``)."""
+        forward, left, _ = (a.astype(np.float32) for a in floor.axes())
+        x, y, z = self.x[index], self.y[index], self.z[index]
+        return forward[0] * x + forward[1] * y + forward[2] * z, left[0] * x + left[1] * y + left[2] * z
+
+
+def cloud(frame: DepthFrame, sensor_stride: int, max_range: float, min_range: float = 0.0) -> Cloud:
+    """The valid, non-edge pixels of every ``sensor_stride``-th sensor pixel within [min_range, max_range]."""
+    stride, total = strides(frame, sensor_stride)
+    depth = subsample(frame, stride)
+    rows, cols = depth.shape
+    r = rays(frame.intrinsics, stride, rows, cols)
+    with np.errstate(invalid="ignore"):
+        valid = (depth > min_range) & (depth <= max_range)
+    any_depth = np.flatnonzero(valid.any(axis=0))
+    sides = (int(any_depth[0]), int(any_depth[-1])) if len(any_depth) else (0, cols - 1)
+    rows_with_depth = np.flatnonzero(valid.any(axis=1))
+    bottom = int(rows_with_depth[-1]) if len(rows_with_depth) else rows - 1
+    usable = valid & ~flying_pixels(depth, EDGE_JUMP * total)
+    flat = np.flatnonzero(usable)
+    z = depth.ravel()[flat]
+    x = r.x[flat % cols] * z
+    y = r.y[flat // cols] * z
+    cut = _range_cut(depth, max_range)
+    return Cloud(flat, x, y, z, (rows, cols), stride, total, r, sides, bottom, None if cut is None else cut.ravel()[flat])
+
+
+def _range_cut(depth: NDArray[np.float32], max_range: float) -> NDArray[np.bool_] | None:
+    """Pixels within range next to (4-neighbour) a pixel of the same surface just beyond it: a wall or a
+    curtain running out of range there, whose shape in range is a cut, not its own (None: no such pixel,
+    as in a camera that reports nothing beyond the range limit)."""
+    with np.errstate(invalid="ignore"):
+        beyond = (depth > max_range) & (depth <= max_range + RANGE_CUT_JUMP)
+    if not beyond.any():
+        return None
+    cut = np.zeros(depth.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        near = depth >= max_range - RANGE_CUT_JUMP
+        for a, b, out in (
+            (depth[:, 1:], depth[:, :-1], cut[:, 1:]),
+            (depth[:, :-1], depth[:, 1:], cut[:, :-1]),
+            (depth[1:], depth[:-1], cut[1:]),
+            (depth[:-1], depth[1:], cut[:-1]),
+        ):
+            out |= (b > max_range) & (np.abs(a - b) <= RANGE_CUT_JUMP)
+    return cut & near
+
+
+def image_box(pixels: np.ndarray, shape: tuple[int, int], stride: int, full: tuple[int, ...]) -> tuple[int, int, int, int]:
+    """Half-open full-resolution box (row0, col0, row1, col1) around flat pixel indices of a subsampled image."""
+    r, c = np.divmod(pixels, shape[1])
+    return (
+        int(r.min()) * stride,
+        int(c.min()) * stride,
+        min(int(r.max()) * stride + stride, full[0]),
+        min(int(c.max()) * stride + stride, full[1]),
+    )
