@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from pfd.allocator import keep_arrays_in_heap
 from pfd.config import PfdConfig
 from pfd.evaluation.detection_rates import groups, single_person
 from pfd.evaluation.detection_scores import score_frame, total
@@ -38,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer simulated cases")
     args = p.parse_args(argv)
+    keep_arrays_in_heap()  # as every pfd command does
     cfg = PfdConfig()
     n = 200 if args.quick else 1000
     t0 = time.perf_counter()

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pfd.allocator import keep_arrays_in_heap
 from pfd.config import PfdConfig, load_config, with_overrides
 from pfd.daemon.loop import read_inputs
 from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame
@@ -144,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="fewer ticks and trials")
     p.add_argument("--course", default="slalom")
     args = p.parse_args(argv)
+    keep_arrays_in_heap()  # as every pfd command does
     cfg = load_config(None)
     print(f"pfd benchmarks, Python {sys.version.split()[0]}, numpy {np.__version__}")
     bench_memory(cfg, args.course, 2 if args.quick else 10)

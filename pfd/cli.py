@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from pfd import __version__
+from pfd.allocator import keep_arrays_in_heap
 from pfd.config import PfdConfig, load_config, render_toml, with_overrides
 from pfd.errors import ConfigError, DataFormatError, PfdError
 from pfd.log import configure_logging
@@ -577,6 +578,7 @@ COMMANDS = {"config": cmd_config, "run": cmd_run, "replay": cmd_replay, "status"
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging(args.log_level, json=args.log_json)
+    keep_arrays_in_heap()
     try:
         return COMMANDS[args.command](args)
     except (ConfigError, DataFormatError) as exc:

@@ -76,6 +76,11 @@ class TickOutputs:
     detections_fk: FloatArray | None = None  # (N, 2) people seen in the frame processed this tick, in its Fk
 
 
+FLOOR_SEARCH_EVERY_S = 1.0
+"""Between frames the floor is refined from the last one; a full search runs at least this often (s of
+frame time), and whenever the refined floor is lost."""
+
+
 def _laser_pose(cfg: PfdConfig) -> Pose2D:
     return Pose2D(float(cfg.robot.laser_x), float(cfg.robot.laser_y), 0.0)
 
@@ -111,6 +116,8 @@ class FollowPipeline:
         self._laser_pose = _laser_pose(cfg)
         self._floor_prior = Floor.from_mount(float(cfg.robot.camera_height), cfg.robot.camera_tilt)
         self._carried = False  # the frame's target came from the points where it stood, not a full detection
+        self._floor: Floor | None = None  # the floor fitted to the last frame
+        self._floor_searched = float("-inf")  # frame time of the last full search for the floor
         self._last_full_t = float("-inf")
 
     def stop_reason(self, inp: TickInputs) -> str:
@@ -180,7 +187,11 @@ class FollowPipeline:
 
     def _detect(self, frame: DepthFrame, expected: tuple[float, float] | None) -> FloatArray:
         """The full-body detector, and the body at the target's expected place when it finds nobody there."""
-        found = detect(frame, self._floor_prior, self.cfg.detector, near=expected)
+        hint = self._floor if frame.t - self._floor_searched < FLOOR_SEARCH_EVERY_S else None
+        found = detect(frame, self._floor_prior, self.cfg.detector, near=expected, floor_hint=hint)
+        self._floor = found.floor if found.floor.fitted else None
+        if hint is None or self._floor is None:
+            self._floor_searched = frame.t
         people = [p.centre for p in found.people]
         if found.near is not None:
             people.append(found.near)

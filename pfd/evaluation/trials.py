@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from pfd.allocator import keep_arrays_in_heap
 from pfd.config import PfdConfig
 from pfd.daemon.loop import ControlLoop, Devices
 from pfd.evaluation.metrics import (
@@ -236,7 +237,7 @@ def run_trials(
             if on_result:
                 on_result(results[-1])
         return results
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, initializer=keep_arrays_in_heap) as pool:
         for r in pool.map(_run_one, args):
             results.append(r)
             if on_result:

@@ -171,7 +171,9 @@ class Detections:
     near: tuple[float, float] | None = None
 
 
-def detect(frame: DepthFrame, prior: Floor, cfg: DetectorConfig, near: tuple[float, float] | None = None) -> Detections:
+def detect(
+    frame: DepthFrame, prior: Floor, cfg: DetectorConfig, near: tuple[float, float] | None = None, floor_hint: Floor | None = None
+) -> Detections:
     """People in a depth frame, on the floor fitted to the frame.
 
     ``prior`` is the mount's floor (camera height and tilt), the bound of the fit and the floor used when
@@ -182,11 +184,14 @@ def detect(frame: DepthFrame, prior: Floor, cfg: DetectorConfig, near: tuple[flo
     NEAR_RADIUS of it, the points standing there (a body of BODY_MIN_HEIGHT or more, within NEAR_RADIUS)
     are reported as :attr:`Detections.near`, the axis behind their middle: a person bending, sitting or
     too close for the head to be in view is not a person to the full-body tests, but is still there.
+
+    ``floor_hint`` is the floor fitted to the previous frame of the same camera: the fit starts from it
+    instead of searching (see :func:`pfd.perception.floor.fit_floor`).
     """
     points = cloud(frame, cfg.stride, cfg.max_range)
     if len(points.z) == 0:
         return Detections([], prior)
-    floor = fit_floor(points.xyz(spread(len(points.z), REFINE_SIZE)), prior, cfg) if cfg.floor_fit else prior
+    floor = fit_floor(points.xyz(spread(len(points.z), REFINE_SIZE)), prior, cfg, floor_hint) if cfg.floor_fit else prior
     rejected: list[Rejection] = []
     people = _people(points, floor, cfg, np.shape(frame.depth_m), rejected)
     body = None

@@ -153,7 +153,7 @@ def _vote(
     return d, votes - BELOW_WEIGHT * below, votes
 
 
-def fit_floor(points: NDArray[np.floating], prior: Floor, cfg: DetectorConfig) -> Floor:
+def fit_floor(points: NDArray[np.floating], prior: Floor, cfg: DetectorConfig, start: Floor | None = None) -> Floor:
     """The floor of a frame from its valid points ``points`` (N, 3, optical frame; REFINE_SIZE of them
     taken with :func:`spread` are enough), or ``prior`` when the floor is not in view well enough to fit.
 
@@ -161,10 +161,18 @@ def fit_floor(points: NDArray[np.floating], prior: Floor, cfg: DetectorConfig) -
     point gives the camera's height above it, floor points pile up in one height bin, and the winner is
     the bin with the most points less ``BELOW_WEIGHT`` times the points below it. Least squares on the
     points near the winner then frees all three angles (roll included).
+
+    ``start`` (the floor fitted to the previous frame of the same camera) skips the vote: the least squares
+    start from it, and the result is kept if it is still a floor (enough points on it, few below it, within
+    the prior's bounds); otherwise the full search runs.
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(pts) < MIN_FLOOR_POINTS:
         return prior
+    if start is not None and start.fitted:
+        refined = _refine(pts, np.array(start.up), start.height, prior, cfg, check_below=True)
+        if refined is not None:
+            return refined
     max_tilt = math.radians(cfg.floor_max_tilt_error_deg)
     max_dh = float(cfg.floor_max_height_error)
     sample = pts[spread(len(pts), SAMPLE_SIZE)]
@@ -189,29 +197,39 @@ def fit_floor(points: NDArray[np.floating], prior: Floor, cfg: DetectorConfig) -
     dt = float(d[t_best])
     up = math.cos(dt) * up0 - math.sin(dt) * forward
     h = lo + (b_best + 0.5) * HEIGHT_BIN
-    x, y, z = (np.ascontiguousarray(pts[:, i]) for i in range(3))
-    tol = _tolerance(z)
+    refined = _refine(pts, up, h, prior, cfg, check_below=False)
+    return prior if refined is None else refined
+
+
+def _refine(pts: NDArray[np.float64], up: NDArray[np.float64], h: float, prior: Floor, cfg: DetectorConfig, check_below: bool) -> Floor | None:
+    """Weighted least squares from the plane (up, h), all angles free; None if the result is no floor
+    within the prior's bounds (or, with ``check_below``, has too many points below it)."""
+    up0 = np.array(prior.up)
+    max_tilt = math.radians(cfg.floor_max_tilt_error_deg)
+    p = np.ascontiguousarray(pts.T)  # (3, N): x, y, z rows
+    tol = _tolerance(p[2])
     weight = 1.0 / (tol * tol)  # each point as sure as its depth: far points, noisier, count less
-    coords = (x, y, z)
-    for widen in REFINE_BANDS:  # weighted least squares on the points near the plane, all angles free
-        near = np.abs(h + up[0] * x + up[1] * y + up[2] * z) <= widen * tol
+    for widen in REFINE_BANDS[-1:] if check_below else REFINE_BANDS:  # a start from the last frame is close
+        above = h + up @ p
+        near = np.abs(above) <= widen * tol
         count = int(np.count_nonzero(near))
-        if count < MIN_FLOOR_POINTS:
-            return prior
+        if count < max(MIN_FLOOR_POINTS, MIN_FLOOR_FRACTION * len(pts)):
+            return None
+        if check_below and BELOW_WEIGHT * np.count_nonzero(above < -3.0 * tol) > count / 2:
+            return None  # a table top or a step: the floor is below it
         w = weight * near
         total = float(w.sum())
-        wc = [w * c for c in coords]
-        centre = np.array([float(a.sum()) for a in wc]) / total
-        second = np.array([[float(wc[i] @ coords[j]) for j in range(3)] for i in range(3)]) / total
+        centre = (p @ w) / total
+        second = ((p * w) @ p.T) / total
         _, vecs = np.linalg.eigh(second - np.outer(centre, centre))
         up = vecs[:, 0] * np.sign(vecs[:, 0] @ up0)
         h = -float(up @ centre)
-    if float(up @ up0) < math.cos(max_tilt) or abs(h - prior.height) > max_dh or h <= 0:
-        return prior
+    if float(up @ up0) < math.cos(max_tilt) or abs(h - prior.height) > cfg.floor_max_height_error or h <= 0:
+        return None
     fitted = Floor((float(up[0]), float(up[1]), float(up[2])), h, True, count)
     fwd, left, _ = fitted.axes()
-    along = (fwd[0] * x + fwd[1] * y + fwd[2] * z)[near]
-    across = (left[0] * x + left[1] * y + left[2] * z)[near]
+    along = (fwd @ p)[near]
+    across = (left @ p)[near]
     if np.ptp(along) < MIN_FLOOR_SPAN or np.ptp(across) < MIN_FLOOR_SPAN:
-        return prior
+        return None
     return fitted
