@@ -32,7 +32,7 @@ from pfd.drivers.interfaces import DepthFrame
 from pfd.geometry import FloatArray
 from pfd.perception.depth_points import Cloud, cloud, image_box
 from pfd.perception.floor import REFINE_SIZE, Floor, fit_floor, spread
-from pfd.perception.person_shape import HEAD_BAND, UpperBody, judge
+from pfd.perception.person_shape import HEAD_BAND, UpperBody, judge, order_statistic
 
 HEAD_SEPARATION = 0.3
 """Two heads of one cluster are at least this far apart on the floor (m)."""
@@ -211,7 +211,7 @@ def _body_near(points: Cloud, floor: Floor, near: tuple[float, float], cfg: Dete
     h = height[there]
     if float(h.max()) < BODY_MIN_HEIGHT:
         return None
-    x, y = float(np.median(forward[there])), float(np.median(left[there]))
+    x, y = order_statistic(forward[there], 0.5), order_statistic(left[there], 0.5)
     r = math.hypot(x, y)
     k = (r + BODY_HALF_DEPTH) / r if r > 0 else 1.0
     return x * k, y * k
@@ -416,7 +416,7 @@ def _person(
         return body
     cloud_index = kept.index[sel[head]]
     centroid = np.array([points.x[cloud_index].mean(), points.y[cloud_index].mean(), points.z[cloud_index].mean()], dtype=np.float64)
-    x, y = float(np.median(f)), float(np.median(l))
+    x, y = order_statistic(f, 0.5), order_statistic(l, 0.5)
     rng = max(float(np.linalg.norm(centroid)), 1e-3)
     expected = SCORE_AREA * points.rays.focal_area / rng**2
     fill = min(1.0, len(sel) / max(expected, 1.0))

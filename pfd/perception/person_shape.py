@@ -94,6 +94,13 @@ class UpperBody:
     shoulder_width: float
 
 
+def order_statistic(a: NDArray[np.floating], q: float) -> float:
+    """The value at fraction ``q`` of the sorted non-empty ``a`` (no interpolation): a median or a quantile
+    at one partition's cost, without numpy's checks for NaN, which the detector's points never hold."""
+    k = min(len(a) - 1, max(0, int(q * (len(a) - 1) + 0.5)))
+    return float(np.partition(a, k)[k])
+
+
 def _bins(a: NDArray[np.floating]) -> tuple[NDArray[np.intp], int]:
     """Occupied RUN_BIN bins of the non-empty ``a`` (bin indices, sorted) and the first bin's index."""
     b = np.floor(a / RUN_BIN).astype(np.intp)
@@ -117,7 +124,7 @@ def _head_run(a: NDArray[np.floating]) -> tuple[float, float, float]:
     counts, lo_bin = _bins(a)
     first, last, _ = max(_runs(counts), key=lambda r: r[2])
     inside = a[(a >= (first + lo_bin) * RUN_BIN) & (a < (last + lo_bin + 1) * RUN_BIN)]
-    return float(inside.min()), float(inside.max()), float(np.median(inside))
+    return float(inside.min()), float(inside.max()), order_statistic(inside, 0.5)
 
 
 def _run_around(a: NDArray[np.floating], centre: float) -> tuple[float, float]:
@@ -201,13 +208,14 @@ def _judge(
         filled = np.count_nonzero(np.bincount(((height[torso] - lo) / (hi - lo) * n_bins).astype(np.intp), minlength=n_bins))
         if filled < TORSO_FILL * n_bins:
             return f"torso in {filled} of {n_bins} height bins"
-        offset = float(np.median(lateral[torso])) - centre
+        offset = order_statistic(lateral[torso], 0.5) - centre
         if abs(offset) > MAX_HEAD_OFFSET:
             return f"top {abs(offset):.2f} m beside the torso: no head on it"
     legs = (height >= LEG_BAND[0] * top) & (height < LEG_BAND[1] * top)
     seen = height[legs]
     if seen_above <= LEG_BAND[0] * top and len(seen) >= LEG_MIN_POINTS and float(seen.max() - seen.min()) >= LEG_MIN_SPAN * (LEG_BAND[1] - LEG_BAND[0]) * top:
-        l_lo, l_hi = np.quantile(lateral[legs], (0.05, 0.95))
+        seen_legs = lateral[legs]
+        l_lo, l_hi = order_statistic(seen_legs, 0.05), order_statistic(seen_legs, 0.95)
         if l_hi - l_lo < MIN_LEG_WIDTH:
             return f"legs {l_hi - l_lo:.2f} m wide: a pole"
     band = (height >= 0.45 * top) & (height < TORSO_BAND[1] * top)
@@ -221,12 +229,15 @@ def _flatness(lateral: NDArray[np.floating], height: NDArray[np.floating], radia
     """RMS (m) of the strip means of the points' distances from their least-squares plane, None if too few."""
     if len(lateral) < FLAT_MIN_BINS * FLAT_MIN_POINTS or float(np.ptp(height)) < FLAT_MIN_SIZE:
         return None
-    a = np.column_stack([np.ones(len(lateral)), lateral, height]).astype(np.float64)
+    m = np.empty((3, len(lateral)))
+    m[0] = 1.0
+    m[1] = lateral
+    m[2] = height
     try:
-        coef = np.linalg.solve(a.T @ a, a.T @ radial.astype(np.float64))
+        coef = np.linalg.solve(m @ m.T, m @ radial.astype(np.float64))
     except np.linalg.LinAlgError:  # all points in one vertical line: no face at all
         return None
-    residual = radial - a @ coef
+    residual = radial - coef @ m
     strip = np.floor(lateral / FLAT_BIN).astype(np.intp)
     strip -= strip.min()
     counts = np.bincount(strip)
