@@ -23,7 +23,7 @@ from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame
 from pfd.evaluation.trials import build_bench, run_trial, run_trials
 from pfd.perception.detector import detect
 from pfd.perception.floor import Floor
-from pfd.pipeline import FollowPipeline, TickInputs
+from pfd.pipeline import FLOOR_SEARCH_EVERY_S, FollowPipeline, TickInputs
 from pfd.sim_drivers.course import load_course
 
 
@@ -83,7 +83,8 @@ def _rate(fn, frames: list[DepthFrame]) -> float:
 
 
 def bench_detector(cfg: PfdConfig, frames: list[DepthFrame], label: str, priors: list[Floor] | None = None) -> None:
-    """The whole detector (floor fit, clusters, heads, shape tests) against a bare back-projection."""
+    """The whole detector (floor fit, clusters, heads, shape tests) against a bare back-projection; for
+    frames of one camera in sequence (no ``priors``), also as the pipeline runs it."""
     mount = Floor.from_mount(float(cfg.robot.camera_height), cfg.robot.camera_tilt)
     pairs = list(zip(frames, priors or [mount] * len(frames)))
     it = iter(pairs * 3)
@@ -91,10 +92,23 @@ def bench_detector(cfg: PfdConfig, frames: list[DepthFrame], label: str, priors:
     fixed = with_overrides(cfg, detector={"floor_fit": False})
     it = iter(pairs * 3)
     no_fit = _rate(lambda _: detect(*next(it), fixed.detector), frames)
+    # As the pipeline runs it: each frame's floor refined from the previous frame's, a full search once a second.
+    state: dict[str, Floor | None] = {"hint": None}
+    it = iter(list(enumerate(pairs)) * 3)
+
+    def hinted(_: DepthFrame) -> None:
+        k, (frame, prior) = next(it)
+        hint = None if k % round(FLOOR_SEARCH_EVERY_S * cfg.loop.rate_hz) == 0 else state["hint"]
+        floor = detect(frame, prior, cfg.detector, floor_hint=hint).floor
+        state["hint"] = floor if floor.fitted else None
+
+    pipeline_rate = _rate(hinted, frames) if priors is None else None
     base = _rate(lambda f: _backproject(f, cfg.detector.stride), frames)
     print(f"detector, {label} at stride {cfg.detector.stride}: {det:.0f} frames/s, {1e3 / det:.2f} ms a frame "
-          f"({base / det:.2f}x the time of a bare back-projection at {base:.0f} frames/s; {no_fit:.0f} frames/s without the floor fit; "
-          f"target >= 300 frames/s; PCL's ground-based people detector: 36 ms a frame on a five-person 640x480 capture)")
+          f"({base / det:.2f}x the time of a bare back-projection at {base:.0f} frames/s); "
+          + ("" if pipeline_rate is None else f"{pipeline_rate:.0f} frames/s as the pipeline runs it (the floor refined from the last frame's); ")
+          + f"{no_fit:.0f} frames/s without the floor fit; "
+          "target >= 300 frames/s; PCL's ground-based people detector: 36 ms a frame on a five-person 640x480 capture")
 
 
 def real_frames() -> tuple[list[DepthFrame], list[Floor]]:
