@@ -372,6 +372,11 @@ def test_garbage_never_raises(depth: np.ndarray, stride: int, camera_height: flo
         assert cfg.min_person_height <= p.height <= cfg.max_person_height
     blob = nearest_blob(frame, cfg, BlobBox(min_points=1), tilt=tilt)
     assert blob is None or (math.isfinite(blob.x) and math.isfinite(blob.bearing))
+    # With a tracked target expected somewhere, and the last frame's floor as the start of the fit.
+    prior = Floor.from_mount(camera_height, tilt)
+    found = detect(frame, prior, cfg, near=(1.0, 0.2), floor_hint=Floor(prior.up, camera_height, True, 100))
+    assert found.near is None or all(math.isfinite(v) for v in found.near)
+    assert math.isfinite(found.floor.height) and abs(found.floor.height - camera_height) <= cfg.floor_max_height_error + 1e-9
 
 
 # --- The real capture ---------------------------------------------------------------------------------
