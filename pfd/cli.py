@@ -305,7 +305,9 @@ def cmd_detect(args: argparse.Namespace) -> int:
         height = _first(args.camera_height, capture.camera_height, cfg.robot.camera_height)
         prior_tilt = _first(tilt, capture.tilt, cfg.robot.camera_tilt)
         found = detect(frame, Floor.from_mount(height, prior_tilt), cfg.detector)
-        problem = _untrusted_frame(frame, found.floor.fitted or not cfg.detector.floor_fit, height, prior_tilt)
+        with np.errstate(invalid="ignore"):
+            valid = int(np.count_nonzero(np.isfinite(frame.depth_m) & (frame.depth_m > 0)))
+        problem = _untrusted_frame(valid, found.floor.fitted or not cfg.detector.floor_fit, height, prior_tilt)
         if problem:
             untrusted += 1
             print(f"pfd: error: {capture.name}: {problem}", file=sys.stderr)
@@ -314,7 +316,6 @@ def cmd_detect(args: argparse.Namespace) -> int:
         if capture.people is not None:
             score = score_frame([(p.x, p.y) for p in found.people], [(t.x, t.y) for t in capture.people])
             scores.append(score)
-        valid = int(np.isfinite(frame.depth_m).sum())
         size = [frame.intrinsics.width, frame.intrinsics.height]
         if args.json:
             doc = {
@@ -345,15 +346,11 @@ def cmd_detect(args: argparse.Namespace) -> int:
     return 2 if untrusted else 0
 
 
-def _untrusted_frame(frame: object, floor_known: bool, height: float, tilt: float) -> str:
+def _untrusted_frame(valid_pixels: int, floor_known: bool, height: float, tilt: float) -> str:
     """Why a frame's detections cannot be trusted (empty when they can): no depth at all, or no floor in
     view to measure heights on (the mount's prior was used instead, though the floor fit is on)."""
-    import numpy as np
-
-    depth = np.asarray(frame.depth_m)  # type: ignore[attr-defined]
-    with np.errstate(invalid="ignore"):
-        if not np.any(np.isfinite(depth) & (depth > 0)):
-            return "no valid depth in the frame (every pixel NaN, zero or negative): nothing to detect on"
+    if valid_pixels == 0:
+        return "no valid depth in the frame (every pixel NaN, zero or negative): nothing to detect on"
     if not floor_known:
         return f"no floor in view: heights were measured from the prior (camera {height:.2f} m up, tilt {math.degrees(tilt):+.1f} deg), not from the frame"
     return ""

@@ -16,6 +16,7 @@ import numpy as np
 
 from pfd.config import PfdConfig
 from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame
+from pfd.evaluation.detection_scores import score_frame
 from pfd.geometry import Pose2D
 from pfd.perception.detector import detect
 from pfd.perception.floor import Floor
@@ -71,15 +72,8 @@ def _head_in_view(cfg: PfdConfig, distance: float, height: float) -> bool:
 
 def _score(cfg: PfdConfig, frame: DepthFrame, truth: np.ndarray) -> tuple[int, int]:
     people = detect(frame, Floor.from_mount(cfg.robot.camera_height, cfg.robot.camera_tilt), cfg.detector).people
-    centres = np.array([p.centre for p in people]).reshape(-1, 2)
-    found, used = 0, set()
-    for t in truth:
-        d = np.hypot(*(centres - t).T) if len(centres) else np.zeros(0)
-        order = [int(k) for k in np.argsort(d) if d[k] <= MATCH_RADIUS and int(k) not in used]
-        if order:
-            used.add(order[0])
-            found += 1
-    return found, len(people) - len(used)
+    score = score_frame([p.centre for p in people], [tuple(t) for t in truth], MATCH_RADIUS)
+    return score.found, score.false
 
 
 def single_person(cfg: PfdConfig, cases: int, seed: int = 0, ranges: tuple[float, float] = (0.8, 4.5)) -> Rate:

@@ -337,7 +337,7 @@ def _judge_heads(
     cell = cfg.cell
     f, l, h = kept.forward[members], kept.left[members], kept.height[members]
     axes = np.array([[kept.origin[0] + (i + corner[0] + 0.5) * cell, kept.origin[1] + (j + corner[1] + 0.5) * cell] for i, j in heads])
-    tops = np.array([float(h.max()) for _ in heads])  # refined per head below
+    tops = np.full(len(heads), float(h.max()))  # refined per head below
     body_radius = cfg.max_person_width / 2
     alive = list(range(len(heads)))
     found: dict[int, PersonDetection] = {}

@@ -102,7 +102,7 @@ def order_statistic(a: NDArray[np.floating], q: float) -> float:
 
 
 def _bins(a: NDArray[np.floating]) -> tuple[NDArray[np.intp], int]:
-    """Occupied RUN_BIN bins of the non-empty ``a`` (bin indices, sorted) and the first bin's index."""
+    """Points of the non-empty ``a`` per RUN_BIN bin, from the lowest bin, and that bin's index."""
     b = np.floor(a / RUN_BIN).astype(np.intp)
     lo_bin = int(b.min())
     counts = np.bincount(b - lo_bin)
