@@ -100,6 +100,11 @@ class SafetyConfig(Section):
     stop_distance: float = _float(0.3, "stop at this distance from an obstacle (m)", gt=0, le=3)
     slow_distance: float = _float(1.0, "start slowing at this distance (m)", gt=0, le=10)
     corridor_margin: float = _float(0.05, "lateral margin added to the footprint when looking ahead (m)", ge=0, le=1)
+    min_returns_ahead: float = _float(
+        0.3, "a scan with a smaller share of valid returns among its beams ahead is blind (covered, dazzled, nothing in range): the base stops",
+        ge=0, le=1,
+    )
+    ahead_deg: float = _float(60.0, "beams within this angle of the scanner's forward axis are the ones ahead (deg)", gt=0, le=135)
 
 
 class TrackingConfig(Section):
@@ -119,6 +124,9 @@ class DetectorConfig(Section):
     """Depth-only person detector."""
 
     stride: int = Field(2, description="use every stride-th sensor pixel in each direction", ge=1, le=16)
+    min_valid_fraction: float = _float(
+        0.1, "a frame with a smaller share of pixels holding depth (covered, blinded) is not used: the camera counts as silent", ge=0, le=1
+    )
     cell: float = _float(0.06, "ground-plane grid cell (m)", gt=0.01, le=0.5)
     min_point_height: float = _float(0.15, "ignore points lower than this (floor) (m)", ge=0, le=1)
     max_point_height: float = _float(2.4, "ignore points higher than this (m)", gt=0.5, le=4)
@@ -230,8 +238,10 @@ class BiclopsConfig(Section):
     run_error_limit_deg: float = _float(10.0, "position error that stops an axis while running (deg)", gt=0, le=90)
     home_timeout_s: float = _float(30.0, "homing of one axis gives up after this long (s)", gt=0, le=300)
     command_horizon_s: float = _float(
-        0.0, "pan-rate moves aim this far ahead (s); 0 = at the soft limit, so a dead host leaves the axis there", ge=0, le=10
+        0.5, "pan-rate moves aim this far ahead (s), renewed every cycle: a frozen or dead host leaves the axis stopped this "
+        "long after its last command; 0 = aim at the soft limit, where a dead host leaves the axis", ge=0, le=10,
     )
+    park_timeout_s: float = _float(5.0, "stopping waits at most this long for the pan to reach its park angle (s)", gt=0, le=60)
     poll_hz: float = _float(50.0, "rate of the command and position-read cycle (Hz)", gt=1, le=500)
 
 
@@ -285,6 +295,9 @@ class KinectConfig(Section):
         "auto", description="libfreenect2 depth pipeline (auto skips OpenGL without a display)"
     )
     timeout_s: float = _float(0.5, "no frame for this long is a timeout (s)", gt=0, le=10)
+    mirrored: bool = Field(
+        True, description="the library delivers images mirrored left to right, as libfreenect2 does (its issue #172): flip them back"
+    )
     replay_path: str = Field("", description="replay: a folder of frames, PCD captures or a pfd recording")
     replay_rate_hz: float = _float(30.0, "replay: frames per second", gt=0, le=120)
     replay_loop: bool = Field(True, description="replay: start again after the last frame")

@@ -26,9 +26,10 @@ from pfd.config import PfdConfig
 from pfd.control.pan import PanController
 from pfd.control.path_follower import FollowerCommand, PathFollower
 from pfd.control.path_generation import PathGenerator
-from pfd.control.safety import SafetyResult, apply, speed_scale
+from pfd.control.safety import SafetyResult, apply, blind_reason, speed_scale
 from pfd.drivers.interfaces import BaseStatus, DepthFrame, LaserScan, Odometry, PanState
 from pfd.geometry import FloatArray, Pose2D, bearing, kinect_to_world, world_to_kinect
+from pfd.perception.depth_points import valid_share
 from pfd.perception.detector import detect
 from pfd.perception.floor import Floor
 from pfd.perception.tracker import PersonTracker, TrackState
@@ -74,6 +75,7 @@ class TickOutputs:
     localization: LocalizationEstimate | None = None  # adaptive mode: the filter's estimate this tick
     replanned: bool = False  # adaptive mode: new_path is a new plan that replaced the follower's buffer
     detections_fk: FloatArray | None = None  # (N, 2) people seen in the frame processed this tick, in its Fk
+    frame_untrusted: bool = False  # this tick's new frame held too little depth to be used (covered, blinded)
 
 
 FLOOR_SEARCH_EVERY_S = 1.0
@@ -85,9 +87,9 @@ def _laser_pose(cfg: PfdConfig) -> Pose2D:
     return Pose2D(float(cfg.robot.laser_x), float(cfg.robot.laser_y), 0.0)
 
 
-Detector = Callable[[DepthFrame, "tuple[float, float] | None"], FloatArray]
+Detector = Callable[[DepthFrame, "tuple[float, float] | None"], "FloatArray | None"]
 """People's ground positions (N, 2) in a frame's Fk, given where the tracked target is expected in it
-(None: no target, or carried for too long)."""
+(None: no target, or carried for too long); None when the frame cannot be trusted (too little depth)."""
 
 
 class FollowPipeline:
@@ -119,6 +121,9 @@ class FollowPipeline:
         self._floor: Floor | None = None  # the floor fitted to the last frame
         self._floor_searched = float("-inf")  # frame time of the last full search for the floor
         self._last_full_t = float("-inf")
+        self.untrusted_frames = 0
+        self._untrusted = False  # the frame of this tick was not used: too little depth
+        """New frames not used because they held too little depth (detector.min_valid_fraction)."""
 
     def stop_reason(self, inp: TickInputs) -> str:
         """Why the base must not move this tick (empty when it may)."""
@@ -133,6 +138,9 @@ class FollowPipeline:
             return f"laser scan stale (older than {loop.scan_stale_s:g} s)"
         if inp.scan.fault:
             return f"laser {inp.scan.fault}"
+        blind = blind_reason(inp.scan, self.cfg.safety)
+        if blind:
+            return blind
         if inp.base is not None and (inp.base.estop or not inp.base.enabled or inp.base.error):
             return "base " + ("e-stop" if inp.base.estop else inp.base.error or "disabled")
         return self.navigator.stop_reason() if self.navigator is not None else ""
@@ -154,7 +162,12 @@ class FollowPipeline:
         kinect_fm = self.cfg.robot.kinect_fm
         expected = self._expected_fk(frame.t, pan_angle, pose)
         self._carried = False
-        fk = np.asarray(self.detector(frame, expected), dtype=float).reshape(-1, 2)
+        seen = self.detector(frame, expected)
+        if seen is None:  # a frame that cannot be trusted: as if the camera had sent none
+            self._untrusted = True
+            self.untrusted_frames += 1
+            return -1, np.zeros((0, 2))
+        fk = np.asarray(seen, dtype=float).reshape(-1, 2)
         self._detections = fk
         f0 = kinect_to_world(fk, pan_angle, kinect_fm, pose) if len(fk) else np.zeros((0, 2))
         self._update_tracker(frame.t, f0, pose, pan_angle)
@@ -185,8 +198,13 @@ class FollowPipeline:
         fk = world_to_kinect(predicted, pan_angle, self.cfg.robot.kinect_fm, pose)
         return float(fk[0]), float(fk[1])
 
-    def _detect(self, frame: DepthFrame, expected: tuple[float, float] | None) -> FloatArray:
-        """The full-body detector, and the body at the target's expected place when it finds nobody there."""
+    def _detect(self, frame: DepthFrame, expected: tuple[float, float] | None) -> FloatArray | None:
+        """The full-body detector, and the body at the target's expected place when it finds nobody there;
+        None for a frame too empty to be used."""
+        # A frame that is mostly holes is a covered or blinded camera, not a view of an empty room: nobody
+        # is placed from it, nothing is carried on its few points, and the track times out as without frames.
+        if valid_share(frame, self.cfg.detector.stride) < self.cfg.detector.min_valid_fraction:
+            return None
         hint = self._floor if frame.t - self._floor_searched < FLOOR_SEARCH_EVERY_S else None
         found = detect(frame, self._floor_prior, self.cfg.detector, near=expected, floor_hint=hint)
         self._floor = found.floor if found.floor.fitted else None
@@ -243,11 +261,13 @@ class FollowPipeline:
         n_det, new = -1, np.zeros((0, 2))
         frame = inp.frame
         processed = False
+        self._untrusted = False
         if frame is not None and frame.sequence != self._last_frame_seq:
             self._last_frame_seq = frame.sequence
             if inp.t - frame.t <= self.cfg.loop.depth_stale_s:
                 n_det, new = self._process_frame(frame)
                 processed = n_det >= 0
+        untrusted = self._untrusted
         if not processed:
             self._notice_silent_camera(inp)
 
@@ -268,7 +288,7 @@ class FollowPipeline:
         if reason:
             return TickOutputs(
                 inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, None, processed, None, person, pose,
-                estimate, self._replanned, self._detections,
+                estimate, self._replanned, self._detections, untrusted,
             )  # fmt: skip
 
         assert inp.odometry is not None and inp.scan is not None  # guaranteed by stop_reason
@@ -277,7 +297,7 @@ class FollowPipeline:
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
         return TickOutputs(
             inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, cmd.gap, processed, cmd, person, pose,
-            estimate, self._replanned, self._detections,
+            estimate, self._replanned, self._detections, untrusted,
         )  # fmt: skip
 
 

@@ -146,7 +146,7 @@ def test_scans_with_no_valid_beam_stop_the_robot_until_good_ones_return(adaptive
     after = [o for t, o in outs.items() if 10.0 <= t < 12.0]
     assert max(o.v for o in before) > 0.2  # it was following
     assert all((o.v, o.omega) == (0.0, 0.0) and o.mode == "stopped" for o in blind)
-    assert all(o.stop_reason == "localization: no valid beam in the scan" for o in blind)
+    assert all(o.stop_reason.startswith("laser blind") for o in blind)  # caught before localization sees it
     assert max(o.v for o in after) > 0.2  # and follows again on good scans
     assert bench.world.collisions == 0
 

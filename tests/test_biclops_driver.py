@@ -9,6 +9,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from structlog.testing import capture_logs
 
 from pfd.config import PfdConfig, with_overrides
 from pfd.drivers.biclops import AxisUnits, Biclops, read_home_file, write_home_file
@@ -304,7 +305,7 @@ def test_homing_with_a_dead_sensor_fails_cleanly(tmp_path: Path, emulator, devic
 
 def test_pseudo_velocity_stops_at_the_soft_limit_and_sends_only_changes(tmp_path: Path, emulator, device) -> None:
     emu = emulator()
-    cfg = _cfg(tmp_path, pan={"limit_deg": 20.0})
+    cfg = _cfg(tmp_path, pan={"limit_deg": 20.0}, command_horizon_s=0.0)  # aim at the soft limit
     dev = _ready(device(cfg, emu.port), cfg)
     dev.set_velocity(math.radians(170), 0.0)
     before = dev.link.stats.transactions
@@ -524,6 +525,77 @@ def test_pan_unit_streams_state_follows_rate_and_stops_at_rest(tmp_path: Path, e
     assert not unit.device.is_open
     assert health["errors"] == {} and health["transactions"] > 50
     assert read_home_file(Path(cfg.biclops.home_file)) == {"pan": (0, 12000), "tilt": (0, 12000)}
+
+
+def _stored_unit(tmp_path: Path, emu: PtyBiclopsEmulator, **biclops: object) -> BiclopsPanUnit:
+    """A pan unit on the emulator, its zero loaded from a home file (no homing run)."""
+    cfg = _cfg(tmp_path, homing="stored", **biclops)
+    write_home_file(Path(cfg.biclops.home_file), {"pan": (0, 12000), "tilt": (0, 12000)})
+    return BiclopsPanUnit(cfg, port=emu.port)
+
+
+async def _slew_out(unit: BiclopsPanUnit, emu: PtyBiclopsEmulator) -> None:
+    """Start the unit and pan it at 120 deg/s until it is past 59 deg, still moving."""
+    await unit.start()
+    unit.command_rate(math.radians(120))
+    assert await asyncio.to_thread(_until, lambda: _angle(emu, 0) > math.radians(59), 3.0)
+
+
+def test_stop_after_park_waits_for_the_park_on_the_unit(tmp_path: Path, emulator) -> None:
+    """SIGTERM's sequence (rate 0, park, stop) at once, the pan far out: the unit ends at the park angle."""
+    emu = emulator()
+    unit = _stored_unit(tmp_path, emu)
+
+    async def scenario() -> None:
+        await _slew_out(unit, emu)
+        unit.command_rate(0.0)
+        unit.park()
+        await unit.stop()
+
+    with capture_logs() as logs:
+        asyncio.run(scenario())
+    assert abs(_angle(emu, 0)) < math.radians(1.0) and _rate(emu, 0) == 0.0
+    assert [e["event"] for e in logs if e["event"].startswith("biclops_park")] == ["biclops_parked"]
+
+
+def test_a_park_that_cannot_finish_is_logged_and_halted(tmp_path: Path, emulator) -> None:
+    emu = emulator()
+    unit = _stored_unit(tmp_path, emu, park_timeout_s=0.1)
+
+    async def scenario() -> None:
+        await _slew_out(unit, emu)
+        unit.park()
+        await unit.stop()
+
+    with capture_logs() as logs:
+        asyncio.run(scenario())
+    (warning,) = [e for e in logs if e["event"] == "biclops_park_incomplete"]
+    assert warning["timeout_s"] == 0.1 and "did not finish in time" in warning["error"]
+    assert _until(lambda: _rate(emu, 0) == 0.0) and _angle(emu, 0) > math.radians(30)  # halted on the way
+
+
+def test_a_frozen_host_leaves_the_pan_stopped_within_the_command_horizon(tmp_path: Path, emulator) -> None:
+    """The default horizon (0.5 s): the unit hears nothing more (a host stopped with SIGSTOP, a dead
+    adapter) and the axis stops where the last command aimed, half a second of travel on."""
+    assert PfdConfig().biclops.command_horizon_s == 0.5
+    emu = emulator()
+    unit = _stored_unit(tmp_path, emu)
+    rate = math.radians(100)
+
+    async def scenario() -> float:
+        await unit.start()
+        unit.command_rate(rate)
+        assert await asyncio.to_thread(_until, lambda: _angle(emu, 0) > math.radians(20), 3.0)
+        with emu.lock:
+            emu.core.silence(60.0)
+            frozen_at = emu.core.axis_angle(0)
+        assert await asyncio.to_thread(_until, lambda: _rate(emu, 0) == 0.0, 3.0)
+        await unit.stop()
+        return frozen_at
+
+    frozen_at = asyncio.run(scenario())
+    # Travel after the last command heard: at most 0.5 s at the rate (plus the slack of one poll cycle).
+    assert _angle(emu, 0) - frozen_at <= rate * (0.5 + 1.0 / PfdConfig().biclops.poll_hz) + math.radians(0.5)
 
 
 def test_pan_unit_recovers_from_lost_replies_and_rehomes_after_a_power_glitch(tmp_path: Path, emulator) -> None:

@@ -297,7 +297,9 @@ def test_streams_100_frames_in_order_copied_before_release() -> None:
     assert device.streams == (False, True) and device.closed and device.pipeline == "cl"  # no display: OpenCL
     assert fake.logger_level == fake.module.LoggerLevel.Warning
     intr = frames[0].intrinsics
-    assert (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, intr.pixel_offset) == (512, 424, 361.5, 362.0, 256.1, 207.9, 0.5)
+    # The device's parameters are for libfreenect2's mirrored image: the principal point comes back mirrored.
+    assert (intr.width, intr.height, intr.fx, intr.fy, intr.cy, intr.pixel_offset) == (512, 424, 361.5, 362.0, 207.9, 0.5)
+    assert intr.cx == pytest.approx(512 - 256.1)
     sequences = [f.sequence for f in frames]
     assert sequences == sorted(set(sequences))
     for f in frames:  # every frame still shows its own wall: nothing read the buffer after release

@@ -49,9 +49,20 @@ def test_same_inputs_same_outputs(cfg, short_course):
     assert max(o.v for o in a) > 0.3  # and it actually followed
 
 
-def _inputs(t=10.0, odom_t=10.0, scan_t=10.0, base=None):
-    scan = LaserScan(scan_t, np.linspace(-2.35, 2.35, 541), np.full(541, np.inf), 29.96)
+BEAMS = np.linspace(-2.35, 2.35, 541)
+
+
+def _inputs(t=10.0, odom_t=10.0, scan_t=10.0, base=None, ranges=None):
+    """Fresh readings at t; the laser sees the walls of a room 5 m across unless ``ranges`` says otherwise."""
+    ranges = np.full(541, 5.0) if ranges is None else ranges
+    scan = LaserScan(scan_t, BEAMS, ranges, 29.96)
     return TickInputs(t, Odometry(odom_t, Pose2D(), 0.0, 0.0), PanState(t, 0.0, 0.0), scan, None, base)
+
+
+def _beyond_range_ahead():
+    ranges = np.full(541, 5.0)
+    ranges[np.abs(BEAMS) <= np.radians(60)] = np.inf
+    return ranges
 
 
 @pytest.mark.parametrize(
@@ -65,6 +76,10 @@ def _inputs(t=10.0, odom_t=10.0, scan_t=10.0, base=None):
         (_inputs(base=BaseStatus(10.0, False, False)), "disabled"),
         (dataclasses.replace(_inputs(), scan=dataclasses.replace(_inputs().scan, fault="standby")), "laser standby"),
         (dataclasses.replace(_inputs(), scan=dataclasses.replace(_inputs().scan, fault="lockout")), "laser lockout"),
+        (_inputs(ranges=np.full(541, np.inf)), "laser blind"),  # covered: no return at all
+        (_inputs(ranges=np.full(541, 0.0)), "laser blind"),  # measurement errors only
+        (_inputs(ranges=np.full(541, 0.05)), "stopped"),  # covered: every return 5 cm away, an obstacle
+        (_inputs(ranges=_beyond_range_ahead()), "laser blind"),  # nothing in range ahead: no return is not free
     ],
 )
 def test_unsafe_inputs_hold_the_base_at_zero(cfg, inp, reason):
@@ -72,7 +87,27 @@ def test_unsafe_inputs_hold_the_base_at_zero(cfg, inp, reason):
     pipeline.follower.extend(np.column_stack([np.linspace(0, 5, 251), np.zeros(251)]))
     out = pipeline.step(inp)
     assert (out.v, out.omega) == (0.0, 0.0)
-    assert out.mode == "stopped" and reason in out.stop_reason
+    if reason == "stopped":  # not a fault: the laser's speed scaling stops the base
+        assert out.safety_scale == 0.0 and out.mode != "stopped"
+    else:
+        assert out.mode == "stopped" and reason in out.stop_reason
+
+
+def test_a_covered_laser_stops_the_base_within_one_tick(cfg, short_course):
+    """Following at speed, the scanner covered: the very tick that sees the covered scan holds the base."""
+    bench, devices = build_bench(short_course, cfg, 0)
+    pipeline = FollowPipeline(cfg)
+    loop = ControlLoop(devices, pipeline, cfg.loop.rate_hz, before_tick=lambda t: bench.advance(t - bench.t))
+    t = 0.0
+    for k in range(int(6.0 * cfg.loop.rate_hz)):
+        t = k / cfg.loop.rate_hz
+        out = loop.tick(t)
+    assert out.v > 0.2 and out.stop_reason == ""
+    for covered in (np.full(541, np.inf), np.full(541, 0.05)):
+        inp = read_inputs(devices, t)
+        inp = dataclasses.replace(inp, scan=dataclasses.replace(inp.scan, ranges=covered))
+        held = pipeline.step(inp)
+        assert (held.v, held.omega) == (0.0, 0.0)
 
 
 def test_fresh_inputs_allow_motion(cfg):
@@ -104,7 +139,37 @@ def test_bad_depth_pixels_never_crash(cfg, bad):
     depth[::7, ::5] = 2.0  # a sprinkle of valid pixels
     inp = dataclasses.replace(_inputs(), frame=DepthFrame(10.0, depth, KINECT_V2_DEPTH, sequence=1))
     out = pipeline.step(inp)
-    assert out.frame_processed and out.n_detections == 0
+    assert not out.frame_processed and out.frame_untrusted and out.n_detections == -1  # 3 % valid: too little
+    depth[::2, ::2] = 2.0
+    out = pipeline.step(dataclasses.replace(inp, frame=DepthFrame(10.0, depth, KINECT_V2_DEPTH, sequence=2)))
+    assert out.frame_processed and not out.frame_untrusted and out.n_detections == 0
+
+
+def test_a_blinded_camera_is_not_followed_blindly(cfg, short_course):
+    """Frames with 5 % of their pixels left (the person's among them) place nobody: the track times out as
+    with no frames, and no path is laid toward where the person might be."""
+    bench, devices = build_bench(short_course, cfg, 0)
+    pipeline = FollowPipeline(cfg)
+    rng = np.random.default_rng(0)
+    outs = []
+    for k in range(int(9.0 * cfg.loop.rate_hz)):
+        t = k / cfg.loop.rate_hz
+        bench.advance(t - bench.t)
+        inp = read_inputs(devices, t)
+        if t >= 5.0 and inp.frame is not None:
+            depth = np.where(rng.random(inp.frame.depth_m.shape) < 0.05, inp.frame.depth_m, np.nan).astype(np.float32)
+            inp = dataclasses.replace(inp, frame=dataclasses.replace(inp.frame, depth_m=depth))
+        out = pipeline.step(inp)
+        devices.base.command(out.v, out.omega)
+        devices.pan.command_rate(out.pan_rate)
+        outs.append(out)
+    before = [o for o in outs if o.t < 5.0]
+    after = [o for o in outs if o.t >= 5.0]
+    assert before[-1].track is not None and not before[-1].track.lost
+    assert not any(o.frame_processed or len(o.new_path) for o in after)
+    assert pipeline.untrusted_frames >= 0.9 * len(after) * cfg.sim.camera_rate_hz / cfg.loop.rate_hz
+    lost = [o.t for o in after if o.track is not None and o.track.lost]
+    assert lost and lost[0] <= 5.0 + cfg.tracking.loss_timeout_s + 2 / cfg.loop.rate_hz
 
 
 def test_frames_are_not_placed_with_a_stalled_pan_reading(cfg, short_course):

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pfd.config import RobotConfig, SafetyConfig
-from pfd.control.safety import apply, footprint_distance, speed_scale
+from pfd.control.safety import apply, blind_reason, footprint_distance, speed_scale
 from pfd.drivers.interfaces import LaserScan
 from pfd.geometry import Pose2D
 
@@ -103,6 +103,37 @@ def test_invalid_and_empty_scans_see_nothing() -> None:
     for scan in (empty, blind, junk):
         result = speed_scale(scan, LASER, ROBOT, CFG, 0.5, 0.0)
         assert result.scale == 1.0 and result.n_points == 0 and math.isinf(result.nearest)
+
+
+def test_a_scan_that_sees_too_little_ahead_is_blind() -> None:
+    """No return is not free space: a covered or dazzled scanner, or one with nothing in range, cannot clear the path."""
+    room = scan_of_boxes((-5, 5, 4, 5), (-5, 5, -5, -4), (4, 5, -5, 5), (-5, -4, -5, 5))
+    assert blind_reason(room, CFG) == ""
+    empty = LaserScan(0.0, np.zeros(0), np.zeros(0), 30.0)
+    covered = LaserScan(0.0, ANGLES, np.full(len(ANGLES), np.inf), 30.0)
+    errors = LaserScan(0.0, ANGLES, np.zeros(len(ANGLES)), 30.0)
+    beyond = LaserScan(0.0, ANGLES, np.full(len(ANGLES), 29.96), 29.5)  # the S300's cap: out of range
+    reasons = {blind_reason(scan, CFG) for scan in (empty, covered, errors, beyond)}
+    assert len(reasons) == 1 and next(iter(reasons)).startswith("laser blind")  # one stable text: logged once
+    dazzled = room.ranges.copy()
+    dazzled[np.abs(ANGLES) <= math.radians(CFG.ahead_deg)] = np.nan  # blinded ahead, walls still seen behind
+    assert blind_reason(LaserScan(0.0, ANGLES, dazzled, 30.0), CFG) != ""
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.booleans(), min_size=len(ANGLES), max_size=len(ANGLES)))
+def test_blind_exactly_when_the_share_of_returns_ahead_is_below_the_bound(seen: list[bool]) -> None:
+    ranges = np.where(seen, 3.0, np.inf)
+    ahead = np.abs(ANGLES) <= math.radians(CFG.ahead_deg)
+    share = np.count_nonzero(np.asarray(seen)[ahead]) / np.count_nonzero(ahead)
+    assert (blind_reason(LaserScan(0.0, ANGLES, ranges, 30.0), CFG) != "") == (share < CFG.min_returns_ahead)
+
+
+@pytest.mark.parametrize(("v", "omega"), [(0.5, 0.0), (0.5, 1.0), (0.0, 1.5), (-0.2, 0.0)])
+def test_a_scanner_covered_at_5_cm_stops_every_motion(v: float, omega: float) -> None:
+    covered = LaserScan(0.0, ANGLES, np.full(len(ANGLES), 0.05), 30.0)
+    assert blind_reason(covered, CFG) == ""  # it sees something: an obstacle at the scanner itself
+    assert speed_scale(covered, LASER, ROBOT, CFG, v, omega).scale == 0.0
 
 
 def test_valid_returns_among_invalid_ones_are_used() -> None:

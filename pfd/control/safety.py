@@ -6,6 +6,11 @@ Pm, the midpoint of the wheels) from the robot's rectangular footprint, and only
 about to sweep over: those in the region covered by the footprint as it moves along the arc of the
 commanded curvature, so that an obstacle beside the path does not slow the robot down.
 
+A scanner that sees too little cannot vouch for the path: a covered, dazzled or misaimed S300 keeps
+streaming, with "no return" on most beams, and "no return" is not free space. :func:`blind_reason` says so
+when the share of valid returns among the beams ahead falls below ``min_returns_ahead``; the pipeline then
+holds the base as it does for a stale scan.
+
 The swept region of a motion with turning centre C = (0, v / omega) is an annulus around C, from the
 footprint's nearest distance to C to its farthest corner (both widened by ``corridor_margin``), cut to
 the part ahead of the robot along the arc (from its rear to ``front + slow_distance`` of travel). Driving
@@ -19,6 +24,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from pfd.config import RobotConfig, SafetyConfig
 from pfd.drivers.interfaces import LaserScan
@@ -37,16 +43,39 @@ class SafetyResult:
     n_points: int  # valid beams in the scan (0: the scan saw nothing, which the caller may judge stale)
 
 
-def scan_points_fm(scan: LaserScan, laser_pose_fm: Pose2D) -> FloatArray:
-    """The scan's valid returns (finite, positive, within range_max) as (N, 2) points in Fm."""
+def valid_returns(scan: LaserScan) -> NDArray[np.bool_]:
+    """Which beams hold a measurement: finite, positive, within range_max."""
     angles = np.asarray(scan.angles, dtype=float)
     ranges = np.asarray(scan.ranges, dtype=float)
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(ranges) & np.isfinite(angles) & (ranges > 0.0)
         if math.isfinite(scan.range_max) and scan.range_max > 0.0:
             valid &= ranges <= scan.range_max
-    r, a = ranges[valid], angles[valid]
+    return valid
+
+
+def scan_points_fm(scan: LaserScan, laser_pose_fm: Pose2D) -> FloatArray:
+    """The scan's valid returns as (N, 2) points in Fm."""
+    valid = valid_returns(scan)
+    r, a = np.asarray(scan.ranges, dtype=float)[valid], np.asarray(scan.angles, dtype=float)[valid]
     return laser_pose_fm.apply(np.column_stack([r * np.cos(a), r * np.sin(a)]))
+
+
+def blind_reason(scan: LaserScan, cfg: SafetyConfig) -> str:
+    """Why the scan cannot be trusted to clear the path ahead (empty when it can).
+
+    The text is the same through an episode, so it is logged once, like every stop reason.
+    """
+    with np.errstate(invalid="ignore"):
+        ahead = np.abs(np.asarray(scan.angles, dtype=float)) <= math.radians(cfg.ahead_deg)
+    beams = int(ahead.sum())
+    share = float(valid_returns(scan)[ahead].sum()) / beams if beams else 0.0
+    if share >= cfg.min_returns_ahead and beams:
+        return ""
+    return (
+        f"laser blind (fewer than {cfg.min_returns_ahead:.0%} valid returns within {cfg.ahead_deg:g} deg ahead: "
+        "covered, dazzled or nothing in range)"
+    )
 
 
 def footprint_distance(points: FloatArray, front: float, rear: float, half_width: float) -> FloatArray:
@@ -88,8 +117,8 @@ def speed_scale(
 ) -> SafetyResult:
     """Scale for the commanded (v, omega) from the nearest obstacle in the robot's path.
 
-    An empty scan, or one without a valid return, gives scale 1 with ``n_points == 0``: nothing is seen,
-    and whether that is acceptable (a stale or blind scanner) is the caller's decision.
+    A scan without a valid return in the swept region gives scale 1: whether the scan could see at all is
+    :func:`blind_reason`'s question, asked first.
     """
     points = scan_points_fm(scan, laser_pose_fm)
     if not len(points):

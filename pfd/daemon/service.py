@@ -52,8 +52,10 @@ class TickNarrator:
         self._reason = ""
         self._lost: bool | None = None
         self._acquired = False
+        self._untrusted = 0  # unusable frames in the current episode (0: none)
 
     def __call__(self, out: TickOutputs) -> None:
+        self._frames(out)
         track = out.track
         if track is not None and track.position is not None and not self._acquired:
             self._acquired = True
@@ -87,6 +89,17 @@ class TickNarrator:
                 gap_m=None if out.gap is None else round(out.gap, 2),
                 safety=round(out.safety_scale, 2),
             )
+
+
+    def _frames(self, out: TickOutputs) -> None:
+        """An episode of frames too empty to use (a covered or blinded camera): logged at its start and end."""
+        if out.frame_untrusted:
+            if not self._untrusted:
+                log.warning("depth frames unusable: too few pixels hold depth (is the camera covered or blinded?)", t=round(out.t, 2))
+            self._untrusted += 1
+        elif out.frame_processed and self._untrusted:
+            log.info("depth frames usable again", t=round(out.t, 2), unusable_frames=self._untrusted)
+            self._untrusted = 0
 
 
 class _Quiet:

@@ -134,6 +134,7 @@ def diagnose_kinect(cfg: PfdConfig, *, frames: int = 30) -> dict[str, Any]:
         serial=health.serial,
         pipeline=health.pipeline,
         replay_path=k.replay_path if k.backend == "replay" else None,
+        mirrored=k.mirrored if k.backend == "kinect2" else None,
         frames=len(got),
         fps=round((len(got) - 1) / elapsed, 2) if elapsed > 0 else 0.0,
         dropped_frames=health.dropped_frames,
@@ -184,4 +185,14 @@ def _people(frame: KinectFrame, cfg: PfdConfig) -> dict[str, Any]:
             for p in people
         ],
         "nearest_blob": None if blob is None else blob.as_json(),
+        "nearest_blob_side": None if blob is None else _side(blob.bearing),
     }
+
+
+def _side(bearing: float) -> str:
+    """Where the nearest blob is, said so that a person standing to one side can check the image's mirroring."""
+    side = "left" if bearing > 0 else "right"
+    return (
+        f"{side} of the camera's axis (bearing {math.degrees(bearing):+.1f} deg): standing to the camera's left must "
+        "read left; if it reads right, the images are mirrored (check kinect.mirrored)"
+    )

@@ -44,7 +44,9 @@ class BiclopsPanUnit(PanUnit):
     """The Biclops as pfd's pan unit: a worker thread streams the requested rate and reads the angle back.
 
     Tilt is held at 0. Requests never block: :meth:`command_rate` stores the rate, :meth:`home` and
-    :meth:`park` queue work for the worker. On a fault the worker halts the axes if it can, stops
+    :meth:`park` queue work for the worker. A park asked for before :meth:`stop` is finished there, waited
+    for up to ``biclops.park_timeout_s``, before the axes are halted: stopping the worker at once would
+    halt the axis wherever the park move had got to. On a fault the worker halts the axes if it can, stops
     publishing (readings go stale, which stops the robot), and reconnects and re-homes with backoff.
     """
 
@@ -57,6 +59,8 @@ class BiclopsPanUnit(PanUnit):
         self._lock = threading.Lock()
         self._rate = 0.0
         self._parked = False
+        self._park_on_stop = False
+        self._park_timeout_s = cfg.biclops.park_timeout_s
         self._requests: deque[str] = deque()
         self._latest: PanState | None = None
         self._stopping = threading.Event()
@@ -71,12 +75,14 @@ class BiclopsPanUnit(PanUnit):
         rate = min(max(rate, -self._max_rate), self._max_rate) if math.isfinite(rate) else 0.0
         with self._lock:
             self._rate = rate
-            self._parked = False
+            self._parked = self._park_on_stop = False
 
     def home(self) -> None:
         self._requests.append("home")
 
     def park(self) -> None:
+        with self._lock:
+            self._park_on_stop = True
         self._requests.append("park")
 
     def health(self) -> dict[str, Any]:
@@ -115,7 +121,8 @@ class BiclopsPanUnit(PanUnit):
         self._thread.start()
 
     async def stop(self) -> None:
-        """Stop the worker, halt both axes, store the home state and close (once: a second stop does nothing)."""
+        """Stop the worker, finish a requested park, halt both axes, store the home state and close (once: a
+        second stop does nothing)."""
         thread, self._thread = self._thread, None
         if thread is None:
             return
@@ -128,6 +135,8 @@ class BiclopsPanUnit(PanUnit):
         try:
             if not dev.is_open:
                 dev.open()
+            if self._park_on_stop:
+                self._park_and_wait()
             dev.halt()
             dev.wait_stopped()
             if all(dev.homed):
@@ -137,6 +146,20 @@ class BiclopsPanUnit(PanUnit):
         finally:
             dev.close()
             self._health.connected = False
+
+    def _park_and_wait(self) -> None:
+        """Move to the park angle and wait for it, bounded; a park that cannot finish is logged, then halted."""
+        t0 = self._clock()
+        try:
+            self.device.move_to(0.0, 0.0, wait=True, timeout=self._park_timeout_s)
+        except DeviceError as exc:
+            angle = self._latest.angle if self._latest is not None else None
+            log.warning(
+                "biclops_park_incomplete", error=str(exc), timeout_s=self._park_timeout_s,
+                last_angle_deg=None if angle is None else round(math.degrees(angle), 1),
+            )  # fmt: skip
+            return
+        log.info("biclops_parked", seconds=round(self._clock() - t0, 2))
 
     # The worker.
 

@@ -9,7 +9,7 @@ control loop never blocks on a device, it asks for the newest reading and judges
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,9 +73,18 @@ class CameraIntrinsics:
             pixel_offset=0.0,
         )
 
+    def mirrored(self) -> CameraIntrinsics:
+        """Intrinsics of the image with its columns flipped (u' = width - 1 - u), seen the right way round.
+
+        A point at x = (u + o - cx) z / fx in the mirrored image is at -x in the camera's view: the
+        principal point moves to ``width - 1 + 2 o - cx`` (``width - cx`` with libfreenect2's o = 0.5).
+        """
+        return replace(self, cx=self.width - 1 + 2 * self.pixel_offset - self.cx)
+
 
 KINECT_V2_DEPTH = CameraIntrinsics(512, 424, 365.456, 365.456, 254.878, 205.395, pixel_offset=0.5)
-"""Offline default intrinsics of the Kinect v2 depth camera (a device reports its own after start)."""
+"""Offline default intrinsics of the Kinect v2 depth camera, as pfd sees it (the right way round; a device
+reports its own after start, for libfreenect2's mirrored image)."""
 
 KINECT_V1_REGISTERED = CameraIntrinsics(640, 480, 525.0, 525.0, 319.5, 239.5, pixel_offset=0.0)
 """OpenNI defaults for Kinect v1 depth registered to RGB (also PCL's and the person.pcd capture's)."""
@@ -157,7 +166,7 @@ class PanUnit(Device):
 
     @abc.abstractmethod
     def park(self) -> None:
-        """Move to 0 rad and hold."""
+        """Move to 0 rad and hold, without blocking; a :meth:`stop` after it waits (bounded) for the park to finish."""
 
 
 class LaserScanner(Device):

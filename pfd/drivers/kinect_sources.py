@@ -7,6 +7,12 @@ calls it from its worker thread, never from the control loop.
 pylibfreenect2 is imported only when a Kinect v2 is opened, because it has no wheels and needs
 libfreenect2 built from source (docs/kinect.md). Its ``asarray()`` is a view of the listener's buffer,
 which the library reuses after ``release()``; the conversion to metres makes a new array before the release.
+
+libfreenect2 delivers every image mirrored, left and right swapped (OpenKinect/libfreenect2 issue #172;
+ROS's iai_kinect2 flips each one), with camera parameters for the mirrored image. Unflipped, a person on
+the camera's left would be placed on its right and pan control would turn away from them. With
+``kinect.mirrored`` (the default) the source flips the columns back and mirrors the intrinsics, so its
+frames are in the camera's own view, as every other source's are. Replays are recordings of such frames.
 """
 
 from __future__ import annotations
@@ -241,12 +247,12 @@ class Kinect2Source:
         distortion = {k: float(getattr(params, k)) for k in ("k1", "k2", "k3", "p1", "p2")}
         if intrinsics is None:
             log.warning("kinect_intrinsics_missing", serial=serial, note="the device reported none; using the offline defaults")
-            intrinsics = KINECT_V2_DEPTH
+            intrinsics = KINECT_V2_DEPTH.mirrored()  # the defaults are for the image the right way round
         else:
             log.debug(  # every (re)open; `pfd diag kinect` shows them
                 "kinect_intrinsics", serial=serial, fx=intrinsics.fx, fy=intrinsics.fy, cx=intrinsics.cx, cy=intrinsics.cy, **distortion
             )
-        self.intrinsics = intrinsics
+        self.intrinsics = intrinsics.mirrored() if self.cfg.mirrored else intrinsics
 
     def wait(self, timeout: float) -> RawFrame | None:
         frames = self._listener.waitForNewFrame(milliseconds=max(1, round(timeout * 1000)))
@@ -255,7 +261,9 @@ class Kinect2Source:
         try:
             depth = frames["depth"]
             # The conversion writes a new array: the view from asarray() is reused once released.
-            return RawFrame(depth_to_metres(depth.asarray(np.float32)), int(depth.sequence), int(depth.timestamp))
+            image = depth.asarray(np.float32)
+            image = image[:, ::-1] if self.cfg.mirrored else image
+            return RawFrame(depth_to_metres(image), int(depth.sequence), int(depth.timestamp))
         finally:
             self._listener.release(frames)
 

@@ -68,6 +68,16 @@ def subsample(frame: DepthFrame, stride: int) -> NDArray[np.float32]:
     return np.ascontiguousarray(np.asarray(frame.depth_m)[::stride, ::stride], dtype=np.float32)
 
 
+def valid_share(frame: DepthFrame, sensor_stride: int) -> float:
+    """Share of every ``sensor_stride``-th sensor pixel that holds a depth (finite, positive)."""
+    step = strides(frame, sensor_stride)[0]
+    depth = np.asarray(frame.depth_m)[::step, ::step]
+    if not depth.size:
+        return 0.0
+    with np.errstate(invalid="ignore"):
+        return float(np.count_nonzero((depth > 0) & (depth < np.inf))) / depth.size
+
+
 def flying_pixels(depth: NDArray[np.float32], jump: float) -> NDArray[np.bool_]:
     """Pixels whose depth differs by more than ``jump`` times their own from both neighbours along a row or
     along a column: points floating between a near and a far surface. The silhouette's own pixels have

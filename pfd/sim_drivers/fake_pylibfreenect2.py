@@ -5,10 +5,12 @@ pipelines, frame content, timing, faults); its :attr:`~FakeFreenect2.module` has
 names and call shapes, and :func:`installed` puts that module in ``sys.modules["pylibfreenect2"]`` for
 the length of a ``with`` block.
 
-Two traits of the real binding are kept on purpose because backends trip on them: ``Frame.asarray()`` is a
-view of the listener's buffer, which this fake overwrites with :data:`POISON_MM` on ``release()`` (a
-backend that forgets to copy reads a wall at 0.777 m instead of the scene); and camera parameters read all
-zeros until the device is started. Depth is float32 millimetres, 424 x 512, with values outside
+Three traits of the real binding are kept on purpose because backends trip on them: ``Frame.asarray()`` is
+a view of the listener's buffer, which this fake overwrites with :data:`POISON_MM` on ``release()`` (a
+backend that forgets to copy reads a wall at 0.777 m instead of the scene); camera parameters read all
+zeros until the device is started; and every image is mirrored, left and right swapped, with camera
+parameters for the mirrored image, as libfreenect2's are (OpenKinect/libfreenect2 issue #172: "all images
+are mirrored"). A scene source renders what the camera sees the right way round; the fake mirrors it. Depth is float32 millimetres, 424 x 512, with values outside
 0.5-4.5 m set to 0 as libfreenect2's default depth configuration does.
 """
 
@@ -44,12 +46,14 @@ MIN_MM, MAX_MM = 500.0, 4500.0
 """libfreenect2's default MinDepth and MaxDepth: anything outside reads 0 (no data)."""
 DEFAULT_SERIAL = "003726551947"
 
+_MIRRORED = KINECT_V2_DEPTH.mirrored()
 DEVICE_IR_PARAMS: dict[str, float] = {
-    "fx": KINECT_V2_DEPTH.fx, "fy": KINECT_V2_DEPTH.fy, "cx": KINECT_V2_DEPTH.cx, "cy": KINECT_V2_DEPTH.cy,
+    "fx": _MIRRORED.fx, "fy": _MIRRORED.fy, "cx": _MIRRORED.cx, "cy": _MIRRORED.cy,
     "k1": 0.0905474, "k2": -0.26819, "k3": 0.0950862, "p1": 0.0, "p2": 0.0,
 }
-"""IR parameters the fake device reports after start: the offline Kinect v2 defaults the default scene is
-projected with (pass ``ir_params`` to tell a device's own values from the defaults)."""
+"""IR parameters the fake device reports after start: those of the mirrored image of a camera that sees as
+:data:`KINECT_V2_DEPTH`, which scene sources project with (pass ``ir_params`` to tell a device's own
+values from the defaults)."""
 DEVICE_COLOR_PARAMS: dict[str, float] = {"fx": 1059.9718, "fy": 1059.9718, "cx": 975.7193, "cy": 545.9533}
 
 PIPELINE_CLASSES = {
@@ -384,6 +388,8 @@ class Freenect2Device:
                     break
             sequence, timestamp, t = self._sequence, self._timestamp, self._t
             mm = apply_v2_rules(fake.render(sequence, t))
+            if fake.mirror:
+                mm = mm[:, ::-1]
             burst = fake._take("invalid")
             if burst:
                 fraction, value = burst
@@ -456,8 +462,9 @@ class _Freenect2:
 class FakeFreenect2:
     """What the fake binding pretends: devices, pipelines, frame content and timing, and injected faults.
 
-    ``source(sequence, t)`` renders each frame in millimetres (``t`` is the frame's time on ``clock``); the
-    default is person.pcd as a Kinect v2 sees it. ``step=True`` makes every wait return the next frame at
+    ``source(sequence, t)`` renders each frame in millimetres (``t`` is the frame's time on ``clock``), the
+    right way round: the fake mirrors it, as libfreenect2 does, unless ``mirror=False``. The default is
+    person.pcd as a Kinect v2 sees it. ``step=True`` makes every wait return the next frame at
     once (tests); otherwise frames come in real time on ``clock`` at 30 Hz (15 Hz after :meth:`set_dark`).
     Fault hooks may be called from any thread.
     """
@@ -473,6 +480,7 @@ class FakeFreenect2:
         pipelines: Mapping[str, str] | None = None,
         ir_params: Mapping[str, float] | None = None,
         seed: int = 0,
+        mirror: bool = True,
     ) -> None:
         self.serials = list(serials)
         self.source = source
@@ -485,6 +493,7 @@ class FakeFreenect2:
                 raise ValueError(f"pipeline {name!r}: {state!r} (names: {', '.join(PIPELINE_CLASSES)}; states: ok, absent, fail)")
         self.ir_params = {**DEVICE_IR_PARAMS, **(ir_params or {})}
         self.seed = seed
+        self.mirror = mirror
         self.dark = False
         self.devices: list[Freenect2Device] = []
         self.logger_level: LoggerLevel | None = LoggerLevel.Info
