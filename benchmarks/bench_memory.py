@@ -39,7 +39,7 @@ def laps_course(minutes: float):
         {
             "name": "laps",
             "wall": [{"points": [[-2.6, -1.5], [5.6, -1.5], [5.6, 3.5], [-2.6, 3.5], [-2.6, -1.5]]}],
-            "person": {"path": path, "speed": 0.5, "start_after": 1.0},
+            "person": {"path": path, "speed": 0.5, "start_after": 2.5},
             "robot": {"pose": [-1.2, 0.0, 0.0]},
         },
         "laps",

@@ -75,6 +75,12 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_argument("--status-socket", metavar="PATH", help="the daemon's status socket (default: service.status_socket)")
     status.add_argument("--json", action="store_true", help="print the status as one JSON object")
 
+    for name, what in (("follow", "follow the nearest person in front of the robot (a new target)"), ("release", "stop following")):
+        request = sub.add_parser(name, help=f"tell the running daemon to {what}, through its status socket")
+        _add_common(request)
+        request.add_argument("--status-socket", metavar="PATH", help="the daemon's status socket (default: service.status_socket)")
+        request.add_argument("--json", action="store_true", help="print the daemon's answer as one JSON object")
+
     sim = sub.add_parser("sim", help="run the daemon on the simulated bench: a person walks a course, the robot follows")
     _add_common(sim)
     _add_world(sim)
@@ -563,13 +569,36 @@ def cmd_status(args: argparse.Namespace) -> int:
         return 0
     line = f"pfd {snapshot.get('state', '?')}" + (f": {snapshot['reason']}" if snapshot.get("reason") else "")
     print(line)
+    engagement = snapshot.get("engagement") or {}
+    if engagement:
+        signature = engagement.get("signature") or {}
+        body = f", {signature['height_m']:.2f} m tall, {signature['shoulder_width_m']:.2f} m across the shoulders" if signature.get("frames") else ""
+        print(f"  target: {engagement.get('state')}" + (f" (engaged by {engagement['how']}{body})" if engagement.get("how") else ""))
     for key in ("algorithm", "dry_run", "mode", "stop_reason", "person", "track_id", "loss_events", "ticks", "overruns", "failures", "max_lateness_s", "recording"):
         if snapshot.get(key) not in (None, ""):
             print(f"  {key}: {snapshot[key]}")
     return 0
 
 
-COMMANDS = {"config": cmd_config, "run": cmd_run, "replay": cmd_replay, "status": cmd_status, "sim": cmd_sim, "trial": cmd_trial, "detect": cmd_detect, "diag": cmd_diag, "map": cmd_map}
+def cmd_request(args: argparse.Namespace) -> int:
+    """`pfd follow` and `pfd release`: one request to the running daemon."""
+    from pfd.daemon.status import read_status
+
+    answer = read_status(args.status_socket or _config(args).service.status_socket, request=args.command)
+    if args.json:
+        print(json.dumps(answer))
+    elif answer.get("ok"):
+        what = "follow the nearest person in front" if args.command == "follow" else "release the target"
+        print(f"pfd: asked to {what}; {answer.get('note', '')}")
+    else:
+        print(f"pfd: error: {answer.get('error', 'the daemon refused the request')}", file=sys.stderr)
+    return 0 if answer.get("ok") else 1
+
+
+COMMANDS = {
+    "config": cmd_config, "run": cmd_run, "replay": cmd_replay, "status": cmd_status, "follow": cmd_request, "release": cmd_request,
+    "sim": cmd_sim, "trial": cmd_trial, "detect": cmd_detect, "diag": cmd_diag, "map": cmd_map,
+}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -112,12 +112,25 @@ class TrackingConfig(Section):
 
     loss_timeout_s: float = _float(0.5, "no estimate for this long is a loss-of-track event (s)", gt=0, le=10)
     gate_m: float = _float(0.6, "association gate around the predicted position (m)", gt=0, le=5)
-    acquire_max_range: float = _float(3.5, "at start, lock on a person at most this far ahead (m)", gt=0, le=10)
+    engage_s: float = _float(2.0, "a person engages (becomes the target) by standing still this long in front of the robot (s)", gt=0, le=30)
+    engage_min_range: float = _float(0.8, "... at least this far from the camera (m)", gt=0, le=10)
+    engage_max_range: float = _float(2.5, "... at most this far (m)", gt=0, le=10)
+    engage_max_bearing_deg: float = _float(20.0, "... and at most this far off the camera axis (deg)", gt=0, le=90)
+    engage_still_m: float = _float(0.25, "standing still: staying within this distance of where they first stood (m)", gt=0, le=2)
+    acquire_max_range: float = _float(3.5, "`pfd follow` takes the nearest person at most this far ahead (m)", gt=0, le=10)
     acquire_max_bearing_deg: float = _float(35.0, "... and at most this far off the camera axis (deg)", gt=0, le=180)
+    follow_window_s: float = _float(5.0, "`pfd follow` waits this long for a person in front (s)", gt=0, le=60)
+    signature_height_tolerance: float = _float(0.1, "a lost target is taken up again only by a person this close to its height (m)", gt=0, le=1)
+    signature_width_tolerance: float = _float(0.12, "... and at most this much wider across the shoulders (m)", gt=0, le=1)
     process_noise: float = _float(2.0, "white-acceleration noise of the motion model (m/s^2)", gt=0, le=50)
     measurement_noise: float = _float(0.08, "standard deviation of a detection (m)", gt=0, le=2)
-    reacquire_after_s: float = _float(3.0, "after this long lost, lock on the nearest person in front (s)", gt=0, le=60)
     carry_s: float = _float(3.0, "a tracked target no full-body detection finds (bending, sitting, too close for the head to be in view) is followed by the points where it stands for at most this long (s)", ge=0, le=30)
+
+    @model_validator(mode="after")
+    def _engagement_zone(self) -> TrackingConfig:
+        if self.engage_min_range >= self.engage_max_range:
+            raise ValueError(f"engage_min_range {self.engage_min_range:g} must be below engage_max_range {self.engage_max_range:g}")
+        return self
 
 
 class DetectorConfig(Section):

@@ -16,6 +16,7 @@ moved more than 50 cm from where the current path was planned to.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
@@ -31,6 +32,7 @@ from pfd.drivers.interfaces import BaseStatus, DepthFrame, LaserScan, Odometry, 
 from pfd.geometry import FloatArray, Pose2D, bearing, kinect_to_world, world_to_kinect
 from pfd.perception.depth_points import valid_share
 from pfd.perception.detector import detect
+from pfd.perception.engagement import Engagement
 from pfd.perception.floor import Floor
 from pfd.perception.tracker import PersonTracker, TrackState
 from pfd.timeline import PoseTimeline, Timeline
@@ -51,6 +53,7 @@ class TickInputs:
     scan: LaserScan | None
     frame: DepthFrame | None
     base: BaseStatus | None = None
+    request: str = ""  # an operator's "follow" or "release", delivered with this tick
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,8 @@ class TickOutputs:
     replanned: bool = False  # adaptive mode: new_path is a new plan that replaced the follower's buffer
     detections_fk: FloatArray | None = None  # (N, 2) people seen in the frame processed this tick, in its Fk
     frame_untrusted: bool = False  # this tick's new frame held too little depth to be used (covered, blinded)
+    engagement: str = "idle"  # idle (nobody asked to be followed), following, or searching (the target is lost)
+    bodies: FloatArray | None = None  # (N, 2) height and shoulder width of each of detections_fk (NaN: unmeasured)
 
 
 FLOOR_SEARCH_EVERY_S = 1.0
@@ -88,8 +93,10 @@ def _laser_pose(cfg: PfdConfig) -> Pose2D:
 
 
 Detector = Callable[[DepthFrame, "tuple[float, float] | None"], "FloatArray | None"]
-"""People's ground positions (N, 2) in a frame's Fk, given where the tracked target is expected in it
-(None: no target, or carried for too long); None when the frame cannot be trusted (too little depth)."""
+"""People seen in a frame, given where the tracked target is expected in it (None: no target, or carried
+for too long): an (N, 2) array of ground positions in the frame's Fk, or (N, 4) with each one's height and
+shoulder width (NaN where unmeasured) for the target's signature; None when the frame cannot be trusted
+(too little depth)."""
 
 
 class FollowPipeline:
@@ -104,8 +111,10 @@ class FollowPipeline:
         self.navigator = navigator
         self.detector: Detector = detector if detector is not None else self._detect
         self._detections: FloatArray | None = None
+        self._bodies: FloatArray | None = None
         self._last_scan_seq: int | None = None
         self.tracker = PersonTracker(cfg.tracking)
+        self.engagement = Engagement(cfg.tracking)
         self.pan = PanController(cfg.pan)
         self.path = PathGenerator(cfg.path)
         self.follower = PathFollower(cfg.follower, cfg.robot)
@@ -167,10 +176,13 @@ class FollowPipeline:
             self._untrusted = True
             self.untrusted_frames += 1
             return -1, np.zeros((0, 2))
-        fk = np.asarray(seen, dtype=float).reshape(-1, 2)
-        self._detections = fk
+        people = np.asarray(seen, dtype=float)
+        people = people.reshape(len(people), -1) if people.size else np.zeros((0, 2))
+        fk = people[:, :2]
+        body = people[:, 2:4] if people.shape[1] >= 4 else np.full((len(people), 2), np.nan)
+        self._detections, self._bodies = fk, body
         f0 = kinect_to_world(fk, pan_angle, kinect_fm, pose) if len(fk) else np.zeros((0, 2))
-        self._update_tracker(frame.t, f0, pose, pan_angle)
+        self._update_tracker(frame.t, f0, pose, pan_angle, body)
         if self._track.measured and not self._carried:
             self._last_full_t = frame.t
         new = np.zeros((0, 2))
@@ -210,17 +222,56 @@ class FollowPipeline:
         self._floor = found.floor if found.floor.fitted else None
         if hint is None or self._floor is None:
             self._floor_searched = frame.t
-        people = [p.centre for p in found.people]
+        # The signature is measured only where the whole upper body is in view.
+        people = [(*p.centre, *((math.nan, math.nan) if p.partial else (p.height, p.shoulder_width))) for p in found.people]
         if found.near is not None:
-            people.append(found.near)
+            people.append((*found.near, math.nan, math.nan))
             self._carried = True
-        return np.array(people).reshape(-1, 2)
+        return np.array(people, dtype=float).reshape(-1, 4)
 
-    def _update_tracker(self, t: float, people_f0: FloatArray, pose: Pose2D, pan_angle: float) -> None:
-        kinect_fm = self.cfg.robot.kinect_fm
-        viewpoint = pose.compose(Pose2D(kinect_fm[0], kinect_fm[1], pan_angle))
-        self._track = self.tracker.update(t, people_f0, viewpoint)
+    def _update_tracker(self, t: float, people_f0: FloatArray, pose: Pose2D, pan_angle: float, body: FloatArray | None = None) -> None:
+        """Track the engaged target; with none, ask the engagement whether someone engages now.
+
+        ``body`` holds each person's height and shoulder width (NaN: unmeasured). A lost target is taken
+        up again only by a person who matches its signature: the others are hidden from the tracker.
+        """
+        body = np.full((len(people_f0), 2), np.nan) if body is None else body
+        if not self.tracker.tracking:
+            kinect_fm = self.cfg.robot.kinect_fm
+            viewpoint = pose.compose(Pose2D(kinect_fm[0], kinect_fm[1], pan_angle))
+            chosen = self.engagement.choose(t, people_f0, viewpoint)
+            if chosen is None:
+                self._track = self.tracker.update(t, people_f0)
+            else:
+                self._track = replace(self.tracker.start(t, people_f0[chosen]), detection=chosen)
+        else:
+            candidates = people_f0
+            if self._track is not None and self._track.lost:
+                signature = self.engagement.learner.signature()
+                strangers = [not signature.matches(h, w, self.cfg.tracking) for h, w in body]
+                candidates = np.where(np.array(strangers, dtype=bool).reshape(-1, 1), np.nan, people_f0)
+            self._track = self.tracker.update(t, candidates)
+        if self._track.detection is not None:
+            self.engagement.learner.add(*body[self._track.detection])
+        self.engagement.track(self._track.lost)
         self._last_tracker_update = t
+
+    def release(self) -> None:
+        """Stop following: the target, its path and its signature are dropped; the robot stops where it is."""
+        self.engagement.release()
+        self.tracker.release()
+        self._track = None
+        self.path.reset()
+        self.follower.replace(np.zeros((0, 2)))
+
+    def _serve(self, request: str, t: float) -> None:
+        """An operator's request: ``follow`` (the nearest person in front, a new target) or ``release``."""
+        if request == "release":
+            self.release()
+        elif request == "follow":
+            if self.engagement.state != "idle":
+                self.release()
+            self.engagement.follow(t)
 
     def _notice_silent_camera(self, inp: TickInputs) -> None:
         """With no usable frame for a loss timeout, tell the tracker it saw nobody, so loss is declared."""
@@ -251,8 +302,10 @@ class FollowPipeline:
         if inp.pan is not None and not inp.pan.homed:
             inp = replace(inp, pan=None)  # an unhomed angle would place people wrongly
         inp, estimate = self._on_map(inp)
+        if inp.request:
+            self._serve(inp.request, inp.t)
         self._replanned = False
-        self._detections = None
+        self._detections = self._bodies = None
         if inp.odometry is not None:
             self._poses.add_pose(inp.odometry.t, inp.odometry.pose)
         if inp.pan is not None:
@@ -272,7 +325,8 @@ class FollowPipeline:
             self._notice_silent_camera(inp)
 
         person = self.tracker.predict(inp.t) if self._track is not None else None
-        tracking = self._track is not None and not self._track.lost and person is not None
+        # Lost, the camera keeps looking where the target was heading (the prediction coasts to a stop there).
+        tracking = person is not None
 
         pan_rate = 0.0
         if inp.pan is not None and inp.odometry is not None:
@@ -288,7 +342,7 @@ class FollowPipeline:
         if reason:
             return TickOutputs(
                 inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, None, processed, None, person, pose,
-                estimate, self._replanned, self._detections, untrusted,
+                estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
             )  # fmt: skip
 
         assert inp.odometry is not None and inp.scan is not None  # guaranteed by stop_reason
@@ -297,7 +351,7 @@ class FollowPipeline:
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
         return TickOutputs(
             inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, cmd.gap, processed, cmd, person, pose,
-            estimate, self._replanned, self._detections, untrusted,
+            estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
         )  # fmt: skip
 
 

@@ -158,7 +158,7 @@ def test_a_person_standing_inside_an_inflated_obstacle_is_approached_to_a_free_p
             "name": "box",
             "obstacle": [{"polygon": box, "height": 0.8}],
             "wall": [{"points": [[-3.0, -2.0], [9.0, -2.0], [9.0, 2.0], [-3.0, 2.0], [-3.0, -2.0]]}],
-            "person": {"path": [[0.0, 0.0], [5.0, 0.0]], "speed": 0.5, "start_after": 1.0},
+            "person": {"path": [[0.0, 0.0], [5.0, 0.0]], "speed": 0.5, "start_after": 2.5},
             "robot": {"pose": [-1.2, 0.0, 0.0]},
         },
         "box.toml",

@@ -28,7 +28,7 @@ def _frame(t: float, seq: int, shapes: list) -> DepthFrame:
 
 def _follow(cfg: PfdConfig, where, duration: float) -> tuple[FollowPipeline, list[tuple[float, np.ndarray, np.ndarray | None]], set[int]]:
     """Run the pipeline on frames of ``where(t) -> (x, y, shapes)``: (t, truth, tracked estimate) per frame,
-    and the track identities it went through."""
+    and the track identities it went through. An operator sends `follow` with the first frame."""
     pipeline = FollowPipeline(cfg)
     scan = LaserScan(0.0, np.linspace(-2.35, 2.35, 541), np.full(541, 5.0), 29.96)
     seen = []
@@ -36,7 +36,7 @@ def _follow(cfg: PfdConfig, where, duration: float) -> tuple[FollowPipeline, lis
     for k in range(int(duration * RATE)):
         t = k / RATE
         x, y, shapes = where(t)
-        inp = TickInputs(t, Odometry(t, Pose2D(), 0.0, 0.0), PanState(t, 0.0, 0.0), LaserScan(t, scan.angles, scan.ranges, 29.96, k), _frame(t, k + 1, shapes))
+        inp = TickInputs(t, Odometry(t, Pose2D(), 0.0, 0.0), PanState(t, 0.0, 0.0), LaserScan(t, scan.angles, scan.ranges, 29.96, k), _frame(t, k + 1, shapes), request="follow" if k == 0 else "")
         out = pipeline.step(inp)
         track = out.track
         seen.append((t, np.array([x, y]), None if track is None or track.lost or track.position is None else track.position))

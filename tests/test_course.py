@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pfd.config import PfdConfig
 from pfd.errors import CourseError
 from pfd.geometry import closest_point, distances_to_polyline, polyline_length
 from pfd.sim_drivers.course import (
@@ -57,7 +58,7 @@ def test_builtin_loads(name: str) -> None:
     course = load_course(name)
     assert course.name == name
     assert course.source == f"builtin:{name}"
-    assert course.person.speed == 0.5 and course.person.start_after == 1.0
+    assert course.person.speed == 0.5 and course.person.start_after >= PfdConfig().tracking.engage_s  # stands to engage
 
 
 def turn_radii(path: np.ndarray) -> np.ndarray:

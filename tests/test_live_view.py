@@ -28,7 +28,7 @@ def test_the_live_view_serves_what_the_telemetry_makes_without_writing_a_file(cf
         pass  # listening, on this computer
     seen = tmp_path / "seen.mcap"
     watcher = foxglove.open_mcap(seen, context=live.context)  # a second sink of the same channels
-    for k in range(60):
+    for k in range(90):  # the person engages (stands still 2 s) and the scene shows them
         out = loop.tick(k / cfg.loop.rate_hz)
         telemetry.write_tick(loop.last_inputs, out)
     telemetry.close()
@@ -41,7 +41,7 @@ def test_the_live_view_serves_what_the_telemetry_makes_without_writing_a_file(cf
         schemas = {s.id: s for s in summary.schemas.values()}
         counts = {topics_id.topic: summary.statistics.channel_message_counts[cid] for cid, topics_id in summary.channels.items()}
     assert {"/pfd/tick", "/pfd/scan", "/tf", "/pfd/scene"} <= set(topics)
-    assert counts["/pfd/tick"] == 60
+    assert counts["/pfd/tick"] == 90
     scan = topics["/pfd/scan"]
     assert scan.message_encoding == "json" and schemas[scan.schema_id].name == "foxglove.LaserScan"
     assert schemas[scan.schema_id].encoding == "jsonschema"

@@ -22,6 +22,7 @@ from pfd.daemon.status import (
 )
 from pfd.errors import ConfigError, DeviceConnectionError
 from pfd.evaluation.trials import build_bench
+from pfd.sim_drivers.course import course_from_dict
 from pfd.perception.tracker import TrackState
 from pfd.pipeline import FollowPipeline, TickOutputs
 
@@ -29,7 +30,10 @@ from pfd.pipeline import FollowPipeline, TickOutputs
 
 
 def _out(stop_reason="", track=None):
-    return TickOutputs(1.0, 0.0, 0.0, 0.0, "stopped" if stop_reason else "idle", stop_reason, track, -1, np.zeros((0, 2)), 1.0, None)
+    engagement = "idle" if track is None else "searching" if track.lost else "following"
+    return TickOutputs(
+        1.0, 0.0, 0.0, 0.0, "stopped" if stop_reason else "idle", stop_reason, track, -1, np.zeros((0, 2)), 1.0, None, engagement=engagement
+    )
 
 
 def _track(lost=False):
@@ -49,6 +53,8 @@ def test_states_follow_the_daemon_from_start_to_following_and_lost():
     assert (lost.state, lost.previous) == (DaemonState.LOST, DaemonState.FOLLOWING)
     assert m.tick(5.0, _out(track=_track()), pan_homed=True).state == DaemonState.FOLLOWING
     assert m.since == 5.0
+    released = m.tick(6.0, _out(), pan_homed=True)  # `pfd release`: waiting for someone to engage again
+    assert released.state == DaemonState.WAITING_FOR_PERSON and "pfd follow" in released.reason
 
 
 def test_safe_stop_from_any_state_ends_when_the_reason_clears():
@@ -168,7 +174,7 @@ def test_a_device_that_fails_to_start_is_tried_again_until_it_comes_up(cfg, shor
     devices = dataclasses.replace(devices, laser=flaky)
     systemd = NotifySocket(tmp_path / "notify")
     notifier = Notifier.from_environment({"NOTIFY_SOCKET": str(systemd.path), "WATCHDOG_USEC": "200000"})
-    control, ticks, _ = _service_run(cfg, short_course, 3.0, devices=devices, bench=bench, notifier=notifier)
+    control, ticks, _ = _service_run(cfg, short_course, 5.0, devices=devices, bench=bench, notifier=notifier)
     messages = systemd.drain()
     assert flaky.tries == 4
     waiting = [m for m in messages if "waiting for the laser scanner: cannot open the S300" in m]
@@ -210,6 +216,50 @@ def test_the_status_socket_follows_the_daemon(cfg, short_course, tmp_path):
     asyncio.run(main())
     assert seen["state"] in ("waiting_for_person", "following") and seen["ticks"] > 10
     assert seen["algorithm"] == "path-following" and seen["dry_run"] is False
+
+
+def test_pfd_follow_and_release_reach_the_daemon_through_its_socket(cfg, tmp_path):
+    """A person waits 3 m in front, too far to engage by standing: nothing moves until `follow`."""
+    course = course_from_dict(
+        {
+            "name": "waiting",
+            "wall": [{"points": [[-3.0, -3.0], [8.0, -3.0], [8.0, 3.0], [-3.0, 3.0], [-3.0, -3.0]]}],
+            "person": {"path": [[1.8, 0.0], [5.0, 0.0]], "speed": 0.5, "start_after": 2.0},
+            "robot": {"pose": [-1.2, 0.0, 0.0]},
+        },
+        "waiting.toml",
+    )
+    path = tmp_path / "status.sock"
+    answers = {}
+
+    async def operator():
+        await asyncio.sleep(0.3)
+        answers["before"] = await asyncio.to_thread(read_status, path)
+        answers["dance"] = await asyncio.to_thread(read_status, path, 2.0, "dance")
+        answers["follow"] = await asyncio.to_thread(read_status, path, 2.0, "follow")
+        await asyncio.sleep(0.3)
+        answers["after"] = await asyncio.to_thread(read_status, path)
+
+    ticks = []
+
+    async def main():
+        bench, devices = build_bench(course, cfg, 0)
+
+        def until(out):
+            ticks.append(out)
+            return out.t < 8.0
+
+        task = asyncio.create_task(operator())
+        await run_service(devices, FollowPipeline(cfg), cfg, ScaledClock(4.0), lambda t: bench.advance(t - bench.t), until, False, status=StatusServer(path))
+        await task
+
+    asyncio.run(main())
+    assert answers["before"]["state"] == "waiting_for_person" and answers["before"]["engagement"]["state"] == "idle"
+    assert answers["dance"]["ok"] is False and "follow, release" in answers["dance"]["error"]
+    assert answers["follow"]["ok"] is True and answers["follow"]["request"] == "follow"
+    assert answers["after"]["engagement"]["state"] == "following" and answers["after"]["engagement"]["how"] == "follow command"
+    engaged = next(o.t for o in ticks if o.engagement == "following")
+    assert all(o.v == 0.0 for o in ticks if o.t < engaged) and max(o.v for o in ticks) > 0.2
 
 
 def test_a_dry_run_sends_no_motion(cfg, short_course):

@@ -143,7 +143,8 @@ def test_a_run_reads_back_exactly_as_the_pipeline_saw_it(sim_ticks: list[Tick], 
         assert o["person_f0"] == (None if out.person_f0 is None else out.person_f0.tolist())
         assert np.array_equal(np.reshape(o["new_path"], (-1, 2)), out.new_path)
         if out.frame_processed:
-            assert got.detections_fk is not None and np.array_equal(got.detections_fk, out.detections_fk)
+            assert got.detections_fk is not None and np.array_equal(got.detections_fk[:, :2], out.detections_fk)
+            assert np.array_equal(got.detections_fk[:, 2:], out.bodies, equal_nan=True)  # height, shoulder width
         else:
             assert got.detections_fk is None
     assert any(out.track is not None and not out.track.lost for _, out in sim_ticks), "the run should follow someone"
@@ -196,7 +197,7 @@ def test_every_message_validates_against_the_schema_published_with_it(sim_ticks:
     writer = TelemetryWriter(cfg, wall_clock=lambda: WALL_START)
     with writer:
         writer.write_event(0.0, "info", "started", state="STARTING")
-        for k, (inp, out) in enumerate(sim_ticks[:60]):
+        for k, (inp, out) in enumerate(sim_ticks[45:105]):
             writer.write_tick(inp, out)
             writer.write_truth(inp.t, Pose2D(0.1 * k, 0.0, 0.0), None if k % 2 else (1.0, 2.0))
     published, messages = _schemas_and_messages(writer.files[0])

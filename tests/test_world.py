@@ -17,7 +17,15 @@ from pfd.sim_drivers.course import (
     load_course,
     walker_reach,
 )
-from pfd.sim_drivers.people import ARM_RADIUS, ARM_SWING, CHEST_DEPTH, HIP_WIDTH, LEG_RADIUS, PARTS, SHOULDER_WIDTH
+from pfd.sim_drivers.people import (
+    ARM_RADIUS,
+    ARM_SWING,
+    CHEST_DEPTH,
+    HIP_WIDTH,
+    LEG_RADIUS,
+    PARTS,
+    SHOULDER_WIDTH,
+)
 from pfd.sim_drivers.world import S300_RANGE_MAX, World
 
 CFG = PfdConfig()
@@ -278,13 +286,13 @@ def test_people_walk_their_paths() -> None:
     course = on_the_marks(load_course("corridor"))
     world = World(course, CFG, 0)
     np.testing.assert_allclose(world.person_position, course.person.path[0])
-    world.step(3.0)
-    np.testing.assert_allclose(world.person_position, [1.0, 0.0], atol=1e-9)
+    world.step(4.5)  # standing still for start_after, then 1 m at 0.5 m/s
+    np.testing.assert_allclose(world.person_position, [0.5 * (4.5 - course.person.start_after), 0.0], atol=1e-9)
     people = world.people_positions()
     assert people.shape == (2, 2)
-    np.testing.assert_allclose(people[1], course.bystanders[0].position(3.0))
+    np.testing.assert_allclose(people[1], course.bystanders[0].position(4.5))
     assert not world.person_finished
-    world.step(course.person.end_time - 3.0 + 0.1)
+    world.step(course.person.end_time - 4.5 + 0.1)
     assert world.person_finished
 
 

@@ -267,12 +267,17 @@ TICK = _obj(
                     )
                 ),
                 "new_path": _array(XY),
+                "engagement": STRING,
             },
-            "What the tick decided",
+            "What the tick decided; engagement: idle, following or searching",
+            optional=("engagement",),
         ),
+        "request": STRING,
     },
-    "One control tick: the readings it saw (scan and frame by reference) and what it decided.",
+    "One control tick: the readings it saw (scan and frame by reference), an operator's request delivered "
+    "with it (follow, release; empty for none), and what it decided.",
     title="pfd.Tick",
+    optional=("request",),
 )
 
 DETECTIONS = _obj(
@@ -285,10 +290,13 @@ DETECTIONS = _obj(
         "intrinsics": INTRINSICS,
         "processed": BOOLEAN,
         "people": _nullable(_array(XY)),
+        "bodies": _nullable(_array(_array(NUMBER_OR_NULL, 2))),
     },
     "A depth frame the loop saw for the first time: its identity, and the people the detector found in it "
-    "(ground x, y in the frame's Fk; null when the pipeline did not process the frame).",
+    "(ground x, y in the frame's Fk; null when the pipeline did not process the frame), with each one's "
+    "height and shoulder width (m; null where not measured) in bodies.",
     title="pfd.Detections",
+    optional=("bodies",),
 )
 
 TRUTH = _obj(

@@ -160,12 +160,16 @@ class ControlLoop:
         self.stats = LoopStats()
         self.last: TickOutputs | None = None
         self.last_inputs: TickInputs | None = None
+        self.requests: deque[str] = deque(maxlen=8)
+        """Operators' requests (follow, release), each delivered with the next tick's inputs."""
 
     def tick(self, t: float, late_s: float = 0.0) -> TickOutputs:
         """One tick at loop time ``t``, started ``late_s`` after its deadline: the same code whatever drives the loop."""
         if self.before_tick is not None:
             self.before_tick(t)
         inputs = read_inputs(self.devices, t)
+        if self.requests:
+            inputs = replace(inputs, request=self.requests.popleft())
         out = self.pipeline.step(inputs)
         if late_s > self.overrun_stop_s:
             out = held(out, f"loop overran: tick {late_s * 1000:.0f} ms late")

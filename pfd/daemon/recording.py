@@ -67,7 +67,8 @@ _LEVEL_NAMES = {value: name for name, value in LOG_LEVELS.items()}
 @dataclass(frozen=True)
 class RecordedTick:
     """One recorded tick: its inputs, its outputs as written (``pfd.Tick``'s ``out``), and the people
-    the detector saw in the frame processed on this tick (None: no frame was processed)."""
+    the detector saw in the frame processed on this tick (None: no frame was processed): (N, 4) positions
+    with height and shoulder width (NaN where not measured, or not recorded)."""
 
     inputs: TickInputs
     outputs: dict[str, Any]
@@ -155,6 +156,14 @@ def _scan_ranges(values: list[float | None]) -> FloatArray:
     return ranges
 
 
+def _with_bodies(people: FloatArray, bodies: list[list[float | None]] | None) -> FloatArray:
+    """Positions and (where recorded) heights and shoulder widths, side by side; None is NaN."""
+    body = np.full((len(people), 2), np.nan)
+    if bodies is not None and len(bodies) == len(people):
+        body = np.array([[np.nan if v is None else v for v in row] for row in bodies], dtype=float).reshape(-1, 2)
+    return np.hstack([people, body])
+
+
 def _readonly(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
@@ -169,6 +178,7 @@ class _Rebuilder:
         self._scan: LaserScan | None = None
         self._frame: DepthFrame | None = None
         self._people: list[list[float]] | None = None
+        self._bodies: list[list[float | None]] | None = None
 
     def scan(self, m: dict[str, Any]) -> None:
         ranges = _readonly(_scan_ranges(m["ranges"]))
@@ -186,6 +196,7 @@ class _Rebuilder:
         empty = _readonly(np.zeros((0, 0), dtype=np.float32))
         self._frame = DepthFrame(m["t"], empty, CameraIntrinsics(**m["intrinsics"]), m["sequence"], m["source"], m["decimation"])
         self._people = m["people"]
+        self._bodies = m.get("bodies")
 
     def depth(self, m: dict[str, Any]) -> None:
         frame = self._frame
@@ -203,6 +214,7 @@ class _Rebuilder:
             odometry=None if o is None else Odometry(o["t"], Pose2D(o["x"], o["y"], o["theta"]), o["v"], o["omega"]),
             pan=None if p is None else PanState(p["t"], p["angle"], p["rate"], p["homed"]),
             scan=self._referred(m, "scan", self._scan),
+            request=m.get("request", ""),
             frame=self._referred(m, "frame", self._frame),
             base=None
             if b is None
@@ -210,7 +222,7 @@ class _Rebuilder:
         )
         out = m["out"]
         people = self._people if out["frame_processed"] else None
-        detections = None if people is None else np.array(people, dtype=float).reshape(-1, 2)
+        detections = None if people is None else _with_bodies(np.array(people, dtype=float).reshape(-1, 2), self._bodies)
         return RecordedTick(inputs, out, detections)
 
     def _referred(self, m: dict[str, Any], kind: str, reading: Any) -> Any:

@@ -207,6 +207,7 @@ async def run_service(
         if status is not None:
             await status.start()
             status.latest = lambda: _snapshot(control)
+            status.on_request = lambda request: _queue_request(control, request)
             status.update(pid=os.getpid(), algorithm=cfg.algorithm, dry_run=not motion, state=machine.state.value, reason=machine.reason)
         notify.status(machine.state.value + ": " + machine.reason)
 
@@ -264,14 +265,23 @@ def _safely(fn: Callable[..., Any], *args: Any) -> None:
         log.exception("shutdown step failed", step=getattr(fn, "__name__", str(fn)))
 
 
+def _queue_request(control: ControlLoop, request: str) -> dict[str, Any]:
+    """An operator's follow or release, handed to the next tick."""
+    control.requests.append(request)
+    log.info("operator request", request=request)
+    return {"note": "taken on the next tick", "engagement": control.pipeline.engagement.as_json()}
+
+
 def _snapshot(control: ControlLoop) -> dict[str, Any]:
     """What `pfd status` shows of the latest tick (nothing before the first)."""
     out, stats = control.last, control.stats
+    engagement = control.pipeline.engagement.as_json()
     if out is None:
-        return {"ticks": stats.ticks}
+        return {"ticks": stats.ticks, "engagement": engagement}
     track = out.track
     return {
         "t": round(out.t, 3),
+        "engagement": engagement,
         "mode": out.mode,
         "stop_reason": out.stop_reason,
         "v": round(out.v, 3),

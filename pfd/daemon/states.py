@@ -1,7 +1,7 @@
 """What the daemon is doing, as one state an operator (and systemd's STATUS=) can read.
 
-STARTING -> HOMING -> WAITING_FOR_PERSON -> FOLLOWING <-> LOST, and SAFE_STOP from any state while the
-base is held at zero for safety (a stale scan or odometry, a base error or e-stop, a lost localization,
+STARTING -> HOMING -> WAITING_FOR_PERSON -> FOLLOWING <-> LOST (-> WAITING_FOR_PERSON on release), and
+SAFE_STOP from any state while the base is held at zero for safety (a stale scan or odometry, a base error or e-stop, a lost localization,
 a loop that overran badly, shutdown). SAFE_STOP ends by itself when the reason clears: the state is
 derived afresh at every tick from that tick's outputs, so it can never stick in a state the inputs no
 longer justify. Pure: time is an argument.
@@ -13,6 +13,9 @@ from dataclasses import dataclass
 from enum import Enum
 
 from pfd.pipeline import TickOutputs
+
+
+WAITING_HOW = "stand still in front of the robot for a moment, or send `pfd follow`"
 
 
 class DaemonState(str, Enum):
@@ -45,7 +48,6 @@ class StateMachine:
         self.state = DaemonState.STARTING
         self.reason = "connecting the devices"
         self.since = t
-        self._acquired = False
 
     def _go(self, t: float, state: DaemonState, reason: str = "") -> StateChange | None:
         if state == self.state and reason == self.reason:
@@ -65,15 +67,12 @@ class StateMachine:
 
     def tick(self, t: float, out: TickOutputs, pan_homed: bool) -> StateChange | None:
         """The state after a control tick with outputs ``out``."""
-        track = out.track
-        if track is not None and track.position is not None and not track.lost:
-            self._acquired = True
         if out.stop_reason:
             return self._go(t, DaemonState.SAFE_STOP, out.stop_reason)
         if not pan_homed:
             return self._go(t, DaemonState.HOMING, "finding the pan axis's zero")
-        if not self._acquired:
-            return self._go(t, DaemonState.WAITING_FOR_PERSON)
-        if track is None or track.lost:
-            return self._go(t, DaemonState.LOST, "person out of sight; holding the last path")
+        if out.engagement == "idle":
+            return self._go(t, DaemonState.WAITING_FOR_PERSON, WAITING_HOW)
+        if out.engagement == "searching":
+            return self._go(t, DaemonState.LOST, "target out of sight: only they are taken up again; driving the last path")
         return self._go(t, DaemonState.FOLLOWING)

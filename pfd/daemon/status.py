@@ -2,9 +2,11 @@
 state it logged to the journal).
 
 The daemon keeps one JSON snapshot up to date (state, reason, loop counters, device health) and hands it
-to whoever connects, one line per connection; nothing is read from the client, so a stuck or hostile
-client cannot slow the loop. The socket lives in systemd's RuntimeDirectory (/run/pfd) and is readable
-by the pfd group only.
+to whoever connects, one line per connection. A client may first send one short line: ``follow`` (follow
+the nearest person in front) or ``release`` (stop following), answered with the request's outcome; a
+client that sends nothing (or ``status``) gets the snapshot. Each connection is its own task with a
+bounded read and a timeout, so a stuck or hostile client cannot slow the loop. The socket lives in
+systemd's RuntimeDirectory (/run/pfd) and is readable and writable by the pfd group only.
 """
 
 from __future__ import annotations
@@ -27,6 +29,11 @@ log = get_logger("status")
 
 SOCKET_MODE = 0o660
 READ_LIMIT = 1 << 20  # a status line is a few kB; this bounds a confused peer
+REQUEST_LIMIT = 64
+"""A request line is a word; a longer one is refused."""
+REQUEST_WAIT_S = 0.2
+"""How long the server waits for a request line before answering with the status (older clients send none)."""
+REQUESTS = ("follow", "release")
 
 
 class StatusUnavailableError(PfdError):
@@ -41,6 +48,8 @@ class StatusServer:
         self.snapshot: dict[str, Any] = {}
         self.latest: Callable[[], dict[str, Any]] | None = None
         """Fields of the moment (the latest tick's), computed only when someone asks: not on every tick."""
+        self.on_request: Callable[[str], dict[str, Any]] | None = None
+        """Takes a request (follow, release) and says what became of it; None: requests are refused."""
         self._server: asyncio.AbstractServer | None = None
 
     async def start(self) -> None:
@@ -64,12 +73,20 @@ class StatusServer:
 
     async def _answer(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
-            writer.write(json.dumps(self.current(), default=str).encode() + b"\n")
+            request = await _request_line(reader)
+            writer.write(json.dumps(self._reply(request), default=str).encode() + b"\n")
             await writer.drain()
         except (ConnectionError, OSError):
             pass  # the client went away: nothing to do
         finally:
             writer.close()
+
+    def _reply(self, request: str) -> dict[str, Any]:
+        if request in ("", "status"):
+            return self.current()
+        if request not in REQUESTS or self.on_request is None:
+            return {"ok": False, "error": f"unknown request {request[:REQUEST_LIMIT]!r}: send follow, release or status"}
+        return {"ok": True, "request": request, **self.on_request(request)}
 
     async def stop(self) -> None:
         if self._server is not None:
@@ -80,12 +97,23 @@ class StatusServer:
             self.path.unlink()
 
 
-def read_status(path: str | Path, timeout: float = 2.0) -> dict[str, Any]:
-    """The running daemon's snapshot; StatusUnavailableError when none answers."""
+async def _request_line(reader: asyncio.StreamReader) -> str:
+    """The client's request word, or "" when it sends none in time (then it wants the status)."""
+    try:
+        line = await asyncio.wait_for(reader.readline(), REQUEST_WAIT_S)
+    except (asyncio.TimeoutError, ValueError):  # ValueError: a line over the stream's limit
+        return ""
+    return line[: REQUEST_LIMIT + 1].decode(errors="replace").strip()
+
+
+def read_status(path: str | Path, timeout: float = 2.0, request: str = "") -> dict[str, Any]:
+    """The running daemon's snapshot, or its answer to ``request`` (follow, release); StatusUnavailableError
+    when none answers."""
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     sock.settimeout(timeout)
     try:
         sock.connect(str(path))
+        sock.sendall((request or "status").encode() + b"\n")
         data = b""
         while not data.endswith(b"\n") and len(data) < READ_LIMIT:
             chunk = sock.recv(65536)

@@ -23,7 +23,7 @@ from pfd.daemon.foxglove_schemas import (
     LOG_LEVELS,
 )
 from pfd.drivers.interfaces import CameraIntrinsics, DepthFrame, LaserScan
-from pfd.geometry import Pose2D
+from pfd.geometry import FloatArray, Pose2D
 from pfd.pipeline import TickInputs, TickOutputs
 
 TOPIC_TICK = "/pfd/tick"
@@ -76,6 +76,12 @@ def _dumps(obj: Any) -> bytes:
 def _stamp(ns: int) -> dict[str, int]:
     sec, nsec = divmod(ns, 1_000_000_000)
     return {"sec": sec, "nsec": nsec}
+
+
+def _bodies(bodies: FloatArray | None, n: int) -> list[list[float | None]]:
+    """Each person's height and shoulder width for the recording, null where not measured."""
+    rows = np.full((n, 2), np.nan) if bodies is None else np.asarray(bodies, dtype=float).reshape(-1, 2)
+    return [[_finite(h), _finite(w)] for h, w in rows]
 
 
 def _finite(x: float) -> float | None:
@@ -242,6 +248,7 @@ class Encoder:
             },
             "processed": bool(out.frame_processed),
             "people": None if people is None else np.asarray(people, dtype=float).reshape(-1, 2).tolist(),
+            "bodies": None if people is None else _bodies(out.bodies, len(people)),
         }
 
     def _image_due(self, frame: DepthFrame, out: TickOutputs) -> bool:
@@ -311,6 +318,7 @@ class Encoder:
             "scan": _ref(inp.scan),
             "frame": _ref(inp.frame),
             "out": self._outputs(out),
+            "request": inp.request,
         }
 
     @staticmethod
@@ -325,6 +333,7 @@ class Encoder:
             "safety_scale": float(out.safety_scale),
             "gap": None if out.gap is None else float(out.gap),
             "n_detections": int(out.n_detections),
+            "engagement": out.engagement,
             "frame_processed": bool(out.frame_processed),
             "replanned": bool(out.replanned),
             "person_f0": _xy(out.person_f0),

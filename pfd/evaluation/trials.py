@@ -28,10 +28,13 @@ from pfd.evaluation.metrics import (
     pursuit_ratio,
 )
 from pfd.geometry import FloatArray, Pose2D
+from pfd.log import get_logger
 from pfd.pipeline import FollowPipeline, TickOutputs, build_pipeline
 from pfd.sim_drivers.course import Course
 from pfd.sim_drivers.twins import SimBench
 from pfd.sim_drivers.world import World
+
+log = get_logger("trial")
 
 METRICS = (
     "completion_ratio",
@@ -80,6 +83,12 @@ class TrialResult:
 
 def build_bench(course: Course, cfg: PfdConfig, seed: int, render_stride: int | None = None) -> tuple[SimBench, Devices]:
     """A seeded world with its four twins."""
+    if course.person.start_after < cfg.tracking.engage_s:
+        log.warning(
+            "the person starts walking before they can engage by standing still: the robot will not follow",
+            course=course.name, start_after_s=course.person.start_after, engage_s=cfg.tracking.engage_s,
+            fix="give the course's [person] a start_after of at least tracking.engage_s",
+        )  # fmt: skip
     bench = SimBench(World(course, cfg, seed), cfg, render_stride)
     return bench, Devices(pan=bench.pan, laser=bench.laser, camera=bench.camera, base=bench.base)
 

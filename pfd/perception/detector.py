@@ -101,7 +101,7 @@ class PersonDetection:
     are annotated in depth captures; :attr:`centre` is the body's axis behind it. ``height`` is the top
     of the person above the floor, ``head`` the head's centroid in the camera optical frame, ``bbox`` the
     half-open image box (row0, col0, row1, col1) in full-resolution pixels. ``partial``: the body runs
-    off a side of the image, so the position is less certain.
+    off a side of the image, so the position is less certain. ``shoulder_width``: across the line of sight.
     """
 
     x: float
@@ -112,6 +112,7 @@ class PersonDetection:
     score: float
     bbox: tuple[int, int, int, int]
     partial: bool = False
+    shoulder_width: float = math.nan
 
     @property
     def range(self) -> float:
@@ -432,4 +433,5 @@ def _person(
         score=float(fill * (0.5 if partial else 1.0)),
         bbox=image_box(pix, points.shape, points.stride, shape),
         partial=partial,
+        shoulder_width=body.shoulder_width,
     )

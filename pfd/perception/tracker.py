@@ -5,8 +5,10 @@ gate is centred on the prediction and widens with the time since the last associ
 as fast as a person can walk, so a bystander passing close by does not take over and the tracker never
 jumps to a detection the target could not have reached. After ``loss_timeout_s`` without an associated
 detection the track is lost (one event per loss); it keeps coasting with decaying velocity and is taken
-up again by a detection in the enlarged gate, or, after ``reacquire_after_s``, by the acquisition rule.
-Time is always an argument: the tracker never reads a clock.
+up again by a detection in the gate, which goes on growing at walking speed while the track is lost.
+Whom to follow is not the tracker's choice: :meth:`PersonTracker.start` begins a track where the caller
+says (:mod:`pfd.perception.engagement` decides), and :meth:`PersonTracker.release` ends it. Time is always
+an argument: the tracker never reads a clock.
 """
 
 from __future__ import annotations
@@ -18,13 +20,17 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from pfd.config import TrackingConfig
-from pfd.geometry import FloatArray, Pose2D
+from pfd.geometry import FloatArray
 
 MAX_WALKING_SPEED = 1.5
 """The gate grows by this much per second without an associated detection (m/s)."""
 
 MAX_GATE = 3.0
-"""The gate never grows beyond this radius (m)."""
+"""While tracked, the gate never grows beyond this radius (m)."""
+
+LOST_MAX_GATE = 8.0
+"""While lost, the gate grows up to this radius (m): a person walking on is found again some seconds later
+(the caller narrows the candidates to those who match the target)."""
 
 LOST_VELOCITY_DECAY_S = 1.0
 """Once lost, the estimated velocity decays with this time constant (s): a lost person is assumed to stop."""
@@ -39,9 +45,10 @@ _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
 class TrackState:
     """The tracker's output after one depth frame.
 
-    ``position`` is the estimate at ``t`` (a prediction when ``measured`` is False), None before the first
-    acquisition. ``time_since_update`` is the time since the last associated detection (inf without a
-    track). ``track_id`` is 0 before the first acquisition and grows by one on every new identity.
+    ``position`` is the estimate at ``t`` (a prediction when ``measured`` is False), None without a track.
+    ``time_since_update`` is the time since the last associated detection (inf without a track).
+    ``track_id`` is 0 before the first track and grows by one on every new one. ``detection`` is the index
+    of the detection the track took in this update (None when it took none).
     """
 
     t: float
@@ -52,6 +59,7 @@ class TrackState:
     track_id: int
     loss_events: int
     measured: bool
+    detection: int | None = None
 
 
 def _transition(dt: float, lost: bool) -> FloatArray:
@@ -89,10 +97,15 @@ class PersonTracker:
         """Loss-of-track events so far."""
         return self._loss_events
 
+    @property
+    def tracking(self) -> bool:
+        """Whether there is a track (held or lost) to update."""
+        return self._x is not None
+
     def gate(self, t: float) -> float:
         """Association radius around the prediction at time t (m)."""
         elapsed = max(0.0, t - self._t_measured) if self._x is not None else 0.0
-        return min(self._cfg.gate_m + MAX_WALKING_SPEED * elapsed, MAX_GATE)
+        return min(self._cfg.gate_m + MAX_WALKING_SPEED * elapsed, LOST_MAX_GATE if self._lost else MAX_GATE)
 
     def predict(self, t: float) -> FloatArray | None:
         """Predicted position at time t (for pan control between frames), None without a track."""
@@ -101,34 +114,39 @@ class PersonTracker:
         x, _ = self._propagate(t)
         return x[:2].copy()
 
-    def update(self, t: float, detections_f0: ArrayLike, viewpoint_f0: Pose2D) -> TrackState:
-        """Take in the detections of the frame taken at ``t`` (an (N, 2) array in F0, N may be 0).
+    def start(self, t: float, position_f0: ArrayLike) -> TrackState:
+        """Begin a new track (a new identity) on a person at ``position_f0``, standing still for all we know."""
+        m = self._cfg.measurement_noise
+        x, y = (float(v) for v in np.asarray(position_f0, dtype=float).reshape(2))
+        self._x = np.array([x, y, 0.0, 0.0])
+        self._p = np.diag([m * m, m * m, INITIAL_SPEED_STD**2, INITIAL_SPEED_STD**2])
+        self._t = self._t_measured = float(t)
+        self._lost = False
+        self._track_id += 1
+        return self._state(float(t), True)
 
-        ``viewpoint_f0`` is the camera's pose in F0 (position and viewing direction including the pan),
-        used to pick whom to follow when there is no track.
-        """
+    def release(self) -> None:
+        """End the track: nobody is followed until :meth:`start` (the loss events are kept)."""
+        self._x = None
+        self._lost = False
+
+    def update(self, t: float, detections_f0: ArrayLike) -> TrackState:
+        """Take in the detections of the frame taken at ``t`` (an (N, 2) array in F0, N may be 0)."""
         t = float(t)
         dets = np.asarray(detections_f0, dtype=float).reshape(-1, 2)
-        dets = dets[np.all(np.isfinite(dets), axis=1)]
-        measured = False
         if self._x is None:
-            measured = self._acquire(t, dets, viewpoint_f0)
-        else:
-            self._x, self._p = self._propagate(t)
-            self._t = max(t, self._t)
-            chosen = self._associate(t, dets)
-            if chosen is not None:
-                self._correct(chosen)
-                self._t_measured = self._t
-                self._lost = False
-                measured = True
-            elif not self._lost and t - self._t_measured >= self._cfg.loss_timeout_s - 1e-9:
-                self._lost = True
-                self._loss_events += 1
-            lost_for = t - self._t_measured - self._cfg.loss_timeout_s
-            if self._lost and lost_for >= self._cfg.reacquire_after_s - 1e-9:
-                measured = self._acquire(t, dets, viewpoint_f0)
-        return self._state(t, measured)
+            return self._state(t, False)
+        self._x, self._p = self._propagate(t)
+        self._t = max(t, self._t)
+        chosen = self._associate(t, dets)
+        if chosen is not None:
+            self._correct(dets[chosen])
+            self._t_measured = self._t
+            self._lost = False
+        elif not self._lost and t - self._t_measured >= self._cfg.loss_timeout_s - 1e-9:
+            self._lost = True
+            self._loss_events += 1
+        return self._state(t, chosen is not None, chosen)
 
     # --- internals -----------------------------------------------------------------------------
 
@@ -139,14 +157,16 @@ class PersonTracker:
         f = _transition(dt, self._lost)
         return f @ self._x, f @ self._p @ f.T + _process_noise(dt, self._cfg.process_noise)
 
-    def _associate(self, t: float, dets: FloatArray) -> FloatArray | None:
-        """The detection nearest to the prediction, if it lies inside the gate."""
+    def _associate(self, t: float, dets: FloatArray) -> int | None:
+        """The index of the (finite) detection nearest to the prediction, if it lies inside the gate."""
         assert self._x is not None
-        if len(dets) == 0:
+        with np.errstate(invalid="ignore"):
+            dist = np.hypot(*(dets - self._x[:2]).T)
+        dist[~np.isfinite(dist)] = np.inf
+        if len(dets) == 0 or not np.isfinite(dist).any():
             return None
-        dist = np.hypot(*(dets - self._x[:2]).T)
         best = int(np.argmin(dist))
-        return dets[best] if dist[best] <= self.gate(t) else None
+        return best if dist[best] <= self.gate(t) else None
 
     def _correct(self, z: FloatArray) -> None:
         assert self._x is not None
@@ -157,29 +177,9 @@ class PersonTracker:
         i_kh = np.eye(4) - k @ _H
         self._p = i_kh @ self._p @ i_kh.T + k @ r @ k.T  # Joseph form: stays symmetric positive definite
 
-    def _acquire(self, t: float, dets: FloatArray, viewpoint: Pose2D) -> bool:
-        """Start a new identity on the nearest detection in front of the viewpoint; False if there is none."""
-        if len(dets) == 0:
-            return False
-        rel = viewpoint.inverse_apply(dets)
-        rng = np.hypot(rel[:, 0], rel[:, 1])
-        ahead = (rng <= self._cfg.acquire_max_range) & (
-            np.abs(np.arctan2(rel[:, 1], rel[:, 0])) <= math.radians(self._cfg.acquire_max_bearing_deg)
-        )
-        if not np.any(ahead):
-            return False
-        best = int(np.flatnonzero(ahead)[np.argmin(rng[ahead])])
-        m = self._cfg.measurement_noise
-        self._x = np.array([dets[best, 0], dets[best, 1], 0.0, 0.0])
-        self._p = np.diag([m * m, m * m, INITIAL_SPEED_STD**2, INITIAL_SPEED_STD**2])
-        self._t = self._t_measured = t
-        self._lost = False
-        self._track_id += 1
-        return True
-
-    def _state(self, t: float, measured: bool) -> TrackState:
+    def _state(self, t: float, measured: bool, detection: int | None = None) -> TrackState:
         if self._x is None:
-            return TrackState(t, None, np.zeros(2), math.inf, False, 0, self._loss_events, False)
+            return TrackState(t, None, np.zeros(2), math.inf, False, self._track_id, self._loss_events, False)
         return TrackState(
             t=t,
             position=self._x[:2].copy(),
@@ -189,4 +189,5 @@ class PersonTracker:
             track_id=self._track_id,
             loss_events=self._loss_events,
             measured=measured,
+            detection=detection,
         )
