@@ -311,6 +311,9 @@ class KinectConfig(Section):
     mirrored: bool = Field(
         True, description="the library delivers images mirrored left to right, as libfreenect2 does (its issue #172): flip them back"
     )
+    latency_s: float = _float(
+        0.02, "least time from a frame's exposure to its arrival (s): USB transfer and depth processing; frames are stamped with the device's clock less this", ge=0, le=1
+    )
     replay_path: str = Field("", description="replay: a folder of frames, PCD captures or a pfd recording")
     replay_rate_hz: float = _float(30.0, "replay: frames per second", gt=0, le=120)
     replay_loop: bool = Field(True, description="replay: start again after the last frame")

@@ -301,6 +301,9 @@ class FollowPipeline:
         """Run one tick."""
         if inp.pan is not None and not inp.pan.homed:
             inp = replace(inp, pan=None)  # an unhomed angle would place people wrongly
+        # Equation 8 differentiates the odometry's own heading: on the map (adaptive mode) every
+        # localization correction would be a jump of the heading, and so a spike of the pan rate.
+        wheel_theta = inp.odometry.pose.theta if inp.odometry is not None else 0.0
         inp, estimate = self._on_map(inp)
         if inp.request:
             self._serve(inp.request, inp.t)
@@ -334,8 +337,8 @@ class FollowPipeline:
             if tracking:
                 fk = world_to_kinect(person, inp.pan.angle, self.cfg.robot.kinect_fm, inp.odometry.pose)
                 b = float(bearing(fk))
-            # Equation 8 differentiates the heading over the odometry's own timestamps.
-            pan_rate = self.pan.step(inp.odometry.t, b, inp.odometry.pose.theta, inp.pan.angle)
+            # Equation 8 differentiates the odometry's heading over the odometry's own timestamps.
+            pan_rate = self.pan.step(inp.odometry.t, b, wheel_theta, inp.pan.angle)
 
         reason = self.stop_reason(inp)
         pose = inp.odometry.pose if inp.odometry is not None else None

@@ -24,7 +24,7 @@ from pfd.perception.captures import Capture, read_manifest
 from pfd.perception.detector import detect
 from pfd.perception.floor import Floor
 from pfd.perception.pcd import PointCloud
-from pfd.sim_drivers.fake_pylibfreenect2 import FakeFreenect2, v2_depth_from_cloud, installed
+from pfd.sim_drivers.fake_pylibfreenect2 import FakeFreenect2, installed, v2_depth_from_cloud
 
 REAL = Path(__file__).parent / "data" / "real" / "frames.json"
 SHAPE = (424, 512)

@@ -210,3 +210,31 @@ def test_unhomed_pan_readings_are_not_used(cfg, short_course):
 
     assert frames_with_people(True) > 10
     assert frames_with_people(False) == 0
+
+
+class _JumpyMap:
+    """A navigator whose localization corrects the heading by 0.2 rad at t = 1 s (and never plans)."""
+
+    def localize(self, odometry, scan):
+        return None
+
+    def on_map(self, pose):
+        return Pose2D(pose.x, pose.y, pose.theta + (0.2 if self.t >= 1.0 else 0.0))
+
+    def stop_reason(self):
+        return ""
+
+    def maybe_replan(self, robot, person, current, path_used_up=False):
+        return None
+
+
+def test_a_localization_correction_is_no_pan_rate_spike(cfg):
+    """Equation 8 counter-rotates the odometry's turn, not the map's: a corrected heading (adaptive mode)
+    is a jump of 0.2 rad in one tick, which differentiated would be a 6 rad/s pan command."""
+    navigator = _JumpyMap()
+    pipeline = FollowPipeline(with_overrides(cfg, algorithm="adaptive"), navigator)
+    rates = []
+    for k in range(60):
+        t = navigator.t = k / 30
+        rates.append(pipeline.step(dataclasses.replace(_inputs(t=t, odom_t=t, scan_t=t), odometry=Odometry(t, Pose2D(), 0.0, 0.0))).pan_rate)
+    assert max(abs(r) for r in rates) < 1e-9

@@ -13,7 +13,7 @@ import pytest
 
 from pfd.config import PfdConfig, S300Config
 from pfd.drivers.interfaces import LaserScan
-from pfd.drivers.sick_s300 import S300Laser, S300LaserScanner, S300Scan, ScanClock
+from pfd.drivers.sick_s300 import S300Laser, S300LaserScanner, S300Scan, scan_clock
 from pfd.errors import DeviceConnectionError, DeviceTimeoutError
 from pfd.sim_drivers.pty_link import PtyLink
 from pfd.sim_drivers.s300_emulator import PtyS300Emulator, person_scene, room_scene
@@ -226,19 +226,19 @@ def _arrivals(n: int, rng: np.random.Generator, drift: float = 80e-6, t0: float 
 def test_scan_clock_removes_jitter_and_tracks_drift() -> None:
     rng = np.random.default_rng(0)
     starts, arrivals = _arrivals(1500, rng)
-    clock = ScanClock(latency_s=0.045)
+    clock = scan_clock(latency_s=0.045)
     stamps = np.array([clock.stamp(k, a) for k, a in enumerate(arrivals)])
     err = stamps - starts
     assert np.all(np.diff(stamps) >= 0)
     assert np.abs(err[200:]).max() < 0.0015  # raw arrivals scatter by tens of ms
     assert np.abs((arrivals - 0.045 - starts)[200:]).max() > 0.02
-    assert clock.period == pytest.approx(0.04 * (1 + 80e-6), rel=2e-5)
+    assert clock.unit == pytest.approx(0.04 * (1 + 80e-6), rel=2e-5)
 
 
 def test_scan_clock_across_a_counter_wrap_and_a_restart() -> None:
     rng = np.random.default_rng(1)
     starts, arrivals = _arrivals(400, rng, drift=0.0)
-    clock = ScanClock(latency_s=0.045)
+    clock = scan_clock(latency_s=0.045)
     first = 2**32 - 100
     stamps = [clock.stamp((first + k) % 2**32, a) for k, a in enumerate(arrivals)]
     assert abs(stamps[-1] - starts[-1]) < 0.002  # continuous through the wrap

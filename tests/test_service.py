@@ -22,9 +22,9 @@ from pfd.daemon.status import (
 )
 from pfd.errors import ConfigError, DeviceConnectionError
 from pfd.evaluation.trials import build_bench
-from pfd.sim_drivers.course import course_from_dict
 from pfd.perception.tracker import TrackState
 from pfd.pipeline import FollowPipeline, TickOutputs
+from pfd.sim_drivers.course import course_from_dict
 
 # --- States ---------------------------------------------------------------------------------------
 

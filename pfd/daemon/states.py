@@ -14,7 +14,6 @@ from enum import Enum
 
 from pfd.pipeline import TickOutputs
 
-
 WAITING_HOW = "stand still in front of the robot for a moment, or send `pfd follow`"
 
 

@@ -141,6 +141,8 @@ def diagnose_kinect(cfg: PfdConfig, *, frames: int = 30) -> dict[str, Any]:
         repeated_frames=health.repeated_frames,
         timeouts=health.timeouts,
         frame_interval_ms=None if health.frame_interval_ms is None else round(health.frame_interval_ms, 2),
+        latency_ms=None if health.latency_ms is None else round(health.latency_ms, 1),
+        arrival_jitter_ms=None if health.arrival_jitter_ms is None else round(health.arrival_jitter_ms, 2),
         intrinsics=None if intrinsics is None else {
             "width": intrinsics.width, "height": intrinsics.height, "fx": round(intrinsics.fx, 3), "fy": round(intrinsics.fy, 3),
             "cx": round(intrinsics.cx, 3), "cy": round(intrinsics.cy, 3), "pixel_offset": intrinsics.pixel_offset,

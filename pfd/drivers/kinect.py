@@ -2,8 +2,11 @@
 
 Both backends are a frame source (:mod:`pfd.drivers.kinect_sources`) under one worker thread. The thread
 blocks in the source's wait (the libfreenect2 listener, or the replay schedule) with a timeout, stamps each
-frame with the host's monotonic time at receipt, and keeps the newest frames. The control loop takes
-:meth:`KinectCamera.latest` (never blocking) and judges its age; diagnostics take every frame in order
+frame, and keeps the newest frames. Frames are stamped with
+the time of their exposure: the device's own timestamps (0.125 ms ticks) mapped to the host's monotonic
+clock with an offset and drift estimate, less ``kinect.latency_s`` (:mod:`pfd.drivers.device_clock`), so
+the depth pipeline's and USB's delay does not place people where they were a frame ago. The control loop
+takes :meth:`KinectCamera.latest` (never blocking) and judges its age; diagnostics take every frame in order
 with :meth:`KinectCamera.read`.
 
 A stream that goes silent after frames were flowing (repeated timeouts) counts as a disconnect: it is
@@ -22,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pfd.config import PfdConfig
+from pfd.drivers.device_clock import DeviceClock
 from pfd.drivers.interfaces import CameraIntrinsics, DepthCamera, DepthFrame
 from pfd.drivers.kinect_sources import (
     EndOfReplay,
@@ -67,16 +71,24 @@ QUEUE_FRAMES = 30
 """Frames kept for :meth:`KinectCamera.read` (1 s at 30 Hz); a reader further behind skips the oldest, counted."""
 RATE_WINDOW_S = 2.0
 """The frame rate in :meth:`KinectCamera.health` is measured over this much recent time."""
+TIMESTAMP_MODULO = 2**32
+"""libfreenect2's frame timestamps are 32-bit."""
+FIT_TICKS = 80_000
+"""Device ticks (10 s) the stamp window must span before the device clock's drift is fitted."""
+LAG_FRAMES = 90
+"""Frames (3 s) over which health reports the arrival lag and its jitter."""
 
 
 @dataclass(frozen=True)
 class KinectFrame(DepthFrame):
     """A depth frame with the sensor's own time (s, from its timestamp; None for replays).
 
-    ``t`` is the host's monotonic time at receipt, as for every reading in pfd.
+    ``t`` is the exposure on the host's monotonic clock, from the device's timestamp (a replay's: its
+    arrival less kinect.latency_s); ``received`` is when the frame arrived.
     """
 
     device_time_s: float | None = None
+    received: float | None = None
 
 
 @dataclass(frozen=True)
@@ -100,6 +112,10 @@ class KinectHealth:
     """Frames :meth:`KinectCamera.read` never returned because its caller fell more than the queue behind."""
     frame_interval_ms: float | None
     """Sensor frame period from the device timestamps: about 33.3 ms at 30 Hz, 66.6 ms in dark scenes."""
+    latency_ms: float | None
+    """Median time from exposure to arrival over the last frames: kinect.latency_s plus the delay beyond it."""
+    arrival_jitter_ms: float | None
+    """Spread (standard deviation) of that time: how unevenly frames are delivered."""
     valid_fraction: float | None
     """Share of pixels with depth in the newest frame."""
     ended: bool
@@ -153,6 +169,8 @@ class KinectCamera(DepthCamera):
         self._skipped = 0
         self._arrivals: deque[float] = deque()
         self._sequences = SequenceTracker()
+        self._device_clock = self._new_clock()
+        self._lags: deque[float] = deque(maxlen=LAG_FRAMES)
         self._valid_fraction: float | None = None
         self._timeouts = 0
         self._consecutive = 0
@@ -249,6 +267,8 @@ class KinectCamera(DepthCamera):
             produced, skipped, connected = self._produced, self._skipped, self._connected
         fps = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) >= 2 and recent[-1] > recent[0] else 0.0
         period = self._sequences.period_ticks
+        with self._cond:
+            lags = np.array(self._lags)
         return KinectHealth(
             backend=self.backend,
             connected=connected,
@@ -263,6 +283,8 @@ class KinectCamera(DepthCamera):
             reconnects=self._reconnects,
             skipped_by_reader=skipped,
             frame_interval_ms=None if period is None else period * TIMESTAMP_UNIT_S * 1000.0,
+            latency_ms=None if not lags.size else (self.cfg.latency_s + float(np.median(lags))) * 1000.0,
+            arrival_jitter_ms=None if lags.size < 2 else float(np.std(lags)) * 1000.0,
             valid_fraction=self._valid_fraction,
             ended=self._ended,
             last_error=self._error,
@@ -275,10 +297,14 @@ class KinectCamera(DepthCamera):
             return ReplaySource(self.cfg, self._clock, self._stopping.wait)
         return Kinect2Source(self.cfg)
 
+    def _new_clock(self) -> DeviceClock:
+        return DeviceClock(self.cfg.latency_s, TIMESTAMP_UNIT_S, TIMESTAMP_MODULO, FIT_TICKS)
+
     def _adopt(self, source: FrameSource) -> None:
         with self._cond:
             self._source = source
             self._connected = True
+        self._device_clock = self._new_clock()  # a reopened device starts its clock again
         self._flowing = False
         self._consecutive = 0
         self.intrinsics, self.pipeline, self.serial = source.intrinsics, source.pipeline, source.serial
@@ -342,19 +368,27 @@ class KinectCamera(DepthCamera):
         depth.setflags(write=False)
         self._valid_fraction = 1.0 - float(np.count_nonzero(np.isnan(depth))) / max(1, depth.size)
         assert self.intrinsics is not None
+        if raw.ticks is None:
+            exposure, lag = arrival - self.cfg.latency_s, None
+        else:
+            exposure = self._device_clock.stamp(raw.ticks, arrival)
+            lag = self._device_clock.lag
         frame = KinectFrame(
-            t=arrival,
+            t=exposure,
             depth_m=depth,
             intrinsics=self.intrinsics,
             sequence=raw.sequence,
             source=self.backend,
             device_time_s=None if raw.ticks is None else raw.ticks * TIMESTAMP_UNIT_S,
+            received=arrival,
         )
         with self._cond:
             self._frames.append(frame)
             self._produced += 1
             self._latest = frame
             self._arrivals.append(arrival)
+            if lag is not None:
+                self._lags.append(lag)
             while self._arrivals and arrival - self._arrivals[0] > RATE_WINDOW_S:
                 self._arrivals.popleft()
             self._cond.notify_all()

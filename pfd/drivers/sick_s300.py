@@ -26,6 +26,7 @@ import serial
 from numpy.typing import NDArray
 
 from pfd.config import PfdConfig, S300Config
+from pfd.drivers.device_clock import DeviceClock
 from pfd.drivers.interfaces import LaserScan, LaserScanner
 from pfd.drivers.s300_telegram import SCAN_NUMBER_MODULO, S300Parser, S300Telegram
 from pfd.drivers.serial_port import open_serial
@@ -49,10 +50,8 @@ QUEUE_SCANS = 250
 """Scans kept for :meth:`S300Laser.read` (10 s); a reader further behind skips the oldest, counted."""
 RATE_WINDOW_S = 2.0
 """Telegram rate in :meth:`S300Laser.health` is measured over this much recent time."""
-_FIT_SCANS = 250
+FIT_SCANS = 250
 """Scans (10 s) a stamp window must span before the scanner's period is fitted instead of assumed."""
-_MAX_DRIFT = 0.005
-"""Largest believable rate difference between the scanner's clock and the host's (crystals: ~1e-4)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,63 +114,9 @@ class S300Health:
     last_error: str
 
 
-class ScanClock:
-    """Host time of each scan start from its scan number: ``stamp = offset + period * n``.
-
-    Each arrival minus the latency is an upper bound of the scan start (USB only ever delays), so the
-    offset follows the lower envelope of ``arrival - latency - period * n`` over a window, and the period
-    (the scanner's clock drift against the host's) is the slope between the envelope minima of the
-    window's two halves. Jitter in delivery therefore does not show in the stamps. Pure: times come in.
-    """
-
-    def __init__(self, latency_s: float, period_s: float = SCAN_PERIOD_S, window: int = 500) -> None:
-        self.latency_s = latency_s
-        self.nominal_period = period_s
-        self.period = period_s
-        self._n = np.zeros(window, dtype=np.float64)
-        self._r = np.zeros(window, dtype=np.float64)
-        self._count = 0
-        self._last_scan: int | None = None
-        self._unwrapped = 0
-        self._last_stamp = -math.inf
-
-    def stamp(self, scan_number: int, arrival: float) -> float:
-        """The start of scan ``scan_number`` whose last byte arrived at ``arrival``; never decreasing."""
-        if self._last_scan is not None:
-            step = (scan_number - self._last_scan) % SCAN_NUMBER_MODULO
-            if step >= SCAN_NUMBER_MODULO // 2:  # the counter went back: the scanner restarted
-                self._count = 0
-                self._unwrapped = 0
-            else:
-                self._unwrapped += step
-        self._last_scan = scan_number
-        size = self._n.size
-        k = self._count % size
-        self._n[k] = self._unwrapped
-        self._r[k] = arrival - self.latency_s
-        self._count += 1
-        n, r = (self._n, self._r) if self._count >= size else (self._n[: self._count], self._r[: self._count])
-        self.period = self._fit_period(n, r)
-        offset = float(np.min(r - self.period * n))
-        stamp = max(offset + self.period * self._unwrapped, self._last_stamp)
-        self._last_stamp = stamp
-        return stamp
-
-    def _fit_period(self, n: NDArray[np.float64], r: NDArray[np.float64]) -> float:
-        """Slope of the lower envelope; the nominal period until the window spans _FIT_SCANS scans."""
-        order = np.argsort(n)  # the ring buffer's oldest entry is not at index 0
-        n, r = n[order], r[order]
-        if n.size < 4 or n[-1] - n[0] < _FIT_SCANS:
-            return self.nominal_period
-        half = n.size // 2
-        resid = r - self.nominal_period * n
-        a = int(np.argmin(resid[:half]))
-        b = half + int(np.argmin(resid[half:]))
-        if n[b] - n[a] < _FIT_SCANS // 2:
-            return self.nominal_period
-        slope = self.nominal_period + (resid[b] - resid[a]) / (n[b] - n[a])
-        lo, hi = (1 - _MAX_DRIFT) * self.nominal_period, (1 + _MAX_DRIFT) * self.nominal_period
-        return float(np.clip(slope, lo, hi))
+def scan_clock(latency_s: float) -> DeviceClock:
+    """Scan starts from scan numbers: one count is one 40 ms scan."""
+    return DeviceClock(latency_s, SCAN_PERIOD_S, SCAN_NUMBER_MODULO, FIT_SCANS)
 
 
 class S300Laser:
@@ -182,7 +127,7 @@ class S300Laser:
         self.port = port or cfg.port
         self._clock = clock
         self._parser = S300Parser(strict=cfg.strict)
-        self._scan_clock = ScanClock(cfg.latency_s)
+        self._scan_clock = scan_clock(cfg.latency_s)
         self._angles: dict[int, NDArray[np.float64]] = {}
         self._serial: serial.SerialBase | None = None
         self._thread: threading.Thread | None = None
