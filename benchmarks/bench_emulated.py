@@ -92,28 +92,59 @@ def bench_round_trip(requests: int) -> None:
     )
 
 
-def bench_emulated(course_name: str) -> None:
-    """A whole course on the all-emulated bench: the daemon's CPU, its loop timing, and the run's figures."""
+class SlowTenthFrame:
+    """The pipeline's detector, taking 80 ms more on every tenth frame (the GIL released, as numpy's heavy
+    work releases it): what a hard frame, a busy CPU or a re-plan does to a step."""
+
+    def __init__(self, detector) -> None:  # type: ignore[no-untyped-def]
+        self.inner = detector
+        self.frames = 0
+
+    def __call__(self, frame, expected):  # type: ignore[no-untyped-def]
+        self.frames += 1
+        if self.frames % 10 == 0:
+            time.sleep(0.08)
+        return self.inner(frame, expected)
+
+
+def bench_emulated(course_name: str, slow: bool = False) -> None:
+    """A whole course on the all-emulated bench: the daemon's CPU, its loop timing, the base's keep-alive
+    cadence as the driver sends it, and the run's figures; ``slow``: with an 80 ms detection every tenth frame."""
     course = load_course(course_name)
     home = Path(tempfile.mkdtemp(prefix="pfd-bench-")) / "biclops.home"
     cfg = with_overrides(PfdConfig(), biclops={"home_file": str(home)})
+    sent: list[float] = []
+
+    def trace(direction: str, datagram: bytes, t: float) -> None:
+        if direction == "out" and datagram[:2] == bytes((0xFF, DRIVE_INSTANCE)):  # the drive command
+            sent.append(time.monotonic())
 
     async def main():  # type: ignore[no-untyped-def]
         bench = EmulatedBench(course, cfg, 0)
         try:
             await bench.start()
+            bench.devices.base.client.trace = trace
             pipeline = FollowPipeline(bench.cfg)
+            if slow:
+                pipeline.detector = SlowTenthFrame(pipeline.detector)
             control = await run_service(bench.devices, pipeline, bench.cfg, bench.clock, after_tick=bench.running, handle_signals=False)
         finally:
             await bench.stop()
-        return bench.result(pipeline.tracker.loss_events), control.stats, bench.cpu_fraction
+        return bench.result(pipeline.tracker.loss_events), control.stats, bench.cpu_fraction, control.stats.held_ticks
 
-    result, stats, cpu = asyncio.run(main())
+    result, stats, cpu, held = asyncio.run(main())
     durations = np.asarray(stats.tick_durations)
+    gaps = np.diff(sent[20:-5]) * 1e3  # skip the start-up and the stop frames
+    label = "with an 80 ms detection every tenth frame" if slow else "as it runs"
     print(
-        f"all-emulated bench, {course_name}, 30 Hz: daemon process {cpu * 100:.1f} % of one core (target <= 50 %); "
-        f"{stats.ticks} ticks, {stats.overruns} overruns (max {stats.max_lateness * 1e3:.1f} ms late; target 0); "
-        f"tick median {np.median(durations) * 1e3:.2f} ms, p99 {np.percentile(durations, 99) * 1e3:.2f} ms of the 33.3 ms period"
+        f"all-emulated bench, {course_name}, 30 Hz, {label}: daemon process {cpu * 100:.1f} % of one core (target <= 35 %); "
+        f"{stats.ticks} ticks, {stats.overruns} overruns (max {stats.max_lateness * 1e3:.1f} ms late; target 0), {held} ticks held "
+        f"(the step still running); tick median {np.median(durations) * 1e3:.2f} ms, p99 {np.percentile(durations, 99) * 1e3:.2f} ms "
+        "of the 33.3 ms period"
+    )
+    print(
+        f"  base keep-alive (20 Hz, as the driver sends it): {len(gaps)} intervals, median {np.median(gaps):.1f} ms, "
+        f"min {gaps.min():.1f} ms, max {gaps.max():.1f} ms, {np.mean(np.abs(gaps - 50.0) <= 10.0) * 100:.1f} % within 50 +/- 10 ms"
     )
     if result is not None:
         print(
@@ -131,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     bench_codec(20000 if args.quick else 200000)
     bench_round_trip(200 if args.quick else 2000)
     bench_emulated("short" if args.quick else "slalom")
+    bench_emulated("short" if args.quick else "slalom", slow=True)
     return 0
 
 

@@ -136,6 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     robulab.add_argument("--host", metavar="H", help="the base's address (default: from the config)")
     robulab.add_argument("--port", type=int, metavar="P", help="its PURE UDP port (default: from the config)")
     robulab.add_argument("--local-port", type=int, metavar="P", help="UDP port to bind here (0 = any; default: from the config)")
+    bringup = diag_sub.add_parser("bringup", help="the first run on the robot: each sign checked, one step at a time (some steps move)")
+    bringup.add_argument("step", nargs="?", choices=("laser", "pan", "kinect", "base", "estop"), help="the step to run (default: print the checklist)")
+    _add_common(bringup)
+    bringup.add_argument("--emulate", action="store_true", help="run the step against the device's emulator")
+    bringup.add_argument("--json", action="store_true", help="print one JSON object")
     for p in (biclops, s300, kinect, robulab):
         _add_common(p)
         p.add_argument("--emulate", action="store_true", help="start the device's emulator and diagnose it instead")
@@ -435,16 +440,90 @@ def _print_report(report: dict, as_json: bool) -> None:
         print(f"{key.replace('_', ' ')}: {value}")
 
 
+def _start_emulator(args: argparse.Namespace, cfg: PfdConfig, emulator=None):  # type: ignore[no-untyped-def]
+    """Start the device's emulator (``emulator``, or the device's usual one); the configuration pointed at it."""
+    emulator = emulator if emulator is not None else _emulator(args, cfg)
+    emulator.start()
+    if args.device == "robulab":
+        cfg = with_overrides(cfg, robulab={"port": emulator.address[1]})
+    elif args.device != "kinect":
+        cfg = with_overrides(cfg, **{args.device: {"port": emulator.port}})
+    return emulator, cfg
+
+
+def _bringup_emulator(step: str, cfg: PfdConfig):  # type: ignore[no-untyped-def]
+    """For the laser and the camera, an emulated scene set up as the step asks: someone on the robot's left."""
+    if step == "laser":
+        from pfd.sim_drivers.s300_emulator import PtyS300Emulator
+        from pfd.sim_drivers.s300_scenes import person_scene
+
+        return PtyS300Emulator(person_scene(lambda t: (0.3, 1.0), room=(8.0, 10.0)), baud=cfg.s300.baud)
+    if step == "kinect":
+        from pfd.sim_drivers.camera_emulator import WorldCameraEmulator
+        from pfd.sim_drivers.course import course_from_dict
+
+        course = course_from_dict(
+            {
+                "name": "bring-up",
+                "wall": [{"points": [[-4.0, -3.0], [5.0, -3.0], [5.0, 3.0], [-4.0, 3.0], [-4.0, -3.0]]}],
+                "person": {"path": [[-3.0, 0.0], [-3.5, 0.0]], "speed": 0.5},  # behind the camera: the one on the left is alone in view
+                "standing": [{"position": [1.3, 0.5], "heading": 3.1416}],
+                "robot": {"pose": [0.0, 0.0, 0.0]},
+            },
+            "bring-up",
+        )
+        return WorldCameraEmulator(cfg, course)
+    return None
+
+
+BRINGUP_DEVICES = {"laser": "s300", "pan": "biclops", "kinect": "kinect", "base": "robulab", "estop": "robulab"}
+
+
+def cmd_bringup(args: argparse.Namespace) -> int:
+    """`pfd diag bringup [STEP]`: the checklist, or one step of it against its device (or its emulator)."""
+    from pfd.diag.bringup import checklist, run_step
+
+    if args.step is None:
+        steps = checklist()
+        if args.json:
+            print(json.dumps({"steps": steps}))
+        else:
+            print("First run on the robot, wheels off the ground: one command a step, in this order.")
+            for k, s in enumerate(steps, 1):
+                print(f"{k}. {s['title']}: {s['command']}\n   setup: {s['setup']}\n   look for: {s['look_for']}")
+        return 0
+    device = BRINGUP_DEVICES[args.step]
+    dargs = argparse.Namespace(
+        device=device, config=args.config, emulate=args.emulate, host=None, port=None, local_port=None, replay=None, backend=None,
+        baud=None, counts_per_rev=None, scan_baud=False,
+    )  # fmt: skip
+    cfg = _diag_config(dargs)
+    emulator = None
+    try:
+        if args.emulate:
+            emulator, cfg = _start_emulator(dargs, cfg, _bringup_emulator(args.step, cfg))
+        report = run_step(args.step, cfg)
+    finally:
+        if emulator is not None:
+            emulator.stop()
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"{report['title']}: {report['verdict']} -> {'as it should be' if report['ok'] else 'NOT as it should be'}")
+        print(f"  setup: {report['setup']}\n  look for: {report['look_for']}")
+        for key, value in report.items():
+            if key not in ("step", "title", "setup", "look_for", "verdict", "ok"):
+                print(f"  {key.replace('_', ' ')}: {value}")
+    return 0 if report["ok"] else 1
+
+
 def cmd_diag(args: argparse.Namespace) -> int:
+    if args.device == "bringup":
+        return cmd_bringup(args)
     cfg = _diag_config(args)
     emulator = None
     if args.emulate:
-        emulator = _emulator(args, cfg)
-        emulator.start()
-        if args.device == "robulab":
-            cfg = with_overrides(cfg, robulab={"port": emulator.address[1]})
-        elif args.device != "kinect":
-            cfg = with_overrides(cfg, **{args.device: {"port": emulator.port}})
+        emulator, cfg = _start_emulator(args, cfg)
     section = getattr(cfg, args.device)
     try:
         if args.device == "kinect":
@@ -574,7 +653,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         signature = engagement.get("signature") or {}
         body = f", {signature['height_m']:.2f} m tall, {signature['shoulder_width_m']:.2f} m across the shoulders" if signature.get("frames") else ""
         print(f"  target: {engagement.get('state')}" + (f" (engaged by {engagement['how']}{body})" if engagement.get("how") else ""))
-    for key in ("algorithm", "dry_run", "mode", "stop_reason", "person", "track_id", "loss_events", "ticks", "overruns", "failures", "max_lateness_s", "recording"):
+    for key in ("algorithm", "dry_run", "mode", "stop_reason", "person", "track_id", "loss_events", "ticks", "held_ticks", "overruns", "failures", "max_lateness_s", "recording"):
         if snapshot.get(key) not in (None, ""):
             print(f"  {key}: {snapshot[key]}")
     return 0

@@ -115,6 +115,8 @@ class FollowPipeline:
         self._last_scan_seq: int | None = None
         self.tracker = PersonTracker(cfg.tracking)
         self.engagement = Engagement(cfg.tracking)
+        self.engagement_status = self.engagement.as_json()
+        """The engagement as `pfd status` shows it, renewed by the step (read from other threads while it runs)."""
         self.pan = PanController(cfg.pan)
         self.path = PathGenerator(cfg.path)
         self.follower = PathFollower(cfg.follower, cfg.robot)
@@ -254,6 +256,7 @@ class FollowPipeline:
         if self._track.detection is not None:
             self.engagement.learner.add(*body[self._track.detection])
         self.engagement.track(self._track.lost)
+        self.engagement_status = self.engagement.as_json()
         self._last_tracker_update = t
 
     def release(self) -> None:
@@ -263,6 +266,7 @@ class FollowPipeline:
         self._track = None
         self.path.reset()
         self.follower.replace(np.zeros((0, 2)))
+        self.engagement_status = self.engagement.as_json()
 
     def _serve(self, request: str, t: float) -> None:
         """An operator's request: ``follow`` (the nearest person in front, a new target) or ``release``."""
@@ -272,6 +276,7 @@ class FollowPipeline:
             if self.engagement.state != "idle":
                 self.release()
             self.engagement.follow(t)
+            self.engagement_status = self.engagement.as_json()
 
     def _notice_silent_camera(self, inp: TickInputs) -> None:
         """With no usable frame for a loss timeout, tell the tracker it saw nobody, so loss is declared."""

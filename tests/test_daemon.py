@@ -121,3 +121,47 @@ def test_a_failing_tick_stops_the_base_and_the_loop_goes_on(cfg, short_course):
     assert loop.stats.failures == 10
     assert loop.stats.ticks == 40
     assert commands[9:19] == [(0.0, 0.0)] * 10  # each failed tick zeroed the base
+
+
+class SlowEveryTenth(FollowPipeline):
+    """A step that takes 150 ms every tenth tick, as a hard frame for the detector or a re-plan might."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.calls = 0
+
+    def step(self, inp):
+        self.calls += 1
+        if self.calls % 10 == 0:
+            time.sleep(0.15)  # releases the GIL, as numpy's heavy work does
+        return super().step(inp)
+
+
+def test_a_slow_step_does_not_hold_up_the_event_loop(cfg, short_course):
+    """The base's keep-alive shares the daemon's event loop: a 150 ms step must not delay it, and the
+    loop keeps its ticks, sending the last step's commands again while the slow one runs."""
+    bench, devices = build_bench(short_course, cfg, 0)
+    pipeline = SlowEveryTenth(cfg)
+    lateness = []
+
+    async def keepalive_like(stop):
+        period = 0.05
+        deadline = time.monotonic()
+        while not stop.is_set():
+            deadline += period
+            await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+            lateness.append(time.monotonic() - deadline)
+
+    async def main():
+        stop = asyncio.Event()
+        loop = ControlLoop(devices, pipeline, cfg.loop.rate_hz, ScaledClock(1.0), lambda t: bench.advance(t - bench.t))
+        task = asyncio.create_task(keepalive_like(stop))
+        await _run_ticks(loop, stop, 90)
+        stop.set()
+        await task
+        return loop
+
+    loop = asyncio.run(main())
+    assert pipeline.calls >= 9  # the slow steps happened
+    assert loop.stats.held_ticks >= 8  # ticks during them sent the previous commands
+    assert max(lateness) < 0.075, max(lateness)  # a blocked loop would be 150 ms late

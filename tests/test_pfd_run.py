@@ -112,7 +112,8 @@ def test_pfd_run_killed_while_recording_leaves_a_recording_up_to_its_last_flush(
             except StatusUnavailableError:
                 pass
             time.sleep(0.2)
-        ticks_before_kill = read_status(cfg.service.status_socket)["ticks"]
+        status = read_status(cfg.service.status_socket)
+        steps_before_kill = status["ticks"] - status["held_ticks"]  # a held tick ran no step: nothing to record
         daemon.send_signal(signal.SIGKILL)
         daemon.wait(timeout=10)
     finally:
@@ -122,6 +123,6 @@ def test_pfd_run_killed_while_recording_leaves_a_recording_up_to_its_last_flush(
     assert recording.truncated  # no footer: the writer never closed the file
     assert recording.config().telemetry.flush_interval_s == 0.5 and recording.metadata["mode"] == "run"
     # Everything up to the last flush, at most 0.5 s (15 ticks) and the time to read the status before the kill.
-    assert recording.tick_count >= ticks_before_kill - 30
+    assert recording.tick_count >= steps_before_kill - 30
     ticks = list(recording.ticks())
     assert len(ticks) == recording.tick_count and all(b.inputs.t > a.inputs.t for a, b in zip(ticks, ticks[1:]))

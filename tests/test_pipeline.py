@@ -1,6 +1,7 @@
 """The control pipeline: deterministic ticks, safety stops, silent camera, never-seen person, bad pixels."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -238,3 +239,21 @@ def test_a_localization_correction_is_no_pan_rate_spike(cfg):
         t = navigator.t = k / 30
         rates.append(pipeline.step(dataclasses.replace(_inputs(t=t, odom_t=t, scan_t=t), odometry=Odometry(t, Pose2D(), 0.0, 0.0))).pan_rate)
     assert max(abs(r) for r in rates) < 1e-9
+
+
+def test_recovery_mode_slows_by_the_laser_like_every_mode(cfg):
+    """Recovery (turning to the last buffered point after the heading error grew too large) is scaled by
+    the laser too: turning in place, the robot's corners sweep a disc, and an obstacle in it stops the turn."""
+    behind = np.column_stack([np.zeros(51), np.linspace(-0.5, -3.0, 51)])  # the path runs off behind, to the right
+
+    def run(ranges):
+        pipeline = FollowPipeline(cfg)
+        pipeline.follower.extend(behind)
+        return [pipeline.step(_inputs(t=10.0 + k / 30, odom_t=10.0 + k / 30, scan_t=10.0 + k / 30, ranges=ranges)) for k in range(5)]
+
+    free = run(None)
+    assert all(o.mode == "recovery" and o.omega < 0 and o.safety_scale == 1.0 for o in free)
+    ranges = np.full(541, 5.0)
+    ranges[np.abs(BEAMS - math.atan2(0.3, -0.2)) < np.radians(3)] = math.hypot(0.3, -0.2)  # a post at (0, 0.3) in Fm
+    blocked = run(ranges)
+    assert all(o.mode == "recovery" and o.safety_scale == 0.0 and o.omega == 0.0 for o in blocked)

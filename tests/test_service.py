@@ -169,12 +169,14 @@ def _service_run(cfg, course, seconds, *, devices=None, bench=None, **kwargs):
 
 def test_a_device_that_fails_to_start_is_tried_again_until_it_comes_up(cfg, short_course, tmp_path):
     cfg = with_overrides(cfg, service={"start_retry_min_s": 0.05, "start_retry_max_s": 0.1})
-    bench, devices = build_bench(short_course, cfg, 0)
+    # The person waits long enough to engage once the daemon is up (the retries take loop time too).
+    course = dataclasses.replace(short_course, person=dataclasses.replace(short_course.person, start_after=5.0))
+    bench, devices = build_bench(course, cfg, 0)
     flaky = FlakyStart(devices.laser, failures=3)
     devices = dataclasses.replace(devices, laser=flaky)
     systemd = NotifySocket(tmp_path / "notify")
     notifier = Notifier.from_environment({"NOTIFY_SOCKET": str(systemd.path), "WATCHDOG_USEC": "200000"})
-    control, ticks, _ = _service_run(cfg, short_course, 5.0, devices=devices, bench=bench, notifier=notifier)
+    control, ticks, _ = _service_run(cfg, course, 9.0, devices=devices, bench=bench, notifier=notifier)
     messages = systemd.drain()
     assert flaky.tries == 4
     waiting = [m for m in messages if "waiting for the laser scanner: cannot open the S300" in m]

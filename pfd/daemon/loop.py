@@ -5,6 +5,14 @@ sleeps inside a tick. Ticks are scheduled on absolute deadlines so that lateness
 a tick that starts after its deadline is an overrun, counted with its lateness. A tick that starts more
 than ``overrun_stop_s`` late commands zero motion: the commands before it have been held for longer
 than the loop can vouch for.
+
+On the daemon's event loop (:meth:`ControlLoop.run`) the pipeline's step runs in a worker thread, so a
+slow step (a hard frame for the detector, a re-plan) never holds up what shares the event loop: the
+base's keep-alive, the scanner's supervision, the status socket. The loop waits for the step for three
+quarters of a period; a step that takes longer leaves the tick to send the newest completed step's commands again
+(counted, logged once per episode), and commands older than ``overrun_stop_s`` become a stop. Numpy
+releases the GIL in its heavy work, so the step and the event loop share the CPU rather than queue.
+:meth:`ControlLoop.tick` is the same tick run inline, for trials on the simulated clock.
 """
 
 from __future__ import annotations
@@ -14,14 +22,18 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Protocol
+
+import numpy as np
 
 from pfd.drivers.interfaces import DepthCamera, LaserScanner, MobileBase, PanUnit
 from pfd.log import get_logger
 from pfd.pipeline import FollowPipeline, TickInputs, TickOutputs
 
 log = get_logger("loop")
+_NO_PATH = np.zeros((0, 2))
 
 
 @dataclass
@@ -101,6 +113,11 @@ class ScaledClock:
 
 
 FAILURE_LOG_EVERY = 300  # a failing tick is logged the first time, then once every this many failures
+STEP_WAIT = 0.75
+"""A tick waits this share of the period for the pipeline's step before sending the last commands again
+(the rest of the period is for sending them and the tick's bookkeeping)."""
+STEP_DRAIN_S = 2.0
+"""On stop, the step still running is waited for this long (it cannot be interrupted)."""
 RECENT_TICKS = 9000  # tick durations kept for percentiles: the last 5 minutes at 30 Hz
 
 
@@ -111,6 +128,7 @@ class LoopStats:
     ticks: int = 0
     overruns: int = 0
     failures: int = 0
+    held_ticks: int = 0  # ticks that sent the previous step's commands again: the step was still running
     max_lateness: float = 0.0
     total_lateness: float = 0.0
     tick_durations: deque[float] = field(default_factory=lambda: deque(maxlen=RECENT_TICKS))
@@ -162,20 +180,72 @@ class ControlLoop:
         self.last_inputs: TickInputs | None = None
         self.requests: deque[str] = deque(maxlen=8)
         """Operators' requests (follow, release), each delivered with the next tick's inputs."""
+        self.fresh = False
+        """Whether the last tick's outputs came from a step of its own (False: the previous step's, held)."""
+        self._step: tuple[TickInputs, asyncio.Future[TickOutputs]] | None = None
+        self._late_since: int | None = None  # held_ticks when the current episode of slow steps began
+        self._overrun_since: int | None = None  # overruns when the current episode of overruns began
 
     def tick(self, t: float, late_s: float = 0.0) -> TickOutputs:
-        """One tick at loop time ``t``, started ``late_s`` after its deadline: the same code whatever drives the loop."""
+        """One tick at loop time ``t``, started ``late_s`` after its deadline, its step run inline."""
+        inputs = self._inputs(t)
+        return self._send(self.pipeline.step(inputs), inputs, late_s)
+
+    def _inputs(self, t: float) -> TickInputs:
         if self.before_tick is not None:
             self.before_tick(t)
         inputs = read_inputs(self.devices, t)
         if self.requests:
             inputs = replace(inputs, request=self.requests.popleft())
-        out = self.pipeline.step(inputs)
+        return inputs
+
+    def _send(self, out: TickOutputs, inputs: TickInputs, late_s: float) -> TickOutputs:
         if late_s > self.overrun_stop_s:
             out = held(out, f"loop overran: tick {late_s * 1000:.0f} ms late")
         send_outputs(self.devices, out, self.motion)
-        self.last, self.last_inputs = out, inputs
+        self.last, self.last_inputs, self.fresh = out, inputs, True
         return out
+
+    async def _threaded_tick(self, t: float, late_s: float, worker: ThreadPoolExecutor) -> TickOutputs:
+        """A tick whose step runs in ``worker``: its own step's commands if that finishes within STEP_WAIT of
+        the period, else the newest completed step's again (zero once they are older than overrun_stop_s)."""
+        if self._step is None:
+            inputs = self._inputs(t)
+            future = asyncio.get_running_loop().run_in_executor(worker, self.pipeline.step, inputs)
+            self._step = (inputs, future)
+        elif self.before_tick is not None:
+            self.before_tick(t)
+        inputs, future = self._step
+        speed = getattr(self.clock, "speed_up", 1.0)
+        await asyncio.wait((future,), timeout=self.period * STEP_WAIT / speed)
+        if future.done():
+            self._step = None
+            out = self._send(future.result(), inputs, late_s)  # a step that raised raises here
+            self._step_on_time(t)
+            return out
+        return self._hold(t)
+
+    def _hold(self, t: float) -> TickOutputs:
+        """The step is still running: send the last commands again, or zeros once they are too old."""
+        self.stats.held_ticks += 1
+        if self._late_since is None:
+            self._late_since = self.stats.held_ticks - 1
+            log.warning("pipeline step slower than the tick; sending the last commands again", t=round(t, 3), period_s=round(self.period, 4))
+        last = self.last
+        if last is None:
+            stop_motion(self.devices)
+            self.fresh = False
+            return TickOutputs(t, 0.0, 0.0, 0.0, "stopped", "first step still running", None, -1, _NO_PATH, 0.0, None)
+        if t - last.t > self.overrun_stop_s:
+            last = held(last, f"pipeline step running late: commands {(t - last.t) * 1000:.0f} ms old")
+        send_outputs(self.devices, last, self.motion)
+        self.last, self.fresh = last, False
+        return last
+
+    def _step_on_time(self, t: float) -> None:
+        if self._late_since is not None:
+            log.info("pipeline steps on time again", t=round(t, 3), held_ticks=self.stats.held_ticks - self._late_since)
+            self._late_since = None
 
     async def run(self, stop: asyncio.Event) -> None:
         """Tick on absolute deadlines until ``stop`` is set or ``after_tick`` says the job is done.
@@ -184,27 +254,43 @@ class ControlLoop:
         end of that tick rather than bursting through the missed ticks.
         """
         deadline = self.clock.now()
-        while not stop.is_set():
-            await self.clock.sleep_until(deadline)
-            if stop.is_set():
-                break
-            started = time.perf_counter()
-            now = self.clock.now()
-            out = self._guarded_tick(now, now - deadline)
-            duration = time.perf_counter() - started
-            deadline += self.period
-            lateness = self.clock.now() - deadline
-            self.stats.record(lateness, duration)
-            if lateness > 0:
-                log.warning("loop overrun", lateness_s=round(lateness, 4), tick=self.stats.ticks)
-                deadline += lateness
-            if out is not None and self.after_tick is not None and not self.after_tick(out):
-                break
+        worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pfd-step")
+        try:
+            while not stop.is_set():
+                await self.clock.sleep_until(deadline)
+                if stop.is_set():
+                    break
+                started = time.perf_counter()
+                now = self.clock.now()
+                out = await self._guarded_tick(now, now - deadline, worker)
+                duration = time.perf_counter() - started
+                deadline += self.period
+                lateness = self.clock.now() - deadline
+                self.stats.record(lateness, duration)
+                self._note_overrun(lateness)
+                if lateness > 0:
+                    deadline += lateness
+                if out is not None and self.after_tick is not None and not self.after_tick(out):
+                    break
+        finally:
+            if self._step is not None:  # let the running step end before the devices stop
+                await asyncio.wait((self._step[1],), timeout=STEP_DRAIN_S)
+                self._step = None
+            worker.shutdown(wait=False)
 
-    def _guarded_tick(self, t: float, late_s: float) -> TickOutputs | None:
+    def _note_overrun(self, lateness: float) -> None:
+        """Overruns are logged once per episode: at its first tick, and with their count when it ends."""
+        if lateness > 0 and self._overrun_since is None:
+            self._overrun_since = self.stats.overruns - 1
+            log.warning("loop overrun", lateness_s=round(lateness, 4), tick=self.stats.ticks)
+        elif lateness <= 0 and self._overrun_since is not None:
+            log.info("loop on time again", overruns=self.stats.overruns - self._overrun_since, max_lateness_s=round(self.stats.max_lateness, 4))
+            self._overrun_since = None
+
+    async def _guarded_tick(self, t: float, late_s: float, worker: ThreadPoolExecutor) -> TickOutputs | None:
         """A tick that cannot take the daemon down: on any error the base is stopped and the loop goes on."""
         try:
-            return self.tick(t, late_s)
+            return await self._threaded_tick(t, late_s, worker)
         except Exception:
             self.stats.failures += 1
             if self.stats.failures == 1 or self.stats.failures % FAILURE_LOG_EVERY == 0:

@@ -195,7 +195,7 @@ async def run_service(
         pan = inputs.pan if inputs is not None else None
         changed(machine.tick(out.t, out, pan is not None and pan.homed))
         narrator(out)
-        if telemetry is not None and inputs is not None:
+        if telemetry is not None and inputs is not None and control.fresh:  # a held tick ran no step: nothing new
             record(telemetry.write_tick, inputs, out)
         return after_tick(out) if after_tick is not None else True
 
@@ -269,13 +269,13 @@ def _queue_request(control: ControlLoop, request: str) -> dict[str, Any]:
     """An operator's follow or release, handed to the next tick."""
     control.requests.append(request)
     log.info("operator request", request=request)
-    return {"note": "taken on the next tick", "engagement": control.pipeline.engagement.as_json()}
+    return {"note": "taken on the next tick", "engagement": control.pipeline.engagement_status}
 
 
 def _snapshot(control: ControlLoop) -> dict[str, Any]:
     """What `pfd status` shows of the latest tick (nothing before the first)."""
     out, stats = control.last, control.stats
-    engagement = control.pipeline.engagement.as_json()
+    engagement = control.pipeline.engagement_status
     if out is None:
         return {"ticks": stats.ticks, "engagement": engagement}
     track = out.track
@@ -290,6 +290,7 @@ def _snapshot(control: ControlLoop) -> dict[str, Any]:
         "track_id": None if track is None else track.track_id,
         "loss_events": None if track is None else track.loss_events,
         "ticks": stats.ticks,
+        "held_ticks": stats.held_ticks,
         "overruns": stats.overruns,
         "failures": stats.failures,
         "max_lateness_s": round(stats.max_lateness, 4),

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pfd.config import PfdConfig
-from pfd.sim_drivers.course import load_course
+from pfd.sim_drivers.course import Course, load_course
 from pfd.sim_drivers.fake_pylibfreenect2 import FakeFreenect2, installed
 from pfd.sim_drivers.world import World
 
@@ -23,8 +23,8 @@ FRAME_PERIOD_S = 1.0 / 30.0
 class WorldCameraEmulator:
     """Installs the fake binding while started; each frame is the world one sensor period later."""
 
-    def __init__(self, cfg: PfdConfig, course: str = "short", seed: int = 0) -> None:
-        self.world = World(load_course(course), cfg, seed)
+    def __init__(self, cfg: PfdConfig, course: str | Course = "short", seed: int = 0) -> None:
+        self.world = World(load_course(course) if isinstance(course, str) else course, cfg, seed)
         self.fake = FakeFreenect2(source=self._render)
         self._binding = contextlib.ExitStack()
 
