@@ -7,7 +7,7 @@ import contextlib
 import itertools
 import math
 import struct
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from typing import Any, TypeVar
 
 import pytest
@@ -47,14 +47,9 @@ def config(address: tuple[str, int], robot: dict[str, Any] | None = None, **robu
     return with_overrides(PfdConfig(), robulab=settings, robot=robot or {})
 
 
-@contextlib.asynccontextmanager
-async def started(cfg: PfdConfig) -> AsyncIterator[RobulabBase]:
-    base = RobulabBase(cfg)
-    await base.start()
-    try:
-        yield base
-    finally:
-        await base.stop()
+def started(cfg: PfdConfig) -> RobulabBase:
+    """A base to use as ``async with started(cfg) as base``: started, and stopped however the block ends."""
+    return RobulabBase(cfg)
 
 
 async def drive_for(base: RobulabBase, seconds: float, v: float, omega: float = 0.0, rate_hz: float = 30.0) -> None:

@@ -109,9 +109,7 @@ def _base(cfg: PfdConfig) -> dict[str, Any]:
 
 
 async def _base_turn(cfg: PfdConfig) -> dict[str, Any]:
-    base = RobulabBase(cfg)
-    await base.start()
-    try:
+    async with RobulabBase(cfg) as base:
         rates = []
         end = time.monotonic() + BASE_TEST_S
         while time.monotonic() < end:
@@ -122,8 +120,6 @@ async def _base_turn(cfg: PfdConfig) -> dict[str, Any]:
             await asyncio.sleep(0.05)
         base.command(0.0, 0.0)
         await asyncio.sleep(0.2)
-    finally:
-        await base.stop()
     turned = max(rates, key=abs) if rates else 0.0
     return {"ok": turned > 0.5 * BASE_TEST_OMEGA, "commanded_omega": BASE_TEST_OMEGA, "odometry_omega_max": round(turned, 3),
             "verdict": "left" if turned > 0 else "right" if turned < 0 else "no turn: is the base enabled?"}  # fmt: skip
@@ -134,14 +130,10 @@ def _estop(cfg: PfdConfig) -> dict[str, Any]:
 
 
 async def _estop_state(cfg: PfdConfig) -> dict[str, Any]:
-    base = RobulabBase(cfg)
-    await base.start()
-    try:
+    async with RobulabBase(cfg) as base:
         base.command(0.0, 0.0)
         await asyncio.sleep(0.3)
         status = base.status()
-    finally:
-        await base.stop()
     pressed = status.estop
     return {"ok": pressed != status.enabled, "estop": pressed, "enabled": status.enabled,
             "verdict": "e-stop pressed: the base refuses motion" if pressed and not status.enabled else

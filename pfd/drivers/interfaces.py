@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field, replace
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -139,6 +140,9 @@ class BaseLimits:
     track_width: float = field(default=0.4)
 
 
+_D = TypeVar("_D", bound="Device")
+
+
 class Device(abc.ABC):
     """Lifecycle shared by every device: start and stop are idempotent."""
 
@@ -147,6 +151,14 @@ class Device(abc.ABC):
 
     async def stop(self) -> None:  # noqa: B027 - optional hook
         """Leave the device safe and release it."""
+
+    async def __aenter__(self: _D) -> _D:
+        """``async with device:`` starts it, and stops it however the block ends (diagnostics, tests)."""
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
 
 
 class PanUnit(Device):
