@@ -79,6 +79,10 @@ CAPTURE_INDEX, CAPTURE_HOME = 0, 1
 HOME_PASSES = 3
 KOUT_FULL = 0xFFFF
 
+RECENT_READ_S = 0.05
+"""A pan-rate move aims from the position read this recently instead of reading it again (one cycle of
+the streaming worker at 20 Hz or more)."""
+
 
 # --- units and axis set-up -------------------------------------------------------------------------------
 
@@ -341,6 +345,7 @@ class Biclops:
         self._axes: tuple[_Axis, _Axis] | None = None
         self._homed = [False, False]
         self._sent: dict[tuple[int, int], tuple[int, ...]] = {}
+        self._read: dict[int, tuple[int, float]] = {}  # each axis' last actual position read, and when
 
     # Lifecycle.
 
@@ -474,7 +479,15 @@ class Biclops:
             self._sent.pop((axis, int(op)), None)
 
     def _actual(self, axis: int) -> int:
-        return join_s32(*self._tx(axis, Op.GET_ACTUAL_POSITION))
+        counts = join_s32(*self._tx(axis, Op.GET_ACTUAL_POSITION))
+        self._read[axis] = (counts, self._clock())
+        return counts
+
+    def _recent_actual(self, axis: int, max_age_s: float) -> int:
+        """The axis' position as last read, if no older than ``max_age_s`` (a streaming loop reads it every
+        cycle); else read now."""
+        last = self._read.get(axis)
+        return last[0] if last is not None and self._clock() - last[1] <= max_age_s else self._actual(axis)
 
     def _events(self, axis: int) -> Event:
         return Event(self._tx(axis, Op.GET_EVENT_STATUS)[0])
@@ -851,8 +864,8 @@ class Biclops:
                 if self._sent.get((i, int(Op.SET_VELOCITY))) == split32(HALT_SPEED_WORD):
                     continue  # already holding
                 speed, target = HALT_SPEED_WORD, self._actual(i)
-            elif horizon > 0:
-                target = self._clamp_counts(ax, self._actual(i) + ax.units.counts(rate * horizon))
+            elif horizon > 0:  # the lead is the horizon less the read's age: a few ms of 0.5 s
+                target = self._clamp_counts(ax, self._recent_actual(i, RECENT_READ_S) + ax.units.counts(rate * horizon))
             else:
                 target = ax.units.direction(rate) * ax.soft_limit
             words = split32(speed), split32(target)

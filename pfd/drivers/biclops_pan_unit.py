@@ -53,13 +53,14 @@ class BiclopsPanUnit(PanUnit):
     def __init__(self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, port: str | None = None) -> None:
         self.device = Biclops(cfg.biclops, cfg.pan, port=port, clock=clock)
         self._poll_s = 1.0 / cfg.biclops.poll_hz
-        self._refresh = cfg.biclops.command_horizon_s > 0
+        self._horizon_s = cfg.biclops.command_horizon_s
         self._max_rate = cfg.pan.max_rate
         self._clock = clock
         self._lock = threading.Lock()
         self._rate = 0.0
         self._parked = False
         self._park_on_stop = False
+        self._aimed = -math.inf  # when the last rate command went out
         self._park_timeout_s = cfg.biclops.park_timeout_s
         self._requests: deque[str] = deque()
         self._latest: PanState | None = None
@@ -197,7 +198,8 @@ class BiclopsPanUnit(PanUnit):
                 next_tick = self._clock()
 
     def _command(self, sent: float | None) -> float | None:
-        """Serve a queued request, then send the requested rate if it changed (or must be refreshed)."""
+        """Serve a queued request, then send the requested rate if it changed, or if it must be renewed: with
+        a command horizon, a moving axis is re-aimed once half the horizon has passed since the last aim."""
         dev = self.device
         request = self._requests.popleft() if self._requests else None
         if request == "home":
@@ -210,9 +212,11 @@ class BiclopsPanUnit(PanUnit):
             sent = None
         with self._lock:
             rate, parked = self._rate, self._parked
-        if parked or (rate == sent and not (self._refresh and rate != 0.0)):
+        renew = self._horizon_s > 0 and rate != 0.0 and self._clock() - self._aimed >= self._horizon_s / 2
+        if parked or (rate == sent and not renew):
             return sent
         dev.set_velocity(rate, 0.0, checked=True)  # the loop runs check_faults itself
+        self._aimed = self._clock()
         return rate
 
     def _fault(self, exc: Exception) -> None:
