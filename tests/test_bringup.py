@@ -25,9 +25,15 @@ def test_the_checklist_names_one_command_a_step(capsys: pytest.CaptureFixture[st
     assert "WHEELS OFF THE GROUND" in next(s for s in report["steps"] if s["step"] == "base")["setup"]
 
 
+BRISK_HOMING = "[biclops]\npan_home_speed_deg = 360.0\npan_home_accel_deg = 5000.0\ntilt_home_speed_deg = 240.0\ntilt_home_accel_deg = 5000.0\n"
+"""The pan step homes the emulated unit first: at the vendor's homing speeds that takes 12 s."""
+
+
 @pytest.mark.parametrize("step", ["laser", "pan", "kinect", "base", "estop"])
-def test_each_step_passes_on_a_device_wired_as_pfd_expects(capsys: pytest.CaptureFixture[str], step: str) -> None:
-    code, report = run(capsys, step, "--emulate")
+def test_each_step_passes_on_a_device_wired_as_pfd_expects(capsys: pytest.CaptureFixture[str], tmp_path, step: str) -> None:
+    config = tmp_path / "pfd.toml"
+    config.write_text(BRISK_HOMING)
+    code, report = run(capsys, step, "--emulate", "--config", str(config))
     assert code == 0 and report["ok"] is True and report["step"] == step
     if step in ("laser", "kinect", "base"):
         assert report["verdict"].startswith("left")

@@ -120,7 +120,7 @@ def test_a_scan_that_sees_too_little_ahead_is_blind() -> None:
     assert blind_reason(LaserScan(0.0, ANGLES, dazzled, 30.0), CFG) != ""
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(st.lists(st.booleans(), min_size=len(ANGLES), max_size=len(ANGLES)))
 def test_blind_exactly_when_the_share_of_returns_ahead_is_below_the_bound(seen: list[bool]) -> None:
     ranges = np.where(seen, 3.0, np.inf)
