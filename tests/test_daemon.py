@@ -165,3 +165,22 @@ def test_a_slow_step_does_not_hold_up_the_event_loop(cfg, short_course):
     assert pipeline.calls >= 9  # the slow steps happened
     assert loop.stats.held_ticks >= 8  # ticks during them sent the previous commands
     assert max(lateness) < 0.075, max(lateness)  # a blocked loop would be 150 ms late
+
+
+def test_slow_steps_are_logged_once_per_episode_with_their_count():
+    """A step slow every tenth tick is one warning while it recurs, and one line with the count when it stops."""
+    from structlog.testing import capture_logs
+
+    from pfd.daemon.loop import EPISODE_QUIET_S, Episodes
+
+    episodes = Episodes("slow", "on time")
+    with capture_logs() as logs:
+        for k in range(60):  # 2 s at 30 Hz: a held tick every tenth
+            t = k / 30
+            if k % 10 == 9:
+                episodes.event(t)
+            else:
+                episodes.quiet(t)
+        for k in range(60, 60 + int(EPISODE_QUIET_S * 30) + 2):
+            episodes.quiet(k / 30)
+    assert [(e["event"], e.get("count")) for e in logs] == [("slow", None), ("on time", 6)]

@@ -118,6 +118,8 @@ STEP_WAIT = 0.75
 (the rest of the period is for sending them and the tick's bookkeeping)."""
 STEP_DRAIN_S = 2.0
 """On stop, the step still running is waited for this long (it cannot be interrupted)."""
+EPISODE_QUIET_S = 2.0
+"""An episode of held ticks or overruns ends once none has come for this long (loop time)."""
 RECENT_TICKS = 9000  # tick durations kept for percentiles: the last 5 minutes at 30 Hz
 
 
@@ -141,6 +143,28 @@ class LoopStats:
             self.overruns += 1
             self.total_lateness += lateness
             self.max_lateness = max(self.max_lateness, lateness)
+
+
+class Episodes:
+    """Events of one kind (held ticks, overruns) logged by episode: a warning at an episode's first event,
+    and its count once none has come for EPISODE_QUIET_S, so a recurring slow step is two lines, not two
+    a second."""
+
+    def __init__(self, started: str, ended: str) -> None:
+        self.started, self.ended = started, ended
+        self._count = 0
+        self._last = -math.inf
+
+    def event(self, t: float, **fields: object) -> None:
+        if not self._count:
+            log.warning(self.started, t=round(t, 3), **fields)
+        self._count += 1
+        self._last = t
+
+    def quiet(self, t: float) -> None:
+        if self._count and t - self._last >= EPISODE_QUIET_S:
+            log.info(self.ended, t=round(t, 3), count=self._count)
+            self._count = 0
 
 
 TickHook = Callable[[float], None]
@@ -183,8 +207,8 @@ class ControlLoop:
         self.fresh = False
         """Whether the last tick's outputs came from a step of its own (False: the previous step's, held)."""
         self._step: tuple[TickInputs, asyncio.Future[TickOutputs]] | None = None
-        self._late_since: int | None = None  # held_ticks when the current episode of slow steps began
-        self._overrun_since: int | None = None  # overruns when the current episode of overruns began
+        self._slow_steps = Episodes("pipeline step slower than the tick; sending the last commands again", "pipeline steps on time again")
+        self._overruns = Episodes("loop overrun", "loop on time again")
 
     def tick(self, t: float, late_s: float = 0.0) -> TickOutputs:
         """One tick at loop time ``t``, started ``late_s`` after its deadline, its step run inline."""
@@ -221,16 +245,14 @@ class ControlLoop:
         if future.done():
             self._step = None
             out = self._send(future.result(), inputs, late_s)  # a step that raised raises here
-            self._step_on_time(t)
+            self._slow_steps.quiet(t)
             return out
         return self._hold(t)
 
     def _hold(self, t: float) -> TickOutputs:
         """The step is still running: send the last commands again, or zeros once they are too old."""
         self.stats.held_ticks += 1
-        if self._late_since is None:
-            self._late_since = self.stats.held_ticks - 1
-            log.warning("pipeline step slower than the tick; sending the last commands again", t=round(t, 3), period_s=round(self.period, 4))
+        self._slow_steps.event(t, period_s=round(self.period, 4))
         last = self.last
         if last is None:
             stop_motion(self.devices)
@@ -241,11 +263,6 @@ class ControlLoop:
         send_outputs(self.devices, last, self.motion)
         self.last, self.fresh = last, False
         return last
-
-    def _step_on_time(self, t: float) -> None:
-        if self._late_since is not None:
-            log.info("pipeline steps on time again", t=round(t, 3), held_ticks=self.stats.held_ticks - self._late_since)
-            self._late_since = None
 
     async def run(self, stop: asyncio.Event) -> None:
         """Tick on absolute deadlines until ``stop`` is set or ``after_tick`` says the job is done.
@@ -267,9 +284,11 @@ class ControlLoop:
                 deadline += self.period
                 lateness = self.clock.now() - deadline
                 self.stats.record(lateness, duration)
-                self._note_overrun(lateness)
                 if lateness > 0:
+                    self._overruns.event(now, lateness_s=round(lateness, 4), tick=self.stats.ticks)
                     deadline += lateness
+                else:
+                    self._overruns.quiet(now)
                 if out is not None and self.after_tick is not None and not self.after_tick(out):
                     break
         finally:
@@ -277,15 +296,6 @@ class ControlLoop:
                 await asyncio.wait((self._step[1],), timeout=STEP_DRAIN_S)
                 self._step = None
             worker.shutdown(wait=False)
-
-    def _note_overrun(self, lateness: float) -> None:
-        """Overruns are logged once per episode: at its first tick, and with their count when it ends."""
-        if lateness > 0 and self._overrun_since is None:
-            self._overrun_since = self.stats.overruns - 1
-            log.warning("loop overrun", lateness_s=round(lateness, 4), tick=self.stats.ticks)
-        elif lateness <= 0 and self._overrun_since is not None:
-            log.info("loop on time again", overruns=self.stats.overruns - self._overrun_since, max_lateness_s=round(self.stats.max_lateness, 4))
-            self._overrun_since = None
 
     async def _guarded_tick(self, t: float, late_s: float, worker: ThreadPoolExecutor) -> TickOutputs | None:
         """A tick that cannot take the daemon down: on any error the base is stopped and the loop goes on."""
