@@ -261,7 +261,7 @@ class FollowPipeline:
 
     def release(self) -> None:
         """Stop following: the target, its path and its signature are dropped; the robot stops where it is."""
-        self.engagement.release()
+        self.engagement.release(self.tracker.predict(self._track.t) if self._track is not None else None)
         self.tracker.release()
         self._track = None
         self.path.reset()

@@ -101,3 +101,12 @@ def test_the_signature_is_the_median_and_matches_within_its_tolerances() -> None
     assert not sig.matches(1.80, 0.62, CFG)  # much broader
     assert sig.matches(math.nan, math.nan, CFG)  # unmeasured (cut by the image): not ruled out
     assert Signature(1.79, 0.45, MIN_SIGNATURE_FRAMES - 1).matches(1.2, 0.9, CFG)  # too few frames to judge
+
+
+def test_a_released_target_standing_on_does_not_engage_again_until_they_step_away() -> None:
+    e = Engagement(CFG)
+    assert first_engaged(e, lambda t: [(1.5, 0.0)]) is not None
+    e.release(np.array([1.5, 0.0]))
+    assert first_engaged(e, lambda t: [(1.52, 0.01)]) is None  # 5 s standing where they were released
+    got = first_engaged(e, lambda t: [(1.5, 0.0) if t < 0.5 else (1.8, 0.5)])  # a step aside, then still
+    assert got is not None and got[0] == pytest.approx(0.5 + CFG.engage_s, abs=1.5 * DT)

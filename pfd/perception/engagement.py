@@ -26,6 +26,8 @@ MIN_SIGNATURE_FRAMES = 5
 """Fewer measurements than this say nothing: every person matches."""
 STRAY_S = 0.5
 """A candidate for engaging not seen for this long is forgotten (s)."""
+RELEASED_RADIUS = 0.5
+"""A released target does not engage again by standing where they were released (m): they must step away first."""
 
 
 @dataclass(frozen=True)
@@ -91,15 +93,18 @@ class Engagement:
         self.how = ""  # how the target engaged: "standing still" or "follow command"
         self._candidates: list[_Candidate] = []
         self._follow_until = -math.inf
+        self._released: FloatArray | None = None  # where a released target stood, until nobody is there
         self.learner = SignatureLearner()
 
     def follow(self, t: float) -> None:
         """An operator's ``follow``: the nearest person in front, within the next ``follow_window_s``."""
         self._follow_until = t + self.cfg.follow_window_s
 
-    def release(self) -> None:
-        """Let the target go: back to waiting for someone to engage."""
+    def release(self, where: FloatArray | None = None) -> None:
+        """Let the target go: back to waiting for someone to engage. ``where`` (F0) is where the target
+        was: whoever stands there does not engage by standing until they have left the spot."""
         self.state, self.how = "idle", ""
+        self._released = None if where is None else np.asarray(where, dtype=float).copy()
         self._candidates.clear()
         self._follow_until = -math.inf
         self.learner = SignatureLearner()
@@ -134,6 +139,12 @@ class Engagement:
     def _watch(self, t: float, people: FloatArray, zone: np.ndarray, rng: FloatArray) -> int | None:
         """Follow the people in the zone from frame to frame; one who stood still for engage_s engages."""
         self._candidates = [c for c in self._candidates if t - c.seen <= STRAY_S]
+        if self._released is not None:  # the spot is free once nobody is on it
+            on_spot = np.hypot(*(people - self._released).T) <= RELEASED_RADIUS if len(people) else np.zeros(0, bool)
+            if on_spot.any():
+                zone = zone & ~on_spot
+            else:
+                self._released = None
         best: tuple[float, int] | None = None
         for i in np.flatnonzero(zone):
             p = people[i]
