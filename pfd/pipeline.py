@@ -116,7 +116,7 @@ class FollowPipeline:
         self.tracker = PersonTracker(cfg.tracking)
         self.engagement = Engagement(cfg.tracking)
         self.engagement_status = self.engagement.as_json()
-        """The engagement as `pfd status` shows it, renewed by the step (read from other threads while it runs)."""
+        """The engagement as `pfd status` shows it, renewed once a step (read from other threads while a step runs)."""
         self.pan = PanController(cfg.pan)
         self.path = PathGenerator(cfg.path)
         self.follower = PathFollower(cfg.follower, cfg.robot)
@@ -133,8 +133,8 @@ class FollowPipeline:
         self._floor_searched = float("-inf")  # frame time of the last full search for the floor
         self._last_full_t = float("-inf")
         self.untrusted_frames = 0
-        self._untrusted = False  # the frame of this tick was not used: too little depth
         """New frames not used because they held too little depth (detector.min_valid_fraction)."""
+        self._untrusted = False  # the frame of this tick was not used: too little depth
 
     def stop_reason(self, inp: TickInputs) -> str:
         """Why the base must not move this tick (empty when it may)."""
@@ -256,7 +256,6 @@ class FollowPipeline:
         if self._track.detection is not None:
             self.engagement.learner.add(*body[self._track.detection])
         self.engagement.track(self._track.lost)
-        self.engagement_status = self.engagement.as_json()
         self._last_tracker_update = t
 
     def release(self) -> None:
@@ -266,7 +265,6 @@ class FollowPipeline:
         self._track = None
         self.path.reset()
         self.follower.replace(np.zeros((0, 2)))
-        self.engagement_status = self.engagement.as_json()
 
     def _serve(self, request: str, t: float) -> None:
         """An operator's request: ``follow`` (the nearest person in front, a new target) or ``release``."""
@@ -276,7 +274,6 @@ class FollowPipeline:
             if self.engagement.state != "idle":
                 self.release()
             self.engagement.follow(t)
-            self.engagement_status = self.engagement.as_json()
 
     def _notice_silent_camera(self, inp: TickInputs) -> None:
         """With no usable frame for a loss timeout, tell the tracker it saw nobody, so loss is declared."""
@@ -331,15 +328,15 @@ class FollowPipeline:
         untrusted = self._untrusted
         if not processed:
             self._notice_silent_camera(inp)
+        self.engagement_status = self.engagement.as_json()
 
-        person = self.tracker.predict(inp.t) if self._track is not None else None
         # Lost, the camera keeps looking where the target was heading (the prediction coasts to a stop there).
-        tracking = person is not None
+        person = self.tracker.predict(inp.t) if self._track is not None else None
 
         pan_rate = 0.0
         if inp.pan is not None and inp.odometry is not None:
             b: float | None = None
-            if tracking:
+            if person is not None:
                 fk = world_to_kinect(person, inp.pan.angle, self.cfg.robot.kinect_fm, inp.odometry.pose)
                 b = float(bearing(fk))
             # Equation 8 differentiates the odometry's heading over the odometry's own timestamps.

@@ -137,6 +137,7 @@ class SlowEveryTenth(FollowPipeline):
         return super().step(inp)
 
 
+@pytest.mark.realtime
 def test_a_slow_step_does_not_hold_up_the_event_loop(cfg, short_course):
     """The base's keep-alive shares the daemon's event loop: a 150 ms step must not delay it, and the
     loop keeps its ticks, sending the last step's commands again while the slow one runs."""

@@ -233,13 +233,14 @@ def test_pfd_follow_and_release_reach_the_daemon_through_its_socket(cfg, tmp_pat
     )
     path = tmp_path / "status.sock"
     answers = {}
+    running, followed = asyncio.Event(), asyncio.Event()  # set by the loop's own ticks
 
     async def operator():
-        await asyncio.sleep(0.3)
+        await asyncio.wait_for(running.wait(), 30.0)
         answers["before"] = await asyncio.to_thread(read_status, path)
         answers["dance"] = await asyncio.to_thread(read_status, path, 2.0, "dance")
         answers["follow"] = await asyncio.to_thread(read_status, path, 2.0, "follow")
-        await asyncio.sleep(0.3)
+        await asyncio.wait_for(followed.wait(), 30.0)
         answers["after"] = await asyncio.to_thread(read_status, path)
 
     ticks = []
@@ -249,6 +250,10 @@ def test_pfd_follow_and_release_reach_the_daemon_through_its_socket(cfg, tmp_pat
 
         def until(out):
             ticks.append(out)
+            if len(ticks) >= 10:
+                running.set()
+            if out.engagement == "following":
+                followed.set()
             return out.t < 8.0
 
         task = asyncio.create_task(operator())
@@ -300,3 +305,20 @@ def test_the_last_state_is_read_from_the_journal_when_no_daemon_answers():
     assert last["state"] == "safe_stop" and last["reason"] == "shutting down"
     assert asked[0][:3] == ["journalctl", "--unit", "pfd.service"]
     assert state_from_journal(read=lambda argv: "") is None
+
+
+def test_unusable_depth_frames_are_one_warning_and_one_recovery():
+    """A covered camera is logged when its frames turn unusable, and once more, with the count, when they
+    have been usable for a while: not at every frame."""
+    from structlog.testing import capture_logs
+
+    from pfd.daemon.service import TickNarrator
+
+    narrator = TickNarrator(every_s=1e9)
+    with capture_logs() as logs:
+        for k in range(200):
+            t = k / 30
+            covered = 30 <= k < 90
+            narrator(dataclasses.replace(_out(), t=t, frame_untrusted=covered, frame_processed=not covered))
+    said = [(e["event"], e.get("count")) for e in logs if "depth frames" in e["event"]]
+    assert said == [("depth frames unusable: too few pixels hold depth (is the camera covered or blinded?)", None), ("depth frames usable again", 60)]

@@ -24,7 +24,7 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -150,20 +150,21 @@ class Episodes:
     and its count once none has come for EPISODE_QUIET_S, so a recurring slow step is two lines, not two
     a second."""
 
-    def __init__(self, started: str, ended: str) -> None:
+    def __init__(self, started: str, ended: str, logger: Any = None) -> None:
         self.started, self.ended = started, ended
+        self.log = logger if logger is not None else log
         self._count = 0
         self._last = -math.inf
 
     def event(self, t: float, **fields: object) -> None:
         if not self._count:
-            log.warning(self.started, t=round(t, 3), **fields)
+            self.log.warning(self.started, t=round(t, 3), **fields)
         self._count += 1
         self._last = t
 
     def quiet(self, t: float) -> None:
         if self._count and t - self._last >= EPISODE_QUIET_S:
-            log.info(self.ended, t=round(t, 3), count=self._count)
+            self.log.info(self.ended, t=round(t, 3), count=self._count)
             self._count = 0
 
 

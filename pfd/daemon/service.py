@@ -24,7 +24,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from pfd.config import PfdConfig
-from pfd.daemon.loop import FAILURE_LOG_EVERY, Clock, ControlLoop, Devices, stop_motion
+from pfd.daemon.loop import FAILURE_LOG_EVERY, Clock, ControlLoop, Devices, Episodes, stop_motion
 from pfd.daemon.sd_notify import Notifier, encode
 from pfd.daemon.states import StateChange, StateMachine
 from pfd.daemon.status import StatusServer
@@ -52,7 +52,7 @@ class TickNarrator:
         self._reason = ""
         self._lost: bool | None = None
         self._acquired = False
-        self._untrusted = 0  # unusable frames in the current episode (0: none)
+        self._unusable = Episodes("depth frames unusable: too few pixels hold depth (is the camera covered or blinded?)", "depth frames usable again", log)
 
     def __call__(self, out: TickOutputs) -> None:
         self._frames(out)
@@ -94,12 +94,9 @@ class TickNarrator:
     def _frames(self, out: TickOutputs) -> None:
         """An episode of frames too empty to use (a covered or blinded camera): logged at its start and end."""
         if out.frame_untrusted:
-            if not self._untrusted:
-                log.warning("depth frames unusable: too few pixels hold depth (is the camera covered or blinded?)", t=round(out.t, 2))
-            self._untrusted += 1
-        elif out.frame_processed and self._untrusted:
-            log.info("depth frames usable again", t=round(out.t, 2), unusable_frames=self._untrusted)
-            self._untrusted = 0
+            self._unusable.event(out.t)
+        elif out.frame_processed:
+            self._unusable.quiet(out.t)
 
 
 class _Quiet:

@@ -74,7 +74,7 @@ def _laser(cfg: PfdConfig) -> dict[str, Any]:
     """The nearest return of a few scans, by its angle (REP-103: positive to the left)."""
     with S300Laser(cfg.s300) as laser:
         scans = [laser.read(cfg.s300.timeout_s) for _ in range(5)]
-    ranges = np.nanmin(np.vstack([np.where(np.isfinite(s.ranges_m), s.ranges_m, np.inf) for s in scans]), axis=0)
+    ranges = np.vstack([np.where(np.isfinite(s.ranges_m), s.ranges_m, np.inf) for s in scans]).min(axis=0)
     i = int(np.argmin(ranges))
     if not math.isfinite(ranges[i]) or ranges[i] > LASER_NEAR_M:
         return {"ok": False, "verdict": f"nothing within {LASER_NEAR_M:g} m: hold something beside the robot"}

@@ -162,8 +162,8 @@ class PersonTracker:
         assert self._x is not None
         with np.errstate(invalid="ignore"):
             dist = np.hypot(*(dets - self._x[:2]).T)
-        dist[~np.isfinite(dist)] = np.inf
-        if len(dets) == 0 or not np.isfinite(dist).any():
+        dist = np.where(np.isfinite(dist), dist, np.inf)  # NaN rows: people the caller hides
+        if not np.isfinite(dist).any():
             return None
         best = int(np.argmin(dist))
         return best if dist[best] <= self.gate(t) else None
