@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from pfd.drivers.interfaces import CameraIntrinsics, DepthFrame
 from pfd.perception.floor import Floor
+from pfd.perception.kernels import cloud_points
 
 RANGE_CUT_JUMP = 0.15
 """A pixel beyond the range limit within this depth (m) of its neighbour in range is the same surface."""
@@ -63,11 +64,6 @@ def rays(intrinsics: CameraIntrinsics, stride: int, rows: int, cols: int) -> Ray
     return found
 
 
-def subsample(frame: DepthFrame, stride: int) -> NDArray[np.float32]:
-    """Every stride-th pixel of the depth image as a contiguous float32 array (not to be written to)."""
-    return np.ascontiguousarray(np.asarray(frame.depth_m)[::stride, ::stride], dtype=np.float32)
-
-
 def valid_share(frame: DepthFrame, sensor_stride: int) -> float:
     """Share of every ``sensor_stride``-th sensor pixel that holds a depth (finite, positive)."""
     step = strides(frame, sensor_stride)[0]
@@ -76,20 +72,6 @@ def valid_share(frame: DepthFrame, sensor_stride: int) -> float:
         return 0.0
     with np.errstate(invalid="ignore"):
         return float(np.count_nonzero((depth > 0) & (depth < np.inf))) / depth.size
-
-
-def flying_pixels(depth: NDArray[np.float32], jump: float) -> NDArray[np.bool_]:
-    """Pixels whose depth differs by more than ``jump`` times their own from both neighbours along a row or
-    along a column: points floating between a near and a far surface. The silhouette's own pixels have
-    a neighbour on their surface and are kept. Invalid pixels (NaN, inf) compare false."""
-    out = np.zeros(depth.shape, dtype=bool)
-    with np.errstate(invalid="ignore"):
-        limit = jump * depth
-        step = np.abs(np.diff(depth, axis=1))  # step[:, j] between columns j and j + 1
-        out[:, 1:-1] = (step[:, :-1] > limit[:, 1:-1]) & (step[:, 1:] > limit[:, 1:-1])
-        step = np.abs(np.diff(depth, axis=0))
-        out[1:-1] |= (step[:-1] > limit[1:-1]) & (step[1:] > limit[1:-1])
-    return out
 
 
 @dataclass(frozen=True)
@@ -133,45 +115,21 @@ class Cloud:
 
 
 def cloud(frame: DepthFrame, sensor_stride: int, max_range: float, min_range: float = 0.0) -> Cloud:
-    """The valid, non-edge pixels of every ``sensor_stride``-th sensor pixel within [min_range, max_range]."""
+    """The valid, non-edge pixels of every ``sensor_stride``-th sensor pixel within (min_range, max_range].
+
+    A pixel whose depth differs by more than EDGE_JUMP (per sensor pixel of stride) of its own from both
+    neighbours along its row or its column is a flying pixel and is dropped; one next to the same surface
+    running on just beyond ``max_range`` is marked in :attr:`Cloud.range_cut` (a wall or a curtain running
+    out of range there, whose shape in range is a cut, not its own; None when no pixel of the image is
+    within RANGE_CUT_JUMP beyond the limit, as in a camera that reports nothing beyond it)."""
     stride, total = strides(frame, sensor_stride)
-    depth = subsample(frame, stride)
+    depth = np.asarray(frame.depth_m)[::stride, ::stride]
+    if depth.dtype != np.float32:
+        depth = depth.astype(np.float32)
     rows, cols = depth.shape
     r = rays(frame.intrinsics, stride, rows, cols)
-    with np.errstate(invalid="ignore"):
-        valid = (depth > min_range) & (depth <= max_range)
-    any_depth = np.flatnonzero(valid.any(axis=0))
-    sides = (int(any_depth[0]), int(any_depth[-1])) if len(any_depth) else (0, cols - 1)
-    rows_with_depth = np.flatnonzero(valid.any(axis=1))
-    bottom = int(rows_with_depth[-1]) if len(rows_with_depth) else rows - 1
-    usable = valid & ~flying_pixels(depth, EDGE_JUMP * total)
-    flat = np.flatnonzero(usable)
-    z = depth.ravel()[flat]
-    x = r.x[flat % cols] * z
-    y = r.y[flat // cols] * z
-    cut = _range_cut(depth, max_range)
-    return Cloud(flat, x, y, z, (rows, cols), stride, total, r, sides, bottom, None if cut is None else cut.ravel()[flat])
-
-
-def _range_cut(depth: NDArray[np.float32], max_range: float) -> NDArray[np.bool_] | None:
-    """Pixels within range next to (4-neighbour) a pixel of the same surface just beyond it: a wall or a
-    curtain running out of range there, whose shape in range is a cut, not its own (None: no such pixel,
-    as in a camera that reports nothing beyond the range limit)."""
-    with np.errstate(invalid="ignore"):
-        beyond = (depth > max_range) & (depth <= max_range + RANGE_CUT_JUMP)
-    if not beyond.any():
-        return None
-    cut = np.zeros(depth.shape, dtype=bool)
-    with np.errstate(invalid="ignore"):
-        near = depth >= max_range - RANGE_CUT_JUMP
-        for a, b, out in (
-            (depth[:, 1:], depth[:, :-1], cut[:, 1:]),
-            (depth[:, :-1], depth[:, 1:], cut[:, :-1]),
-            (depth[1:], depth[:-1], cut[1:]),
-            (depth[:-1], depth[1:], cut[:-1]),
-        ):
-            out |= (b > max_range) & (np.abs(a - b) <= RANGE_CUT_JUMP)
-    return cut & near
+    flat, x, y, z, cut, sides, bottom = cloud_points(depth, r.x, r.y, min_range, max_range, EDGE_JUMP * total, RANGE_CUT_JUMP)
+    return Cloud(flat, x, y, z, (rows, cols), stride, total, r, sides, bottom, cut)
 
 
 def image_box(pixels: np.ndarray, shape: tuple[int, int], stride: int, full: tuple[int, ...]) -> tuple[int, int, int, int]:

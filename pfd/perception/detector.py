@@ -32,6 +32,7 @@ from pfd.drivers.interfaces import DepthFrame
 from pfd.geometry import FloatArray
 from pfd.perception.depth_points import Cloud, cloud, image_box
 from pfd.perception.floor import REFINE_SIZE, Floor, fit_floor, spread
+from pfd.perception.kernels import ground_grid
 from pfd.perception.person_shape import HEAD_BAND, UpperBody, judge, order_statistic
 
 HEAD_SEPARATION = 0.3
@@ -235,36 +236,24 @@ class _Points:
     cell: NDArray[np.intp]  # flat index into the cropped ground grid
     grid: tuple[int, int]  # shape of the cropped grid
     origin: tuple[float, float]  # (forward, left) of the grid's corner
+    hmax: NDArray[np.float32]  # per cell of the grid (flat): its highest point, -inf if empty
 
 
 def _grid(points: Cloud, floor: Floor, cfg: DetectorConfig) -> _Points | None:
-    height = points.height(floor)
-    index = np.flatnonzero((height >= cfg.min_point_height) & (height <= cfg.max_point_height))
-    f, l = points.on_floor(floor, index)
-    ahead = f > 0
-    if not ahead.all():
-        index, f, l = index[ahead], f[ahead], l[ahead]
-    if len(index) == 0:
+    """The points between the floor and ceiling bands and ahead of the camera, on a ground grid of ``cfg.cell``."""
+    forward, left, up = (np.asarray(a, dtype=np.float32) for a in floor.axes())
+    binned = ground_grid(points.x, points.y, points.z, np.float32(floor.height), up, forward, left, cfg.min_point_height, cfg.max_point_height, cfg.cell)
+    if binned is None:
         return None
-    h = height[index]
-    cell = cfg.cell
-    ix = np.floor(f / cell).astype(np.intp)
-    iy = np.floor(l / cell).astype(np.intp)
-    x0, y0 = int(ix.min()), int(iy.min())
-    ix -= x0
-    iy -= y0
-    grid = (int(ix.max()) + 1, int(iy.max()) + 1)
-    return _Points(index, h, f, l, ix * grid[1] + iy, grid, (x0 * cell, y0 * cell))
+    index, h, f, l, cell, grid, (x0, y0), hmax = binned
+    return _Points(index, h, f, l, cell, grid, (x0 * cfg.cell, y0 * cfg.cell), hmax)
 
 
 def _people(points: Cloud, floor: Floor, cfg: DetectorConfig, shape: tuple[int, ...], rejected: list[Rejection]) -> list[PersonDetection]:
     kept = _grid(points, floor, cfg)
     if kept is None:
         return []
-    n_cells = kept.grid[0] * kept.grid[1]
-    counts = np.bincount(kept.cell, minlength=n_cells)
-    hmax = np.full(n_cells, -np.inf, dtype=np.float32)
-    np.maximum.at(hmax, kept.cell, kept.height)
+    hmax = kept.hmax
     hmap = hmax.reshape(kept.grid)
     labels, n_labels = ndimage.label(hmap > -np.inf, structure=_CLUSTER_STRUCTURE)
     lab = labels.ravel()
@@ -273,13 +262,13 @@ def _people(points: Cloud, floor: Floor, cfg: DetectorConfig, shape: tuple[int, 
     hopeful = np.zeros(n_labels + 1, dtype=bool)
     hopeful[lab[person_high]] = True
     hopeful[0] = False
-    total = np.bincount(lab, weights=counts, minlength=n_labels + 1)
+    point_label = lab[kept.cell]
+    total = np.bincount(point_label, minlength=n_labels + 1)
     min_points = max(1, int(math.ceil(cfg.min_points / points.sensor_stride**2)))
     candidates = np.flatnonzero(hopeful & (total >= min_points))
     if len(candidates) == 0:
         return []
     radius = max(1, int(round(HEAD_SEPARATION / cfg.cell)))
-    point_label = lab[kept.cell]
     slices = ndimage.find_objects(labels)
     people: list[PersonDetection] = []
     for k in candidates.tolist():

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pfd.config import DetectorConfig
+from pfd.perception.kernels import plane_extent, plane_moments, vote_histogram
 
 SAMPLE_SIZE = 600
 """Points the plane search votes with (a deterministic subsample of the frame's valid points) ..."""
@@ -133,13 +134,7 @@ def _vote(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Votes of the points (forward ``f``, up ``u`` in the prior's frame) for floors pitched by ``d`` from the
     prior and HEIGHT_BIN bins of camera height from ``lo``: (d, score, votes), each row one pitch."""
-    heights = np.sin(d)[:, None] * f[None, :] - np.cos(d)[:, None] * u[None, :]  # (T, n)
-    b = ((heights - lo) * (1.0 / HEIGHT_BIN)).astype(np.intp)  # toward 0: below lo lands in bin 0 or < 0
-    b[heights < lo] = -1
-    np.minimum(b, n_bins, out=b)  # bin n_bins: below even the lowest admissible floor
-    b += 1  # bin 0: above every admissible floor
-    rows = np.arange(len(d))[:, None] * (n_bins + 2)
-    hist = np.bincount((b + rows).ravel(), minlength=len(d) * (n_bins + 2)).reshape(len(d), n_bins + 2).astype(float)
+    hist = vote_histogram(f, u, np.sin(d), np.cos(d), lo, 1.0 / HEIGHT_BIN, n_bins).astype(float)
     beyond = hist[:, -1]
     hist = hist[:, 1:-1]
     votes = hist.copy()
@@ -210,17 +205,15 @@ def _refine(pts: NDArray[np.float64], up: NDArray[np.float64], h: float, prior: 
     tol = _tolerance(p[2])
     weight = 1.0 / (tol * tol)  # each point as sure as its depth: far points, noisier, count less
     for widen in REFINE_BANDS[-1:] if check_below else REFINE_BANDS:  # a start from the last frame is close
-        above = h + up @ p
-        near = np.abs(above) <= widen * tol
-        count = int(np.count_nonzero(near))
+        near_up, near_h = up, h
+        count, below, total, sums, products = plane_moments(p, tol, weight, *up, h, widen, 3.0)
         if count < max(MIN_FLOOR_POINTS, MIN_FLOOR_FRACTION * len(pts)):
             return None
-        if check_below and BELOW_WEIGHT * np.count_nonzero(above < -3.0 * tol) > count / 2:
+        if check_below and BELOW_WEIGHT * below > count / 2:
             return None  # a table top or a step: the floor is below it
-        w = weight * near
-        total = float(w.sum())
-        centre = (p @ w) / total
-        second = ((p * w) @ p.T) / total
+        centre = np.array(sums) / total
+        xx, xy, xz, yy, yz, zz = products
+        second = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]) / total
         _, vecs = np.linalg.eigh(second - np.outer(centre, centre))
         up = vecs[:, 0] * np.sign(vecs[:, 0] @ up0)
         h = -float(up @ centre)
@@ -228,8 +221,7 @@ def _refine(pts: NDArray[np.float64], up: NDArray[np.float64], h: float, prior: 
         return None
     fitted = Floor((float(up[0]), float(up[1]), float(up[2])), h, True, count)
     fwd, left, _ = fitted.axes()
-    along = (fwd @ p)[near]
-    across = (left @ p)[near]
-    if np.ptp(along) < MIN_FLOOR_SPAN or np.ptp(across) < MIN_FLOOR_SPAN:
+    along, across = plane_extent(p, tol, *near_up, near_h, widen, *fwd, *left)
+    if along < MIN_FLOOR_SPAN or across < MIN_FLOOR_SPAN:
         return None
     return fitted

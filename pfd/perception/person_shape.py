@@ -22,11 +22,13 @@ are found.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from pfd.perception import kernels
+from pfd.perception.kernels import ShapeRules
 
 HEAD_BAND = 0.12
 """The head is judged on the points this far (m) below the top: the skull above the ears."""
@@ -75,14 +77,16 @@ empty bins: the head is the run of the head band with the most points, and a han
 widen it; the shoulders are the run below it."""
 
 
+FLAT_BAND_LOW = 0.45
 FLAT_BIN = 0.05
 FLAT_MIN_BINS = 4
 FLAT_MIN_POINTS = 5
 FLAT_RMS = 0.008
 FLAT_MIN_SIZE = 0.3
-"""The torso band is a flat face when its points, averaged over FLAT_BIN (m) strips across the line of
-sight (at least FLAT_MIN_BINS strips of FLAT_MIN_POINTS), lie within FLAT_RMS (m) RMS of one plane, over
-at least FLAT_MIN_SIZE (m) in height and across: a chest seen from close by is flat over a hand's width."""
+"""The body from FLAT_BAND_LOW of the height to the top of the torso band is a flat face when its points,
+averaged over FLAT_BIN (m) strips across the line of sight (at least FLAT_MIN_BINS strips of
+FLAT_MIN_POINTS), lie within FLAT_RMS (m) RMS of one plane, over at least FLAT_MIN_SIZE (m) in height and
+across: a chest seen from close by is flat over a hand's width."""
 
 
 @dataclass(frozen=True)
@@ -101,39 +105,29 @@ def order_statistic(a: NDArray[np.floating], q: float) -> float:
     return float(np.partition(a, k)[k])
 
 
-def _bins(a: NDArray[np.floating]) -> tuple[NDArray[np.intp], int]:
-    """Points of the non-empty ``a`` per RUN_BIN bin, from the lowest bin, and that bin's index."""
-    b = np.floor(a / RUN_BIN).astype(np.intp)
-    lo_bin = int(b.min())
-    counts = np.bincount(b - lo_bin)
-    return counts, lo_bin
+_RULES = ShapeRules(
+    head_band=HEAD_BAND, min_head_width=MIN_HEAD_WIDTH, max_head_width=MAX_HEAD_WIDTH,
+    shoulder_top=SHOULDER_BAND[0], shoulder_bottom=SHOULDER_BAND[1], shoulder_step=SHOULDER_STEP,
+    min_shoulder_width=MIN_SHOULDER_WIDTH, torso_low=TORSO_BAND[0], torso_high=TORSO_BAND[1], torso_bin=TORSO_BIN,
+    torso_fill=TORSO_FILL, max_head_offset=MAX_HEAD_OFFSET, leg_low=LEG_BAND[0], leg_high=LEG_BAND[1],
+    leg_min_points=LEG_MIN_POINTS, leg_min_span=LEG_MIN_SPAN, min_leg_width=MIN_LEG_WIDTH, run_bin=RUN_BIN,
+    run_gap=RUN_GAP, flat_band_low=FLAT_BAND_LOW, flat_bin=FLAT_BIN, flat_min_bins=FLAT_MIN_BINS,
+    flat_min_points=FLAT_MIN_POINTS, flat_rms=FLAT_RMS, flat_min_size=FLAT_MIN_SIZE,
+)
 
-
-def _runs(counts: NDArray[np.intp]) -> list[tuple[int, int, int]]:
-    """Runs of occupied bins (gaps of up to RUN_GAP bridged): (first bin, last bin, points), in order."""
-    filled = np.flatnonzero(counts)
-    breaks = np.flatnonzero(np.diff(filled) > RUN_GAP + 1)
-    starts = np.concatenate([[0], breaks + 1])
-    stops = np.concatenate([breaks, [len(filled) - 1]])
-    return [(int(filled[i]), int(filled[j]), int(counts[filled[i] : filled[j] + 1].sum())) for i, j in zip(starts, stops)]
-
-
-def _head_run(a: NDArray[np.floating]) -> tuple[float, float, float]:
-    """The head across the line of sight: the lowest and highest of the head band's points in the run that
-    holds most of them (a hand or a forearm beside the head holds fewer), and their median."""
-    counts, lo_bin = _bins(a)
-    first, last, _ = max(_runs(counts), key=lambda r: r[2])
-    inside = a[(a >= (first + lo_bin) * RUN_BIN) & (a < (last + lo_bin + 1) * RUN_BIN)]
-    return float(inside.min()), float(inside.max()), order_statistic(inside, 0.5)
-
-
-def _run_around(a: NDArray[np.floating], centre: float) -> tuple[float, float]:
-    """(lowest, highest) of the points of ``a`` in the run that holds ``centre``, or the run nearest to it."""
-    counts, lo_bin = _bins(a)
-    c = math.floor(centre / RUN_BIN) - lo_bin
-    first, last, _ = min(_runs(counts), key=lambda r: 0 if r[0] <= c <= r[1] else min(abs(r[0] - c), abs(r[1] - c)))
-    inside = a[(a >= (first + lo_bin) * RUN_BIN) & (a < (last + lo_bin + 1) * RUN_BIN)]
-    return float(inside.min()), float(inside.max())
+_REASONS = {
+    kernels.HEAD_TOO_WIDE: "top {a:.2f} m wide: no head",
+    kernels.HEAD_TOO_NARROW: "top {a:.2f} m wide: a pole or a hand, no head",
+    kernels.NO_SHOULDERS: "no shoulders",
+    kernels.SHOULDERS_TOO_NARROW: "shoulders {a:.2f} m wide",
+    kernels.NO_RIGHT_SHOULDER: "no shoulder on the right of the head",
+    kernels.NO_LEFT_SHOULDER: "no shoulder on the left of the head",
+    kernels.SHOULDERS_NOT_WIDER: "shoulders {a:.2f} m no wider than the head ({b:.2f} m)",
+    kernels.TORSO_SPARSE: "torso in {a:.0f} of {b:.0f} height bins",
+    kernels.HEAD_BESIDE_TORSO: "top {a:.2f} m beside the torso: no head on it",
+    kernels.POLE_LEGS: "legs {a:.2f} m wide: a pole",
+    kernels.FLAT_FACE: "a flat face ({cm:.1f} cm RMS): furniture or a machine",
+}
 
 
 def judge(
@@ -152,98 +146,9 @@ def judge(
 
     A hand raised over the head is the top of a person: when the top is no head or has no shoulders, the
     points over the shoulders' height in the top's own strip (the raised arm) are set aside once and the
-    rest is judged again.
+    rest is judged again. The tests run compiled (:mod:`pfd.perception.kernels`), in the order above.
     """
-    first = _judge(height, lateral, radial, cut_left, cut_right, seen_above)
-    if not isinstance(first, _UpperFailure):
-        return first
-    top = float(height.max())
-    lo, hi, _ = _head_run(lateral[height >= top - HEAD_BAND])
-    arm = (height > top - SHOULDER_BAND[1]) & (lateral >= lo) & (lateral < hi)
-    rest = ~arm
-    if not rest.any() or not arm.any():
-        return str(first)
-    second = _judge(height[rest], lateral[rest], radial[rest], cut_left, cut_right, seen_above)
-    return second if isinstance(second, UpperBody) else str(first)
-
-
-class _UpperFailure(str):
-    """A reason found at the head or the shoulders: perhaps only a raised arm's."""
-
-
-def _judge(
-    height: NDArray[np.floating],
-    lateral: NDArray[np.floating],
-    radial: NDArray[np.floating],
-    cut_left: bool,
-    cut_right: bool,
-    seen_above: float,
-) -> UpperBody | str:
-    top = float(height.max())
-    head = height >= top - HEAD_BAND
-    h_lo, h_hi, centre = _head_run(lateral[head])
-    head_width = h_hi - h_lo
-    if head_width > MAX_HEAD_WIDTH:
-        return _UpperFailure(f"top {head_width:.2f} m wide: no head")
-    if head_width < MIN_HEAD_WIDTH:
-        return _UpperFailure(f"top {head_width:.2f} m wide: a pole or a hand, no head")
-    shoulders = (height <= top - SHOULDER_BAND[0]) & (height >= top - SHOULDER_BAND[1])
-    if np.count_nonzero(shoulders) < 4:
-        return _UpperFailure("no shoulders")
-    s_lo, s_hi = _run_around(lateral[shoulders], centre)
-    width = s_hi - s_lo
-    if width < MIN_SHOULDER_WIDTH:
-        return _UpperFailure(f"shoulders {width:.2f} m wide")
-    if cut_left or cut_right:  # one side is out of view: the other must show a shoulder beside the head
-        if cut_left and s_lo > h_lo - SHOULDER_STEP / 2:
-            return _UpperFailure("no shoulder on the right of the head")
-        if cut_right and s_hi < h_hi + SHOULDER_STEP / 2:
-            return _UpperFailure("no shoulder on the left of the head")
-    elif width < head_width + SHOULDER_STEP:
-        return _UpperFailure(f"shoulders {width:.2f} m no wider than the head ({head_width:.2f} m)")
-    lo, hi = max(TORSO_BAND[0] * top, seen_above), TORSO_BAND[1] * top
-    if hi - lo >= TORSO_BIN:  # else the torso is below the image (a person close by): head and shoulders tell
-        n_bins = max(1, int(round((hi - lo) / TORSO_BIN)))
-        torso = (height >= lo) & (height < hi)
-        filled = np.count_nonzero(np.bincount(((height[torso] - lo) / (hi - lo) * n_bins).astype(np.intp), minlength=n_bins))
-        if filled < TORSO_FILL * n_bins:
-            return f"torso in {filled} of {n_bins} height bins"
-        offset = order_statistic(lateral[torso], 0.5) - centre
-        if abs(offset) > MAX_HEAD_OFFSET:
-            return f"top {abs(offset):.2f} m beside the torso: no head on it"
-    legs = (height >= LEG_BAND[0] * top) & (height < LEG_BAND[1] * top)
-    seen = height[legs]
-    if seen_above <= LEG_BAND[0] * top and len(seen) >= LEG_MIN_POINTS and float(seen.max() - seen.min()) >= LEG_MIN_SPAN * (LEG_BAND[1] - LEG_BAND[0]) * top:
-        seen_legs = lateral[legs]
-        l_lo, l_hi = order_statistic(seen_legs, 0.05), order_statistic(seen_legs, 0.95)
-        if l_hi - l_lo < MIN_LEG_WIDTH:
-            return f"legs {l_hi - l_lo:.2f} m wide: a pole"
-    band = (height >= 0.45 * top) & (height < TORSO_BAND[1] * top)
-    flat = _flatness(lateral[band], height[band], radial[band])
-    if flat is not None and flat < FLAT_RMS:
-        return f"a flat face ({flat * 100:.1f} cm RMS): furniture or a machine"
-    return UpperBody(top, head_width, width)
-
-
-def _flatness(lateral: NDArray[np.floating], height: NDArray[np.floating], radial: NDArray[np.floating]) -> float | None:
-    """RMS (m) of the strip means of the points' distances from their least-squares plane, None if too few."""
-    if len(lateral) < FLAT_MIN_BINS * FLAT_MIN_POINTS or float(np.ptp(height)) < FLAT_MIN_SIZE:
-        return None
-    m = np.empty((3, len(lateral)))
-    m[0] = 1.0
-    m[1] = lateral
-    m[2] = height
-    try:
-        coef = np.linalg.solve(m @ m.T, m @ radial.astype(np.float64))
-    except np.linalg.LinAlgError:  # all points in one vertical line: no face at all
-        return None
-    residual = radial - coef @ m
-    strip = np.floor(lateral / FLAT_BIN).astype(np.intp)
-    strip -= strip.min()
-    counts = np.bincount(strip)
-    sums = np.bincount(strip, residual)
-    full = counts >= FLAT_MIN_POINTS
-    if np.count_nonzero(full) < FLAT_MIN_BINS or np.ptp(np.flatnonzero(full)) + 1 < FLAT_MIN_SIZE / FLAT_BIN:
-        return None
-    means = sums[full] / counts[full]
-    return float(np.sqrt(np.mean(means * means)))
+    code, a, b, top = kernels.judge_shape(_RULES, height, lateral, radial, cut_left, cut_right, seen_above)
+    if code == kernels.SHAPE_OK:
+        return UpperBody(top, a, b)
+    return _REASONS[code].format(a=a, b=b, cm=a * 100)
