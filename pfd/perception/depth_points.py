@@ -135,9 +135,11 @@ def cloud(frame: DepthFrame, sensor_stride: int, max_range: float, min_range: fl
 def image_box(pixels: np.ndarray, shape: tuple[int, int], stride: int, full: tuple[int, ...]) -> tuple[int, int, int, int]:
     """Half-open full-resolution box (row0, col0, row1, col1) around flat pixel indices of a subsampled image."""
     r, c = np.divmod(pixels, shape[1])
-    return (
-        int(r.min()) * stride,
-        int(c.min()) * stride,
-        min(int(r.max()) * stride + stride, full[0]),
-        min(int(c.max()) * stride + stride, full[1]),
-    )
+    return full_box((int(r.min()), int(c.min()), int(r.max()), int(c.max())), stride, full)
+
+
+def full_box(box: tuple[int, int, int, int], stride: int, full: tuple[int, ...]) -> tuple[int, int, int, int]:
+    """The half-open full-resolution box (row0, col0, row1, col1) of the pixels from (row, column) to
+    (row, column) included of an image subsampled by ``stride``."""
+    r0, c0, r1, c1 = box
+    return r0 * stride, c0 * stride, min(r1 * stride + stride, full[0]), min(c1 * stride + stride, full[1])

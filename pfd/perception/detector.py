@@ -30,9 +30,9 @@ from scipy import ndimage
 from pfd.config import DetectorConfig
 from pfd.drivers.interfaces import DepthFrame
 from pfd.geometry import FloatArray
-from pfd.perception.depth_points import Cloud, cloud, image_box
+from pfd.perception.depth_points import Cloud, cloud, full_box
 from pfd.perception.floor import REFINE_SIZE, Floor, fit_floor, spread
-from pfd.perception.kernels import ground_grid
+from pfd.perception.kernels import claim_points, ground_grid, person_points
 from pfd.perception.person_shape import HEAD_BAND, UpperBody, judge, order_statistic
 
 HEAD_SEPARATION = 0.3
@@ -334,21 +334,16 @@ def _judge_heads(
     for _ in range(MAX_ROUNDS):
         if not alive:
             break
-        d2 = (f[:, None] - axes[alive, 0]) ** 2 + (l[:, None] - axes[alive, 1]) ** 2  # (n, heads alive)
-        nearest = np.argmin(d2, axis=1)
-        dist = np.sqrt(d2[np.arange(len(f)), nearest])
+        owner, top_of = claim_points(f, l, h, axes[alive, 0], axes[alive, 1], 2 * cell, ARM_DROP, ARM_REACH, body_radius, HIP_FRACTION, HIP_RADIUS)
         failed: dict[int, str] = {}
         found.clear()
         for m, k in enumerate(alive):
-            own = nearest == m
-            top = float(h[own & (dist <= 2 * cell)].max(initial=-np.inf))  # the head's own cell and around it
+            top = float(top_of[m])  # the head's own cell and around it
             if not math.isfinite(top):
                 failed[k] = "no points left"
                 continue
             tops[k] = top
-            reach = np.where(h >= top - ARM_DROP, ARM_REACH, np.where(h >= HIP_FRACTION * top, body_radius, HIP_RADIUS))
-            mine = own & (dist <= reach)
-            sel = members[mine]
+            sel = members[owner == m]
             if len(sel) < min_points:
                 failed[k] = f"{len(sel)} points"
                 continue
@@ -375,52 +370,49 @@ def _person(
 ) -> PersonDetection | str:
     """Judge the points ``sel`` (indices into the kept points) claimed by the head at ``axis``: the person,
     or why it is not one."""
-    h = kept.height[sel]
-    keep = h <= top  # a higher point belongs to a neighbour's arm over this head
-    sel, h = sel[keep], h[keep]
-    f, l = kept.forward[sel], kept.left[sel]
     if not cfg.min_person_height <= top <= cfg.max_person_height:
         return f"{top:.2f} m tall"
-    pix = points.pixels[kept.index[sel]]
     cols = points.shape[1]
-    row, col = pix // cols, pix % cols
-    head = h >= top - HEAD_BAND
-    if int(row[head].min()) == 0:
-        return "cut by the top of the image"  # its height is unknown
-    if points.range_cut is not None and np.count_nonzero(points.range_cut[kept.index[sel]]) >= RANGE_CUT_FRACTION * len(sel):
-        return "runs beyond the range limit"  # its shape in range is a cut, not its own
     margin = int(round(SIDE_MARGIN * cols))
-    at_left = col <= points.sides[0] + margin  # optical x grows to the image's right, Fk's y to the left
-    at_right = col >= points.sides[1] - margin
     dist = math.hypot(float(axis[0]), float(axis[1]))
-    ux, uy = (axis[0] / dist, axis[1] / dist) if dist > 0 else (1.0, 0.0)
-    lateral = ux * l - uy * f  # across the line of sight, increasing to the left
-    radial = ux * f + uy * l
-    bottom = row >= points.bottom - 1
-    seen_above = float(h[bottom].max()) if bottom.any() else 0.0
-    sub = spread(len(h), JUDGE_POINTS)
-    if len(sub) < len(h):  # the shape needs no more points; keep the top among them
-        sub = np.append(sub, int(np.argmax(h)))
-    body = judge(h[sub], lateral[sub], radial[sub], cut_left=bool(at_left.any()), cut_right=bool(at_right.any()), seen_above=seen_above)
+    ux, uy = (float(axis[0]) / dist, float(axis[1]) / dist) if dist > 0 else (1.0, 0.0)
+    # Without the points higher than the top (a neighbour's arm over this head); lateral: across the line of
+    # sight, increasing to the left; a side's points: at the view's side edge (optical x grows to the
+    # image's right, Fk's y to the left).
+    m = person_points(
+        sel, kept.index, kept.height, kept.forward, kept.left, points.pixels, cols, points.range_cut, top, HEAD_BAND,
+        points.sides[0] + margin, points.sides[1] - margin, points.bottom - 1, ux, uy, points.x, points.y, points.z,
+    )
+    if m is None or m["head"] is None:
+        return "no points left"
+    if m["top_row"] == 0:
+        return "cut by the top of the image"  # its height is unknown
+    n = m["n"]
+    if m["cut"] >= RANGE_CUT_FRACTION * n:
+        return "runs beyond the range limit"  # its shape in range is a cut, not its own
+    h, seen_above = m["height"], m["seen_above"]
+    sub = spread(n, JUDGE_POINTS)
+    if len(sub) < n:  # the shape needs no more points; keep the top among them
+        sub = np.append(sub, m["highest"])
+    body = judge(h[sub], m["lateral"][sub], m["radial"][sub], cut_left=m["at_left"], cut_right=m["at_right"], seen_above=seen_above)
     if not isinstance(body, UpperBody):
         return body
-    cloud_index = kept.index[sel[head]]
-    centroid = np.array([points.x[cloud_index].mean(), points.y[cloud_index].mean(), points.z[cloud_index].mean()], dtype=np.float64)
-    x, y = order_statistic(f, 0.5), order_statistic(l, 0.5)
+    centroid = np.array(m["head"], dtype=np.float64)
+    x, y = m["median"]
     rng = max(float(np.linalg.norm(centroid)), 1e-3)
     expected = SCORE_AREA * points.rays.focal_area / rng**2
-    fill = min(1.0, len(sel) / max(expected, 1.0))
-    partial = bool(at_left.any() or at_right.any())
+    fill = min(1.0, n / max(expected, 1.0))
+    partial = bool(m["at_left"] or m["at_right"])
     if fill < MIN_FILL and not partial and seen_above == 0.0:  # a body cut by the image shows less
-        return f"{len(sel)} points: too few for a person {rng:.1f} m away"
+        return f"{n} points: too few for a person {rng:.1f} m away"
     return PersonDetection(
         x=x,
         y=y,
         height=top,
         head=centroid,
-        n_points=int(len(sel)),
+        n_points=n,
         score=float(fill * (0.5 if partial else 1.0)),
-        bbox=image_box(pix, points.shape, points.stride, shape),
+        bbox=full_box(m["box"], points.stride, shape),
         partial=partial,
         shoulder_width=body.shoulder_width,
     )

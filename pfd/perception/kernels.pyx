@@ -582,3 +582,116 @@ def judge_shape(ShapeRules rules, height, lateral, radial,
     if second.code == SHAPE_OK:
         return second.code, second.a, second.b, second.top
     return first.code, first.a, first.b, first.top
+
+
+def claim_points(const float[:] forward, const float[:] left, const float[:] height, const double[:] axis_f,
+                 const double[:] axis_l, double head_radius, double arm_drop, double arm_reach, double body_radius,
+                 double hip_fraction, double hip_radius):
+    """Which head's person each point of a cluster is (see pfd.perception.detector._judge_heads): its nearest
+    head's, if within that head's reach at its height (``arm_reach`` down to ``arm_drop`` below the head's
+    top, ``body_radius`` down to ``hip_fraction`` of it, ``hip_radius`` below). A head's top is the highest
+    point it is nearest to within ``head_radius``. Returns (owner per point, -1 for none; top per head, -inf
+    when no point is near it)."""
+    cdef intp n = forward.shape[0], heads = axis_f.shape[0], i, k, best
+    cdef double d2, best_d2, df, dl, h, top, reach
+    owner_a = np.empty(n, dtype=np.intp)
+    dist_a = np.empty(n, dtype=np.float64)
+    tops_a = np.full(heads, -np.inf, dtype=np.float64)
+    cdef intp[:] owner = owner_a
+    cdef double[:] dist = dist_a, tops = tops_a
+    for i in range(n):
+        best, best_d2 = 0, INFINITY
+        for k in range(heads):
+            df = forward[i] - axis_f[k]
+            dl = left[i] - axis_l[k]
+            d2 = df * df + dl * dl
+            if d2 < best_d2:
+                best, best_d2 = k, d2
+        owner[i] = best
+        dist[i] = sqrt(best_d2)
+        if dist[i] <= head_radius and height[i] > tops[best]:
+            tops[best] = height[i]
+    for i in range(n):
+        k = owner[i]
+        top = tops[k]
+        h = height[i]
+        if h >= top - arm_drop:
+            reach = arm_reach
+        elif h >= hip_fraction * top:
+            reach = body_radius
+        else:
+            reach = hip_radius
+        if not dist[i] <= reach:
+            owner[i] = -1
+    return owner_a, tops_a
+
+
+def person_points(const intp[:] sel, const intp[:] index, const float[:] height, const float[:] forward,
+                  const float[:] left, const intp[:] pixels, intp cols, range_cut, double top, double head_band,
+                  intp left_col, intp right_col, intp bottom_row, double ux, double uy, const float[:] x,
+                  const float[:] y, const float[:] z):
+    """The measurements of the points ``sel`` (into the kept points; ``index`` maps them to the cloud) claimed
+    by a head whose top is ``top``, without those above it (see pfd.perception.detector._person): a dict of
+    their heights and positions across (``lateral``) and along (``radial``) the line of sight (ux, uy), the
+    highest one, the head band's top image row, its centroid (optical frame), how many run beyond the range
+    limit, whether any lies at or beyond the left or right column given, the highest point on the bottom
+    rows, the medians of their floor coordinates and their image box (subsampled pixels)."""
+    cdef intp n = sel.shape[0], i, j, k = 0, pix, row, col, top_row = -1, cut = 0, best = 0
+    cdef intp r0 = 0, r1 = 0, c0 = 0, c1 = 0
+    cdef bint at_left = False, at_right = False
+    cdef double hh, seen_above = 0.0, sx = 0.0, sy = 0.0, sz = 0.0, best_h = -INFINITY
+    cdef intp head_n = 0
+    cdef const unsigned char[:] cuts
+    if range_cut is not None:
+        cuts = range_cut.view(np.uint8)
+    h_a = np.empty(n, dtype=np.float32)
+    lat_a = np.empty(n, dtype=np.float64)
+    rad_a = np.empty(n, dtype=np.float64)
+    fl_a = np.empty((2, n), dtype=np.float64)
+    cdef float[:] hs = h_a
+    cdef double[:] lat = lat_a, rad = rad_a
+    cdef double[:, ::1] fl = fl_a
+    for j in range(n):
+        i = sel[j]
+        hh = height[i]
+        if hh > top:  # a neighbour's arm over this head
+            continue
+        pix = pixels[index[i]]
+        row = pix // cols
+        col = pix - row * cols
+        if k == 0:
+            r0 = r1 = row
+            c0 = c1 = col
+        else:
+            r0, r1, c0, c1 = min(r0, row), max(r1, row), min(c0, col), max(c1, col)
+        if hh >= top - head_band:
+            if top_row < 0 or row < top_row:
+                top_row = row
+            sx += x[index[i]]
+            sy += y[index[i]]
+            sz += z[index[i]]
+            head_n += 1
+        if range_cut is not None and cuts[index[i]]:
+            cut += 1
+        if col <= left_col:
+            at_left = True
+        if col >= right_col:
+            at_right = True
+        if row >= bottom_row and hh > seen_above:
+            seen_above = hh
+        if hh > best_h:
+            best_h, best = hh, k
+        hs[k] = height[i]
+        lat[k] = ux * left[i] - uy * forward[i]
+        rad[k] = ux * forward[i] + uy * left[i]
+        fl[0, k] = forward[i]
+        fl[1, k] = left[i]
+        k += 1
+    if k == 0:
+        return None
+    return {
+        "height": h_a[:k], "lateral": lat_a[:k], "radial": rad_a[:k], "highest": best, "top_row": top_row,
+        "head": (sx / head_n, sy / head_n, sz / head_n) if head_n else None, "cut": cut, "at_left": at_left,
+        "at_right": at_right, "seen_above": seen_above, "median": (quantile(&fl[0, 0], k, 0.5), quantile(&fl[1, 0], k, 0.5)),
+        "box": (r0, c0, r1, c1), "n": k,
+    }
