@@ -8,7 +8,10 @@ FLAGS = ["-O3", "-ffp-contract=off"]
 
 setup(
     ext_modules=cythonize(
-        [Extension("pfd.perception.kernels", ["pfd/perception/kernels.pyx"], extra_compile_args=FLAGS)],
+        [
+            Extension("pfd.perception.kernels", ["pfd/perception/kernels.pyx"], extra_compile_args=FLAGS),
+            Extension("pfd.sim_drivers.raycast_kernels", ["pfd/sim_drivers/raycast_kernels.pyx"], extra_compile_args=FLAGS),
+        ],
         compiler_directives={"language_level": "3"},
     )
 )

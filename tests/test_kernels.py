@@ -9,6 +9,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from scipy import ndimage
 
 from pfd.perception import kernels
 from pfd.perception.person_shape import SHOULDER_STEP, UpperBody, judge
@@ -168,3 +169,14 @@ def test_shape_rules_must_all_be_given() -> None:
         assert "missing" in str(e)
     else:
         raise AssertionError("incomplete shape rules accepted")
+
+
+@settings(max_examples=100, deadline=None)
+@given(hnp.arrays(np.float32, hnp.array_shapes(min_dims=2, max_dims=2, max_side=25), elements=st.sampled_from([-np.inf, 0.5, 1.2, 1.5, 1.7, 1.75, 1.9, 2.5])), st.integers(1, 4))
+def test_local_peaks_are_the_cells_equal_to_scipys_maximum_filter(hmap: np.ndarray, radius: int) -> None:
+    """scipy.ndimage.maximum_filter, mode "constant" with -inf beyond the edges, is the reference (its docs)."""
+    local_max = ndimage.maximum_filter(hmap, size=2 * radius + 1, mode="constant", cval=-np.inf)
+    want = np.nonzero((hmap == local_max) & (hmap >= np.float32(1.1)) & (hmap <= np.float32(2.3)))
+    got = kernels.local_peaks(hmap, radius, 1.1, 2.3)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])

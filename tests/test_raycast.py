@@ -521,6 +521,22 @@ def test_dark_hair_loses_a_fraction_of_the_head() -> None:
     assert not np.isnan(render_depth(Pose2D(), CAMERA_HEIGHT, KINECT_V2_DEPTH, fair, 2, np.random.default_rng(2), hair_dropout=0.3)[head]).any()
 
 
+@settings(max_examples=40, deadline=None)
+@given(**SCENES)
+def test_the_level_and_the_per_pixel_renderers_lose_the_same_dark_pixels(
+    specs: list[tuple[np.ndarray, float, float]], people: list[tuple[float, ...]], x: float, y: float, theta: float
+) -> None:
+    """The compiled level renderer finds the pixels that show dark hair and clothes as the general one does."""
+    base = random_scene(specs, people)
+    parts = base.parts
+    dark = Ellipses(parts.cx, parts.cy, parts.ux, parts.uy, parts.a, parts.b, parts.bottom, parts.top, (np.arange(len(parts)) % 3).astype(np.int8))
+    scene = Scene(base.prisms, dark)
+    kwargs = {"hair_dropout": 1.0, "clothing_dropout": 0.5}
+    level = render_depth(Pose2D(x, y, theta), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 3, np.random.default_rng(4), **kwargs)
+    general = render_depth(Pose2D(x, y, theta), CAMERA_HEIGHT, KINECT_V2_DEPTH, scene, 3, np.random.default_rng(4), per_pixel=True, **kwargs)
+    np.testing.assert_array_equal(level, general)
+
+
 def test_dark_clothes_lose_returns_only_where_they_are_seen() -> None:
     dark = person_before_wall(dark_clothes=True, dark_hair=False)
     clothes = seen(dark, 0) & ~seen(dark, PART_NAMES.index("neck"))  # legs, torso and arms: not the neck and head

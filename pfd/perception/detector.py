@@ -32,7 +32,7 @@ from pfd.drivers.interfaces import DepthFrame
 from pfd.geometry import FloatArray
 from pfd.perception.depth_points import Cloud, cloud, full_box
 from pfd.perception.floor import REFINE_SIZE, Floor, fit_floor, spread
-from pfd.perception.kernels import claim_points, ground_grid, person_points
+from pfd.perception.kernels import claim_points, ground_grid, local_peaks, person_points
 from pfd.perception.person_shape import HEAD_BAND, UpperBody, judge, order_statistic
 
 HEAD_SEPARATION = 0.3
@@ -275,7 +275,8 @@ def _people(points: Cloud, floor: Floor, cfg: DetectorConfig, shape: tuple[int, 
         sl = slices[k - 1]
         inside = labels[sl] == k
         local = np.where(inside, hmap[sl], np.float32(-np.inf))
-        pi, pj = _peaks(local, max(1, int(round(PEAK_RADIUS / cfg.cell))), cfg)
+        # The local maxima within PEAK_RADIUS of a person's height, in raster order.
+        pi, pj = local_peaks(local, max(1, int(round(PEAK_RADIUS / cfg.cell))), cfg.min_person_height, cfg.max_person_height)
         if len(pi) == 0:
             continue
         heads = _heads(local, pi, pj, radius)
@@ -283,13 +284,6 @@ def _people(points: Cloud, floor: Floor, cfg: DetectorConfig, shape: tuple[int, 
         people.extend(_judge_heads(points, kept, members, heads, (sl[0].start, sl[1].start), cfg, shape, min_points, rejected))
     people.sort(key=lambda p: p.range)
     return [p for p in people if p.range <= cfg.max_range]
-
-
-def _peaks(hmap: NDArray[np.float32], radius: int, cfg: DetectorConfig) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """Grid cells of the local maxima (within ``radius`` cells) of one cluster's height map (-inf outside the
-    cluster) of a person's height, in raster order."""
-    local_max = ndimage.maximum_filter(hmap, size=2 * radius + 1, mode="constant", cval=-np.inf)
-    return np.nonzero((hmap == local_max) & (hmap >= cfg.min_person_height) & (hmap <= cfg.max_person_height))
 
 
 def _heads(hmap: NDArray[np.float32], ci: NDArray[np.intp], cj: NDArray[np.intp], radius: int) -> list[tuple[int, int]]:

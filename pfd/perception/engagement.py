@@ -12,6 +12,7 @@ who matches it. Pure: time is an argument.
 from __future__ import annotations
 
 import math
+import statistics
 from collections import deque
 from dataclasses import dataclass
 
@@ -69,7 +70,8 @@ class SignatureLearner:
     def signature(self) -> Signature:
         if not self._heights:
             return Signature(math.nan, math.nan, 0)
-        return Signature(float(np.median(self._heights)), float(np.median(self._widths)), len(self._heights))
+        # statistics.median: a sort of at most SIGNATURE_FRAMES floats, not an array built every frame.
+        return Signature(float(statistics.median(self._heights)), float(statistics.median(self._widths)), len(self._heights))
 
 
 @dataclass

@@ -695,3 +695,31 @@ def person_points(const intp[:] sel, const intp[:] index, const float[:] height,
         "at_right": at_right, "seen_above": seen_above, "median": (quantile(&fl[0, 0], k, 0.5), quantile(&fl[1, 0], k, 0.5)),
         "box": (r0, c0, r1, c1), "n": k,
     }
+
+
+def local_peaks(const float[:, :] hmap, intp radius, double low, double high):
+    """Cells of ``hmap`` no lower than any within ``radius`` cells along both axes (a (2 radius + 1)-square
+    window, -inf beyond the edges) and between ``low`` and ``high``, in raster order: (rows, columns)."""
+    cdef intp rows = hmap.shape[0], cols = hmap.shape[1], i, j, a, b, n = 0
+    cdef float v, lo = <float>low, hi = <float>high
+    cdef bint peak
+    out_a = np.empty((2, rows * cols), dtype=np.intp)
+    cdef intp[:, ::1] out = out_a
+    for i in range(rows):
+        for j in range(cols):
+            v = hmap[i, j]
+            if not (v >= lo and v <= hi):
+                continue
+            peak = True
+            for a in range(max(0, i - radius), min(rows, i + radius + 1)):
+                for b in range(max(0, j - radius), min(cols, j + radius + 1)):
+                    if hmap[a, b] > v:
+                        peak = False
+                        break
+                if not peak:
+                    break
+            if peak:
+                out[0, n] = i
+                out[1, n] = j
+                n += 1
+    return out_a[0, :n], out_a[1, :n]

@@ -36,6 +36,7 @@ from scipy.special import ndtri
 
 from pfd.drivers.interfaces import CameraIntrinsics
 from pfd.geometry import FloatArray, Pose2D, as_points
+from pfd.sim_drivers.raycast_kernels import cast_beams, render_level
 
 KINECT_V2_MIN_RANGE = 0.5
 """Closest depth the Kinect v2 reports (m); nearer pixels are NaN."""
@@ -173,9 +174,21 @@ class Prisms:
             self._cache[key] = edges
         return edges
 
-    def _covering(self, height: float) -> _EdgeGroups:
-        """The edge groups of the prisms whose vertical extent includes ``height``."""
-        return self._subset((self.bottom <= height) & (height <= self.top))
+    @cached_property
+    def _padded_cache(self) -> dict[bytes, tuple[FloatArray, FloatArray, FloatArray, FloatArray]]:
+        return {}
+
+    def padded(self, mask: NDArray[np.bool_]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The prisms selected by a boolean mask in the padded layout: (normals, offsets, bottom, top), cached per mask."""
+        key = mask.tobytes()
+        out = self._padded_cache.get(key)
+        if out is None:
+            idx = np.flatnonzero(mask)
+            out = tuple(_readonly(np.ascontiguousarray(np.asarray(a, dtype=float)[idx])) for a in (self.normals, self.offsets, self.bottom, self.top))
+            if len(self._padded_cache) > 256:
+                self._padded_cache.clear()
+            self._padded_cache[key] = out
+        return out
 
     def _in_view(self, ox: float, oy: float, c: float, s: float, a_first: float, a_last: float, max_range: float) -> NDArray[np.bool_]:
         """Prisms that may meet a camera's view: the wedge between its first and last column rays, to depth max_range.
@@ -365,50 +378,6 @@ def _quadratic_intervals(
     return s_in, s_out
 
 
-def _ellipse_pair_intervals(
-    ox: float, oy: float, d: FloatArray, e: Ellipses, part: NDArray[np.intp], ray: NDArray[np.intp], shape: tuple[int, int]
-) -> tuple[FloatArray, FloatArray]:
-    """:func:`_ellipse_intervals` (E, R) computed only for the ellipse-ray pairs (part, ray); NaN elsewhere."""
-    inv_a, inv_b = e._inverse_axes
-    pu, pv, c = _ellipse_origin(ox, oy, e)
-    s_in, s_out = np.full(shape, np.nan), np.full(shape, np.nan)
-    if len(part):
-        at = part * shape[1] + ray
-        i, o = _quadratic_intervals(pu[part], pv[part], c[part], e.ux[part], e.uy[part], inv_a[part], inv_b[part], d[0, ray], d[1, ray])
-        s_in.reshape(-1)[at] = i
-        s_out.reshape(-1)[at] = o
-    return s_in, s_out
-
-
-def _column_intervals(
-    ox: float, oy: float, c: float, s: float, d: FloatArray, a: FloatArray, e: Ellipses, max_range: float
-) -> tuple[FloatArray, FloatArray]:
-    """:func:`_ellipse_intervals` for a level camera's column rays d (slopes ``a``), computed only for the
-    columns each ellipse's bounding circle can meet within ``max_range`` (the others miss: NaN).
-
-    A column ray (1, -a) in the camera's frame passes within R of a centre (f, l) iff
-    (f^2 - R^2) a^2 + 2 l f a + l^2 - R^2 <= 0; a circle reaching behind the camera may meet any column."""
-    vx, vy = e.cx - ox, e.cy - oy
-    f, l = vx * c + vy * s, vy * c - vx * s
-    r = np.maximum(e.a, e.b) * (1 + 1e-9) + 1e-9
-    ahead = f > r
-    width = len(a)
-    c0 = np.zeros(len(e), dtype=np.intp)
-    c1 = np.full(len(e), width, dtype=np.intp)
-    if ahead.any():
-        fa, la, ra = f[ahead], l[ahead], r[ahead]
-        k = fa * fa - ra * ra
-        half = ra * np.sqrt(np.maximum(fa * fa + la * la - ra * ra, 0.0)) / k
-        mid = -la * fa / k
-        c0[ahead] = np.maximum(np.searchsorted(a, mid - half - 1e-9) - 1, 0)
-        c1[ahead] = np.minimum(np.searchsorted(a, mid + half + 1e-9, side="right") + 1, width)
-    count = np.maximum(c1 - c0, 0)
-    count[(f + r < 0) | (f - r > max_range)] = 0  # behind the camera or out of range
-    part = np.repeat(np.arange(len(e)), count)
-    col = np.arange(len(part)) + np.repeat(c0 - (np.cumsum(count) - count), count)
-    return _ellipse_pair_intervals(ox, oy, d, e, part, col, (len(e), width))
-
-
 def _point(origin: ArrayLike) -> tuple[float, float]:
     x, y = np.asarray(origin, dtype=float).reshape(2)
     return float(x), float(y)
@@ -464,28 +433,11 @@ def cast_scan(origin: ArrayLike, heading: float, angles: ArrayLike, height: floa
     ``range_max``. A beam starting inside an object has range 0.
     """
     beam = heading + np.asarray(angles, dtype=float)
-    d = np.empty((2, len(beam)))
-    np.cos(beam, out=d[0])
-    np.sin(beam, out=d[1])
     ox, oy = _point(origin)
-    ranges = np.full(len(beam), np.inf)
-    edges = scene.prisms._covering(height)
+    normals, offsets, _, _ = scene.prisms.padded((scene.prisms.bottom <= height) & (height <= scene.prisms.top))
     parts = scene.parts.covering(height)
-    found = [_edge_intervals(edges, ox, oy, d)] if len(edges) else []
-    if len(parts):
-        # Only the beams within each part's bounding circle's angular extent (all of them from inside it).
-        vx, vy = parts.cx - ox, parts.cy - oy
-        dist = np.hypot(vx, vy)
-        r = np.maximum(parts.a, parts.b) * (1 + 1e-9) + 1e-9
-        half = np.where(dist > r, np.arcsin(np.minimum(r / np.maximum(dist, 1e-300), 1.0)), np.pi) + 1e-9
-        off = np.abs(np.remainder(beam[None, :] - np.arctan2(vy, vx)[:, None] + np.pi, 2 * np.pi) - np.pi)
-        part, ray = np.nonzero(off <= half[:, None])
-        found.append(_ellipse_pair_intervals(ox, oy, d, parts, part, ray, (len(parts), len(beam))))
-    for s_in, s_out in found:
-        hit = (s_in <= s_out) & (s_out >= 0)
-        np.minimum(ranges, np.min(np.where(hit, np.maximum(s_in, 0.0), np.inf), axis=0), out=ranges)
-    ranges[ranges > range_max] = np.inf
-    return ranges
+    inv_a, inv_b = parts._inverse_axes
+    return cast_beams(np.cos(beam), np.sin(beam), ox, oy, normals, offsets, parts.cx, parts.cy, parts.ux, parts.uy, inv_a, inv_b, range_max)
 
 # --- Depth camera -------------------------------------------------------------------------
 
@@ -708,140 +660,25 @@ def _winners(flat: NDArray[np.float32], marked: list[tuple[NDArray[np.intp], NDA
     return {m: np.flatnonzero(mask) for m, mask in masks.items()}
 
 
-_NARROW = 24
-"""Small blocks are batched, narrow ones (limbs, heads) apart from wider ones when that saves padding ..."""
-_BATCH_AREA = 4096
-"""... and blocks of more pixels than this (walls, near obstacles) are drawn one by one, in place."""
-_MERGE_PADDING = 16384
-"""Padding this many pixels costs about as much as one more batch of blocks."""
-
-
 def _render_level(
     pose: Pose2D, camera_height: float, cam: _CameraModel, scene: Scene, marks_wanted: bool
 ) -> tuple[NDArray[np.float32], dict[int, NDArray[np.intp]]]:
-    """The clean depth image (inf: no return) of a level camera, column by column, in the thread's scratch buffer."""
-    width, max_range = cam.width, cam.max_range
+    """The clean depth image (inf: no return) of a level camera, column by column (compiled:
+    :func:`pfd.sim_drivers.raycast_kernels.render_level`), in the thread's scratch buffer."""
     c, s = math.cos(pose.theta), math.sin(pose.theta)
-    d = np.empty((2, width))  # column rays with unit forward component: the ray parameter is z
-    np.multiply(cam.a, s, out=d[0])
-    d[0] += c
-    np.multiply(cam.a, -c, out=d[1])
-    d[1] += s
     ox, oy = float(pose.x), float(pose.y)
-    buffer = _SCRATCH.get((cam.height + 1) * width)  # a row of slack for the batched blocks' padding
-    depth = buffer[: cam.height * width].reshape(cam.height, width)
+    depth = _SCRATCH.get(cam.height * cam.width).reshape(cam.height, cam.width)
     np.copyto(depth, cam.floor(camera_height))
-
     prisms, parts = scene.prisms, scene.parts
-    edges = prisms._subset(prisms._in_view(ox, oy, c, s, cam.a_first, cam.a_last, max_range))
-    # Each of the people's parts only against the columns its bounding circle can meet.
-    p_in, p_out = _edge_intervals(edges, ox, oy, d)
-    e_in, e_out = _column_intervals(ox, oy, c, s, d, cam.a, parts, max_range)
-    s_in, s_out = np.concatenate([p_in, e_in]), np.concatenate([p_out, e_out])
-    np.maximum(s_in, 0.0, out=s_in)
-    np.minimum(s_out, max_range, out=s_out)
-    hit = s_in <= s_out
-    seen = np.flatnonzero(hit.any(axis=1))
-    if not len(seen):
-        return depth, {}
-    bottom, top = np.concatenate([edges.bottom, parts.bottom])[seen], np.concatenate([edges.top, parts.top])[seen]
-    lo, hi, valid = cam.windows(camera_height, 0.0, bottom, top)
-    hit = hit[seen]
-    near_h = np.where(hit, s_in[seen], np.inf).astype(np.float32)  # (n, W)
-    far_h = np.where(hit, s_out[seen], -np.inf).astype(np.float32)
-    # Each object only touches the block of rows and columns it can cover.
-    rows = (lo <= far_h.max(axis=1)[:, None]) & (hi >= near_h.min(axis=1)[:, None]) & valid
-    j = np.flatnonzero(rows.any(axis=1))
-    rows, hit = rows[j], hit[j]
-    c0 = hit.argmax(axis=1)
-    c1 = width - hit[:, ::-1].argmax(axis=1)
-    r0 = rows.argmax(axis=1)
-    r1 = cam.height - rows[:, ::-1].argmax(axis=1)
-    material = None
-    if marks_wanted:
-        material = np.concatenate([np.zeros(len(edges), dtype=np.int8), parts.material])[seen][j]
-    marked = _fill_blocks(buffer, width, near_h, far_h, lo, hi, j, r0, r1, c0, c1, material)
-    return depth, _winners(buffer, marked) if marked else {}
-
-
-def _fill_blocks(
-    flat: NDArray[np.float32],
-    width: int,
-    near_h: NDArray[np.float32],
-    far_h: NDArray[np.float32],
-    lo: NDArray[np.float32],
-    hi: NDArray[np.float32],
-    j: NDArray[np.intp],
-    r0: NDArray[np.intp],
-    r1: NDArray[np.intp],
-    c0: NDArray[np.intp],
-    c1: NDArray[np.intp],
-    material: NDArray[np.int8] | None,
-) -> list[tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.int8]]]:
-    """Draw objects ``j`` into the image ``flat`` (row-major, ``width`` wide, with a row of slack at its end), each within its block of rows
-    [r0, r1) and columns [c0, c1): pixel (r, c) of object j is at max(near_h[j, c], lo[j, r]) if that is at
-    most min(far_h[j, c], hi[j, r]). Large blocks are drawn in place one by one; the small ones (people's parts)
-    are batched by width, each batch as one stack of block rows padded to a common width, so the cost is a few
-    array operations per batch rather than per object. Returns
-    the pixels and depths of the objects with a material (``material`` != 0), to find the pixels they won."""
-    marked = []
-    w, h = c1 - c0, r1 - r0
-    large = w * h > _BATCH_AREA
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for i in np.flatnonzero(large).tolist():
-            jj, r0_, r1_, c0_, c1_ = int(j[i]), int(r0[i]), int(r1[i]), int(c0[i]), int(c1[i])
-            near = np.maximum(near_h[jj, None, c0_:c1_], lo[jj, r0_:r1_, None])
-            far = np.minimum(far_h[jj, None, c0_:c1_], hi[jj, r0_:r1_, None])
-            ok = near <= far
-            np.divide(near, ok, out=near)  # near / 1 = near where the surface is; inf or nan (fmin ignores it) elsewhere
-            block = flat.reshape(-1, width)[r0_:r1_, c0_:c1_]
-            np.fmin(block, near, out=block)
-            if material is not None and material[i]:
-                pix = np.arange(r0_, r1_)[:, None] * width + np.arange(c0_, c1_)
-                marked.append((pix, near, np.full((r1_ - r0_, 1), material[i], dtype=np.int8)))
-        small = np.flatnonzero(~large)
-        if not len(small):
-            return marked
-        w, h, j, r0, c0 = w[small], h[small], j[small], r0[small], c0[small]
-        material = material[small] if material is not None else None
-        # Columns past the image's edge read inf (no surface) and write into the next row, which that leaves alone.
-        groups = _buckets(w, h, width)
-        pad = max(size for _, size in groups)
-        near_p = np.full((len(near_h), width + pad), np.inf, dtype=np.float32)
-        near_p[:, :width] = near_h
-        far_p = np.full((len(far_h), width + pad), -np.inf, dtype=np.float32)
-        far_p[:, :width] = far_h
-        for sel, size in groups:
-            jj, hh = j[sel], h[sel]
-            cols = c0[sel, None] + np.arange(size)  # columns past an object's own block hold no surface of it
-            obj = np.repeat(np.arange(len(sel)), hh)
-            rr = np.arange(len(obj)) + np.repeat(r0[sel] - (np.cumsum(hh) - hh), hh)  # each stacked row's image row
-            near = np.repeat(near_p[jj[:, None], cols], hh, axis=0)
-            np.maximum(near, lo[jj[obj], rr][:, None], out=near)
-            far = np.repeat(far_p[jj[:, None], cols], hh, axis=0)
-            np.minimum(far, hi[jj[obj], rr][:, None], out=far)
-            ok = near <= far
-            np.divide(near, ok, out=near)
-            pix = np.repeat(cols, hh, axis=0)
-            pix += (rr * width)[:, None]
-            np.fmin.at(flat, pix.reshape(-1), near.reshape(-1))  # flat indices: far faster than 2-D ones
-            if material is not None:
-                m = material[sel][obj]
-                keep = np.flatnonzero(m)
-                if len(keep):
-                    marked.append((pix[keep], near[keep], m[keep, None]))
-    return marked
-
-
-def _buckets(w: NDArray[np.intp], h: NDArray[np.intp], width: int) -> list[tuple[NDArray[np.intp], int]]:
-    """Blocks of widths ``w`` and heights ``h`` grouped for batching: (indices, padded width) per group. All in
-    one group padded to the widest, unless splitting off the narrow ones (at most _NARROW wide) saves more than
-    _MERGE_PADDING pixels of padding (padding costs less than another batch)."""
-    widest = min(int(w.max()), width)
-    narrow = w <= _NARROW
-    if widest > _NARROW and narrow.any() and int(h[narrow].sum()) * (widest - _NARROW) > _MERGE_PADDING:
-        return [(np.flatnonzero(narrow), _NARROW), (np.flatnonzero(~narrow), widest)]
-    return [(np.arange(len(w)), widest)]
+    normals, offsets, bottom, top = prisms.padded(prisms._in_view(ox, oy, c, s, cam.a_first, cam.a_last, cam.max_range))
+    p_lo, p_hi, _ = cam.windows(camera_height, 0.0, bottom, top)
+    e_lo, e_hi, _ = cam.windows(camera_height, 0.0, parts.bottom, parts.top)
+    inv_a, inv_b = parts._inverse_axes
+    marked = render_level(
+        depth, cam.a, ox, oy, c, s, cam.max_range, normals, offsets, p_lo, p_hi,
+        parts.cx, parts.cy, parts.ux, parts.uy, inv_a, inv_b, e_lo, e_hi, parts.material, marks_wanted,
+    )
+    return depth, marked or {}
 
 
 def _slopes(f: FloatArray, l: FloatArray) -> tuple[float, float] | None:
