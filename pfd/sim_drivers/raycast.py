@@ -36,7 +36,7 @@ from scipy.special import ndtri
 
 from pfd.drivers.interfaces import CameraIntrinsics
 from pfd.geometry import FloatArray, Pose2D, as_points
-from pfd.sim_drivers.raycast_kernels import cast_beams, render_level
+from pfd.sim_drivers.raycast_kernels import cast_beams, edge_pairs, finish_depth, render_level
 
 KINECT_V2_MIN_RANGE = 0.5
 """Closest depth the Kinect v2 reports (m); nearer pixels are NaN."""
@@ -530,10 +530,12 @@ _NORMAL_QUANTILES = _readonly(ndtri((np.arange(65536) + 0.5) / 65536), np.float3
 (within 4.3 sigma, at a small fraction of the cost of drawing Gaussians one by one)."""
 
 
-def _standard_normal(rng: np.random.Generator, n: int) -> NDArray[np.float32]:
-    """n standard normal float32 samples, 16 random bits each."""
-    bits = rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]
-    return np.take(_NORMAL_QUANTILES, bits)
+def _uniform_bits(rng: np.random.Generator, n: int) -> NDArray[np.uint16]:
+    """n 16-bit uniform draws: each indexes one of _NORMAL_QUANTILES, a standard normal sample."""
+    return rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]
+
+
+_NO_BITS = np.zeros(0, dtype=np.uint16)
 
 
 def _bernoulli_positions(rng: np.random.Generator, n: int, p: float) -> NDArray[np.intp]:
@@ -599,48 +601,24 @@ def render_depth(
     flat = depth.reshape(-1)
     if flying_pixels > 0 and rng is not None:
         _mix_edges(depth, rng, flying_pixels, edge_jump)
+    bits = _NO_BITS
     if depth_noise_m > 0 and rng is not None:
-        out = _standard_normal(rng, len(flat))
-        out *= np.float32(depth_noise_m)
-        out *= flat
-        out *= flat
-        with np.errstate(invalid="ignore"):
-            out += flat  # no return: inf + -inf = nan, as invalid as inf
-    else:
-        out = flat.copy()
+        bits = _uniform_bits(rng, len(flat))
+    out = finish_depth(flat, bits, _NORMAL_QUANTILES, depth_noise_m, min_range, max_range)
     if rng is not None:
         out[_bernoulli_positions(rng, len(out), dropout)] = np.nan
         for material, fraction in ((MATERIAL_HAIR, hair_dropout), (MATERIAL_DARK, clothing_dropout)):
             if fraction > 0:
                 idx = marked.get(material, np.zeros(0, dtype=np.intp))
                 out[idx[_bernoulli_positions(rng, len(idx), fraction)]] = np.nan
-    with np.errstate(invalid="ignore"):
-        bad = np.less(out, min_range)
-        bad |= out > max_range
-    np.copyto(out, np.float32(np.nan), where=bad)
     return out.reshape(cam.height, cam.width)
 
 
 def _mix_edges(depth: NDArray[np.float32], rng: np.random.Generator, fraction: float, jump: float) -> None:
     """Flying pixels, in place: a ``fraction`` of the pixels with a neighbour (left, right, above, below) more
     than ``jump`` times the nearer depth away get a depth uniformly between their own and that neighbour's."""
-    rows, width = depth.shape
     flat = depth.reshape(-1)
-    factor = np.float32(1.0 + jump)
-    targets, partners = [], []
-    for a, b, step in ((depth[:, :-1], depth[:, 1:], 1), (depth[:-1, :], depth[1:, :], width)):
-        near = np.minimum(a, b)
-        far = np.maximum(a, b)
-        near *= factor
-        edge = far > near
-        edge &= far < np.inf  # both sides must return
-        p = np.flatnonzero(edge)
-        if step == 1:
-            p += p // (width - 1)  # (rows, width - 1) layout to the image's
-        targets += [p, p + step]
-        partners += [p + step, p]
-    pixel, first = np.unique(np.concatenate(targets), return_index=True)
-    partner = np.concatenate(partners)[first]
+    pixel, partner = edge_pairs(depth, np.float32(1.0 + jump))
     chosen = _bernoulli_positions(rng, len(pixel), fraction)
     pixel, partner = pixel[chosen], partner[chosen]
     own = flat[pixel]

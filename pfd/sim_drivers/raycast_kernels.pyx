@@ -198,3 +198,59 @@ def cast_beams(const double[:] dx, const double[:] dy, double ox, double oy, con
                 best = min(best, max(s_in, 0.0))
         ranges[i] = INFINITY if best > range_max else best
     return ranges_a
+
+
+def edge_pairs(const float[:, ::1] depth, float factor):
+    """The pixels at a depth edge, each with the neighbour across it: pixels with a 4-neighbour more than
+    ``factor`` times the nearer depth of the two away (both returning), in raster order, and per pixel the
+    first such neighbour of right, left, below, above."""
+    cdef intp rows = depth.shape[0], width = depth.shape[1], r, u, n = 0, partner
+    cdef float a
+    pixels_a = np.empty(rows * width, dtype=np.intp)
+    partners_a = np.empty(rows * width, dtype=np.intp)
+    cdef intp[::1] pixels = pixels_a, partners = partners_a
+    for r in range(rows):
+        for u in range(width):
+            a = depth[r, u]
+            if u + 1 < width and is_edge(a, depth[r, u + 1], factor):
+                partner = r * width + u + 1
+            elif u > 0 and is_edge(a, depth[r, u - 1], factor):
+                partner = r * width + u - 1
+            elif r + 1 < rows and is_edge(a, depth[r + 1, u], factor):
+                partner = (r + 1) * width + u
+            elif r > 0 and is_edge(a, depth[r - 1, u], factor):
+                partner = (r - 1) * width + u
+            else:
+                continue
+            pixels[n] = r * width + u
+            partners[n] = partner
+            n += 1
+    return pixels_a[:n], partners_a[:n]
+
+
+cdef inline bint is_edge(float a, float b, float factor) noexcept:
+    cdef float near = a if a < b else b, far = a if a > b else b
+    return far > near * factor and far < INFINITY
+
+
+def finish_depth(const float[::1] clean, const unsigned short[::1] bits, const float[::1] quantiles, float sigma,
+                 float min_range, float max_range):
+    """The depth image with Gaussian noise of sigma * z^2 (a standard normal sample per pixel: the quantile
+    its 16 random bits index; no noise when ``bits`` is empty), NaN where the result is outside
+    [min_range, max_range] or there was no return."""
+    cdef intp n = clean.shape[0], i
+    cdef bint noise = bits.shape[0] > 0
+    cdef float z, v
+    out_a = np.empty(n, dtype=np.float32)
+    cdef float[::1] out = out_a
+    for i in range(n):
+        z = clean[i]
+        if noise:
+            v = quantiles[bits[i]] * sigma
+            v = v * z
+            v = v * z
+            v = v + z
+        else:
+            v = z
+        out[i] = v if (v >= min_range and v <= max_range) else NAN
+    return out_a
