@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -121,12 +122,20 @@ def _tolerance(z: NDArray[np.floating]) -> NDArray[np.floating]:
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
+@lru_cache(maxsize=8)
+def _golden_fractions(m: int) -> NDArray[np.float64]:
+    """The fractional parts of 0, g, 2g, ... (m of them, g the golden ratio's conjugate), read-only."""
+    out = np.modf(np.arange(m) * _GOLDEN)[0]
+    out.flags.writeable = False
+    return out
+
+
 def spread(n: int, m: int) -> NDArray[np.intp]:
     """m of n indices (all n if n <= m) spread evenly and deterministically by a golden-ratio sequence: a
     fixed stride over points in raster order could keep a single image column."""
     if n <= m:
         return np.arange(n)
-    return (np.modf(np.arange(m) * _GOLDEN)[0] * n).astype(np.intp)
+    return (_golden_fractions(m) * n).astype(np.intp)
 
 
 def _vote(

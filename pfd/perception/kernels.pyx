@@ -10,9 +10,16 @@ fused multiply-adds change the rounding between machines).
 
 import numpy as np
 
-from libc.math cimport floorf, fabsf, fabs, INFINITY
+from libc.math cimport fabsf, fabs, INFINITY
 
 ctypedef Py_ssize_t intp
+
+
+cdef inline intp floor_int(double q) noexcept:
+    """floor(q) as an integer, for finite q within the integer's range: a cast and a correction, not a call
+    to libm's floor (which is not inlined on baseline x86-64)."""
+    cdef intp i = <intp>q
+    return i - 1 if q < i else i
 
 
 def cloud_points(const float[:, :] depth, const float[:] ray_x, const float[:] ray_y, double min_range, double max_range,
@@ -31,16 +38,11 @@ def cloud_points(const float[:, :] depth, const float[:] ray_x, const float[:] r
     cdef intp r, c, n = 0, first_col = cols, last_col = -1, last_row = -1
     cdef float d, limit, q
     cdef bint any_beyond = False, flying, cut
-    for r in range(rows):
-        for c in range(cols):
-            d = depth[r, c]
-            if d > hi and d <= band_hi:
-                any_beyond = True
     flat_a = np.empty(rows * cols, dtype=np.intp)
     x_a = np.empty(rows * cols, dtype=np.float32)
     y_a = np.empty(rows * cols, dtype=np.float32)
     z_a = np.empty(rows * cols, dtype=np.float32)
-    cut_a = np.zeros(rows * cols, dtype=np.bool_)
+    cut_a = np.empty(rows * cols, dtype=np.bool_)
     cdef intp[:] flat = flat_a
     cdef float[:] xs = x_a, ys = y_a, zs = z_a
     cdef unsigned char[:] cuts = cut_a.view(np.uint8)
@@ -48,6 +50,8 @@ def cloud_points(const float[:, :] depth, const float[:] ray_x, const float[:] r
         for c in range(cols):
             d = depth[r, c]
             if not (d > lo and d <= hi):
+                if d > hi and d <= band_hi:
+                    any_beyond = True
                 continue
             if c < first_col:
                 first_col = c
@@ -62,7 +66,8 @@ def cloud_points(const float[:, :] depth, const float[:] ray_x, const float[:] r
                 flying = fabsf(d - depth[r - 1, c]) > limit and fabsf(depth[r + 1, c] - d) > limit
             if flying:
                 continue
-            if any_beyond and d >= near_lo:
+            cuts[n] = False
+            if d >= near_lo:  # kept only if some pixel of the image is just beyond the range (see below)
                 cut = False
                 if c > 0:
                     q = depth[r, c - 1]
@@ -119,8 +124,8 @@ def ground_grid(const float[:] x, const float[:] y, const float[:] z, float heig
         if not f > 0:
             continue
         l = lx * x[i] + ly * y[i] + lz * z[i]
-        ix = <intp>floorf(f / fcell)
-        iy = <intp>floorf(l / fcell)
+        ix = floor_int(f / fcell)
+        iy = floor_int(l / fcell)
         if k == 0:
             x0 = x1 = ix
             y0 = y1 = iy
@@ -224,7 +229,7 @@ def plane_extent(const double[:, :] p, const double[:] tol, double ux, double uy
 
 # --- The shape of a person (see pfd.perception.person_shape, which owns the rules and the reasons) ---------
 
-from libc.math cimport floor, sqrt, rint
+from libc.math cimport sqrt, rint
 from libc.stdlib cimport labs
 
 SHAPE_OK = 0
@@ -308,20 +313,20 @@ cdef void run_of(double* a, intp n, double run_bin, int run_gap, bint most, doub
     cdef intp best_key = -1, key, c = 0, points
     cdef double x
     for i in range(n):
-        b = <intp>floor(a[i] / run_bin)
+        b = floor_int(a[i] / run_bin)
         if i == 0 or b < lo_bin:
             lo_bin = b
     n_bins = 0
     for i in range(n):
-        b = <intp>floor(a[i] / run_bin) - lo_bin
+        b = floor_int(a[i] / run_bin) - lo_bin
         if b + 1 > n_bins:
             n_bins = b + 1
     for i in range(n_bins):
         counts[i] = 0
     for i in range(n):
-        counts[<intp>floor(a[i] / run_bin) - lo_bin] += 1
+        counts[floor_int(a[i] / run_bin) - lo_bin] += 1
     if not most:
-        c = <intp>floor(centre / run_bin) - lo_bin
+        c = floor_int(centre / run_bin) - lo_bin
     run_first = -1
     last = -1
     points = 0
@@ -513,18 +518,18 @@ cdef double flatness(ShapeRules r, double* lat, double* h, double* rad, intp n, 
     cdef double c1 = (m[1][3] - m[1][2] * c2) / m[1][1]
     cdef double c0 = (m[0][3] - m[0][1] * c1 - m[0][2] * c2) / m[0][0]
     for i in range(n):
-        s = <intp>floor(lat[i] / r.flat_bin)
+        s = floor_int(lat[i] / r.flat_bin)
         if i == 0 or s < s_lo:
             s_lo = s
     for i in range(n):
-        s = <intp>floor(lat[i] / r.flat_bin) - s_lo
+        s = floor_int(lat[i] / r.flat_bin) - s_lo
         if s + 1 > n_strips:
             n_strips = s + 1
     for i in range(n_strips):
         counts[i] = 0
         sums[i] = 0.0
     for i in range(n):
-        s = <intp>floor(lat[i] / r.flat_bin) - s_lo
+        s = floor_int(lat[i] / r.flat_bin) - s_lo
         counts[s] += 1
         sums[s] += rad[i] - (c0 + c1 * lat[i] + c2 * h[i])
     for i in range(n_strips):

@@ -16,8 +16,9 @@ measured across the line of sight (so it does not matter which way they face):
 - no flat face: the torso band is not one plane (a cabinet's or a robot's front is; a body, its folds
   and its arms are not, by 1-2 cm even at 4 m, in the mean over a hand's width).
 
-Pure array code over one candidate's points; see :mod:`pfd.perception.detector` for how candidates
-are found.
+Pure code over one candidate's points: the rules and their reasons are here, the tests run compiled
+(:func:`pfd.perception.kernels.judge_shape`); see :mod:`pfd.perception.detector` for how candidates are
+found.
 """
 
 from __future__ import annotations

@@ -8,13 +8,14 @@ objects whose extent covers its scan plane; a level depth camera turns each imag
 ray whose height falls linearly with depth along each image row, and a pitched one (whose pixels in a column
 do not share a horizontal ray) casts one ray per pixel of each object's image block.
 
-All work is vectorised over objects and rays. Dot products are plain sums of products (``np.einsum`` or
-elementwise products, not a BLAS matrix product, whose fused multiply-adds vary with the array shapes), so
-every ray's interval is the same to the last bit however many rays or objects are computed together: culling
-objects out of view or rendering only part of them changes nothing. The renderer skips the objects outside
-the camera's view and restricts each remaining object to the image block it can cover; the level renderer
-fills all blocks in a few batched array operations rather than one object at a time; everything that depends
-only on the camera model or on the static prisms is computed once and cached.
+The level camera, the laser and the depth artefacts run compiled (:mod:`pfd.sim_drivers.raycast_kernels`);
+the tilted camera and the interval functions below are vectorised over objects and rays. Dot products are
+plain sums of products (``np.einsum`` or elementwise products, not a BLAS matrix product, whose fused
+multiply-adds vary with the array shapes; the kernels are built without fused multiply-adds), so every
+ray's interval is the same to the last bit however many rays or objects are computed together, and in
+either implementation: culling objects out of view or rendering only part of them changes nothing. The
+renderers skip the prisms outside the camera's view; everything that depends only on the camera model or
+on the static prisms is computed once and cached.
 
 The depth image then gets the Kinect v2's artefacts, each drawn from the caller's generator: mixed ("flying")
 pixels at depth edges, missing returns on dark hair and dark clothing, dropout, and noise growing with the

@@ -212,6 +212,8 @@ def edge_pairs(const float[:, ::1] depth, float factor):
     for r in range(rows):
         for u in range(width):
             a = depth[r, u]
+            if not a < INFINITY:  # no return: never at an edge, whatever its neighbours
+                continue
             if u + 1 < width and is_edge(a, depth[r, u + 1], factor):
                 partner = r * width + u + 1
             elif u > 0 and is_edge(a, depth[r, u - 1], factor):
@@ -245,6 +247,9 @@ def finish_depth(const float[::1] clean, const unsigned short[::1] bits, const f
     cdef float[::1] out = out_a
     for i in range(n):
         z = clean[i]
+        if not z < INFINITY:  # no return (arithmetic on inf would only make a slow NaN of it)
+            out[i] = NAN
+            continue
         if noise:
             v = quantiles[bits[i]] * sigma
             v = v * z
