@@ -119,7 +119,7 @@ class FollowPipeline:
         """The engagement as `pfd status` shows it, renewed once a step (read from other threads while a step runs)."""
         self.pan = PanController(cfg.pan)
         self.path = PathGenerator(cfg.path)
-        self.follower = PathFollower(cfg.follower, cfg.robot)
+        self.follower = PathFollower(cfg.follower, cfg.robot, cfg.loop.rate_hz)
         self._poses = PoseTimeline()
         self._pans = Timeline((True,))
         self._last_frame_seq: int | None = None
@@ -282,6 +282,13 @@ class FollowPipeline:
         if inp.t - self._last_tracker_update >= self.cfg.tracking.loss_timeout_s:
             self._update_tracker(inp.t, np.zeros((0, 2)), inp.odometry.pose, inp.pan.angle)
 
+    def _person_speed(self) -> float | None:
+        """The target's speed from the tracker (m/s), None while there is no target or it is lost."""
+        track = self._track
+        if track is None or track.position is None or track.lost:
+            return None
+        return float(np.hypot(*track.velocity))
+
     def _beyond_end(self, person: FloatArray | None) -> float | None:
         """Straight distance from the end of the follower's buffer to the person (None if either is unknown)."""
         end = self.follower.end_point
@@ -351,7 +358,7 @@ class FollowPipeline:
             )  # fmt: skip
 
         assert inp.odometry is not None and inp.scan is not None  # guaranteed by stop_reason
-        cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person))
+        cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person), self._person_speed())
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
         return TickOutputs(

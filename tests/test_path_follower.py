@@ -267,3 +267,71 @@ def test_holds_at_the_follow_distance_until_the_person_walks_on() -> None:
         t += 1.0 / 30.0
         assert cmd.v == 0.0 and cmd.mode == "hold"
     assert f.step(t, pose, 0.06).v > 0.0  # the person walked on
+
+
+# --- Speed from the gap, and turns ---------------------------------------------------------------
+
+
+def test_the_gap_controller_closes_a_3_m_gap_on_a_standing_person_without_overshoot() -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(0.0, 3.0))
+    person = np.array([3.0, 0.0])
+    commands, poses = run(f, Pose2D(0.0, 0.0, 0.0), seconds=12.0, dt=1.0 / 30.0, beyond_end=lambda _: float(np.hypot(*(person - f.path[-1]))))
+    gaps = np.array([c.gap for c in commands])
+    v = np.array([c.v for c in commands])
+    assert v.max() > CFG.u1 + 0.2  # it hurries up to close the gap, beyond the nominal speed ...
+    assert v.max() <= ROBOT.max_v + 1e-9  # ... within the base's limit
+    assert gaps.min() >= CFG.follow_distance - 1e-3  # never closer than the follow distance
+    assert gaps[-1] == pytest.approx(CFG.follow_distance, abs=0.01) and commands[-1].mode == "hold"
+    peak = int(np.argmax(v))
+    assert np.all(np.diff(v[peak:]) <= 1e-12)  # then one smooth deceleration, no stop-and-go
+
+
+def test_a_person_walking_faster_than_u1_is_followed_at_their_speed_and_the_cruise_gap() -> None:
+    """At 0.8 m/s (above u1 = 0.5, within max_v) from 2.5 m ahead, the gap settles at follow_distance +
+    time_gap * speed and the robot walks at the person's speed."""
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(0.0, 40.0))
+    speed, dt = 0.8, 1.0 / 30.0
+    pose, gaps, v = Pose2D(0.0, 0.0, 0.0), [], []
+    for k in range(int(20.0 / dt)):
+        person_x = 2.5 + speed * k * dt
+        cmd = f.step(k * dt, pose, person_x - 40.0, speed)  # the person before the buffer's end: negative
+        gaps.append(cmd.gap)
+        v.append(cmd.v)
+        pose = move(pose, cmd.v, cmd.omega, dt)
+    gaps, v = np.array(gaps), np.array(v)
+    cruise = CFG.follow_distance + CFG.time_gap_s * speed
+    settled = slice(int(12.0 / dt), None)
+    assert np.abs(v[settled] - speed).max() < 0.02
+    assert np.abs(gaps[settled] - cruise).max() < 0.03
+    assert np.all(gaps >= CFG.follow_distance - 1e-3)
+
+
+def test_the_speed_is_limited_on_a_turn_of_0_5_m_radius() -> None:
+    """Straight, a quarter turn of 0.5 m radius, straight: at most sqrt(a_lat * r) on the turn, full speed
+    before it, and the turn reached already slowed (at ``decel``)."""
+    r = 0.5
+    phi = np.linspace(0.0, math.pi / 2, 40)
+    turn = np.column_stack([4.0 + r * np.sin(phi), r * (1.0 - np.cos(phi))])
+    path = resample_polyline(np.vstack([[[0.0, 0.0]], turn, [[4.5, 5.0]]]), 0.02)
+    f = PathFollower(CFG, ROBOT)
+    f.extend(path)
+    commands, poses = run(f, Pose2D(0.0, 0.0, 0.0), seconds=12.0, dt=1.0 / 30.0, beyond_end=lambda _: 30.0)
+    x = np.array([p.x for p in poses[:-1]])
+    y = np.array([p.y for p in poses[:-1]])
+    v = np.array([c.v for c in commands])
+    on_turn = (x > 4.05) & (y < 0.45)
+    limit = math.sqrt(CFG.max_lateral_accel * r)
+    assert on_turn.sum() > 10 and v[on_turn].max() <= limit * 1.1
+    assert v[(x > 0.5) & (x < 2.0)].min() == pytest.approx(ROBOT.max_v)  # full speed on the straight
+    approach = (x > 2.0) & (x < 4.0)
+    assert np.all(np.diff(v[approach]) <= 1e-9)  # slowing before the turn, never braking harder than decel
+    assert np.all(-np.diff(v[approach]) <= CFG.decel / 30.0 + 0.02)
+    assert max(abs(c.d) for c in commands[50:]) < 0.05  # and still on the path
+
+
+def test_a_speed_limit_at_which_equation_1_would_be_unstable_is_refused() -> None:
+    with pytest.raises(ConfigError, match="robot.max_v"):
+        PathFollower(CFG, RobotConfig(max_v=5.0), rate_hz=30.0)
+    PathFollower(CFG, RobotConfig(max_v=1.5), rate_hz=30.0)

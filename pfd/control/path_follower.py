@@ -17,8 +17,18 @@ is the same law with theta_e measured the other way (theta_s - theta_m) and d po
 l1 cos(theta_e) = l2 sin(theta_e), i.e. at |theta_e + atan2(l2, l1)| = pi/2; the follower refuses control
 points for which that can happen before the recovery threshold theta_e,max.
 
-The law is proportional to u1, so slowing down (to keep the follow distance, to stop at the end of the
-buffer, or because of a saturated turn rate) scales u2 with it and leaves the path geometry unchanged.
+The law is proportional to u1, so changing speed (to keep the gap to the person, to stop at the end of
+the buffer, for a turn of the path, or because of a saturated turn rate) scales u2 with it and leaves
+the path geometry unchanged.
+
+Speed. u1 comes from the gap to the person along the path: the person's speed v_p as feed-forward plus
+``gap_gain`` per metre beyond the cruise gap ``follow_distance + time_gap_s * v_p``, up to robot.max_v (a
+constant time-gap policy, as in adaptive cruise control), never below the plain approach of the paper's
+follower (u1, slowing at ``decel`` to stop at the follow distance), and limited where the path turns so that u1^2 * curvature stays within ``max_lateral_accel``
+(reached at ``decel`` before the turn). Stability at speed: in closed loop the heading error decays at
+the rate u1 / l1 and the lateral error at k0 l1 u1; sampled every dt, both stay monotone while
+u1 dt / l1 < 1 and k0 l1 u1 dt < 1, i.e. u1 < 4.5 m/s at 30 Hz with l1 = 0.15 m and k0 = 20: the base's
+1 m/s is well inside (checked at start-up against robot.max_v and loop.rate_hz).
 """
 
 from __future__ import annotations
@@ -43,6 +53,8 @@ _HOLD_WITHIN = 0.001  # closer than this to the follow distance, the robot holds
 _RESUME_BEYOND = 0.05  # ... until the person is this much farther than the follow distance (m)
 _ALIGNED = math.radians(5.0)  # recovery drives at its target once the heading error to it is below this
 _DUPLICATE = 1e-9  # consecutive buffer points closer than this are dropped (no heading) (m)
+CURVE_CHORD = 0.2
+"""The path's curvature is its turn over chords of this length (m): the 2 cm buffer's own ripples are not turns."""
 
 
 @dataclass(frozen=True)
@@ -94,10 +106,14 @@ class PathFollower:
     error to the extended line and a negative (or beyond-the-end) arc length rather than a jump.
     """
 
-    def __init__(self, cfg: FollowerConfig, robot: RobotConfig) -> None:
+    def __init__(self, cfg: FollowerConfig, robot: RobotConfig, rate_hz: float = 30.0) -> None:
         if abs(math.atan2(cfg.l2, cfg.l1)) >= math.pi / 2.0 - cfg.theta_e_max:
             reason = "atan2(l2, l1) must stay below 90 deg - theta_e_max_deg, where equation 1 is singular"
             raise ConfigError("<config>", "follower.l2", reason)
+        fastest = min(cfg.l1, 1.0 / (cfg.k0 * cfg.l1)) * rate_hz  # see the module's docstring
+        if robot.max_v >= fastest:
+            reason = f"at {robot.max_v:g} m/s equation 1 is unstable at {rate_hz:g} Hz with l1 = {cfg.l1:g} m, k0 = {cfg.k0:g} (keep max_v below {fastest:.2f} m/s)"
+            raise ConfigError("<config>", "robot.max_v", reason)
         self._cfg = cfg
         self._robot = robot
         self.replace(np.zeros((0, 2)))
@@ -197,13 +213,15 @@ class PathFollower:
 
     # --- Control ----------------------------------------------------------------------------
 
-    def step(self, t: float, pose: Pose2D, beyond_end: float | None) -> FollowerCommand:
+    def step(self, t: float, pose: Pose2D, beyond_end: float | None, person_speed: float | None = None) -> FollowerCommand:
         """The twist for the robot at ``pose`` (F0) at time ``t``.
 
         ``beyond_end`` is the distance from the buffer's end to the person's estimate (the path is built a
-        little behind the person), or None when the person's position is unknown, in which case only the
-        end of the buffer limits the speed. The follow distance is kept on the path distance from Pm to
-        the person: the buffer left ahead of P, plus l1 (P is l1 ahead of Pm), plus ``beyond_end``.
+        little behind the person), or None when the person's position is unknown, in which case the robot
+        cruises at u1 and only the end of the buffer and its turns limit the speed. The gap is the path
+        distance from Pm to the person: the buffer left ahead of P, plus l1 (P is l1 ahead of Pm), plus
+        ``beyond_end``; ``person_speed`` (m/s, None: unknown, taken as u1) sets the speed and the cruise gap
+        (see the module's docstring).
         """
         dt = t - self._last_t if self._last_t is not None and t > self._last_t else None
         self._last_t = t
@@ -222,7 +240,7 @@ class PathFollower:
             # after every centimetre of estimate noise.
             excess = gap - cfg.follow_distance
             self._holding = excess < _RESUME_BEYOND if self._holding else excess <= _HOLD_WITHIN
-            v_max = 0.0 if self._holding else min(v_max, self._approach(excess, dt))
+            v_max = 0.0 if self._holding else self._pursuit(gap, person_speed, dt)
 
         if self._recovering and abs(theta_e) < cfg.theta_e_max and abs(proj.d) <= cfg.recovery_tolerance:
             self._recovering = False
@@ -237,6 +255,7 @@ class PathFollower:
         if self._holding:
             return FollowerCommand(0.0, 0.0, "hold", proj.d, theta_e, remaining, gap)
         u1 = min(v_max, self._approach(remaining, dt))
+        u1 = min(u1, self._turn_limit(proj.s, u1))
         u2 = morin_samson(u1, proj.d, theta_e, cfg.k0, cfg.l1, cfg.l2)
         v, omega = clamp_twist(u1, u2, self._robot.max_v, self._robot.max_omega)
         return FollowerCommand(v, omega, "follow", proj.d, theta_e, remaining, gap)
@@ -265,8 +284,44 @@ class PathFollower:
         v, omega = clamp_twist(v, omega, self._robot.max_v, self._robot.max_omega)
         return FollowerCommand(v, omega, "recovery", d, theta_e, remaining)
 
-    def _approach(self, gap: float, dt: float | None) -> float:
-        """Speed from which the follower can stop within ``gap`` at ``decel`` (and within one step)."""
+    def _pursuit(self, gap: float, person_speed: float | None, dt: float | None) -> float:
+        """The gap controller: the person's speed plus gap_gain per metre beyond the cruise gap, within
+        [0, robot.max_v], but never slower than the plain approach (u1, slowing at ``decel`` to a stop at
+        the follow distance: a person standing is reached in finite time, not crept up on) and never so fast
+        that the robot could not slow to the person's speed by the follow distance."""
+        cfg = self._cfg
+        excess = gap - cfg.follow_distance
+        walking = max(0.0, person_speed) if person_speed is not None and math.isfinite(person_speed) else None
+        v_p = cfg.u1 if walking is None else walking
+        cruise_gap = cfg.follow_distance + cfg.time_gap_s * v_p
+        v_gap = min(max(v_p + cfg.gap_gain * (gap - cruise_gap), 0.0), self._robot.max_v)
+        v_plain = min(cfg.u1, self._approach(excess, dt))
+        return min(max(v_gap, v_plain), self._approach(excess, dt, walking or 0.0))
+
+    def _turn_limit(self, s: float, v: float) -> float:
+        """The highest speed (at most ``v``) from which the robot, slowing at ``decel``, takes every turn of
+        the buffer ahead of arc length ``s`` (P's) within ``max_lateral_accel``, and the turn Pm is still on."""
+        cfg = self._cfg
+        cum, pts = self._cum, self._points
+        i0 = max(int(np.searchsorted(cum, s - cfg.l1 - CURVE_CHORD, side="right")) - 1, 0)  # from Pm, l1 behind P
+        i1 = min(int(np.searchsorted(cum, s + v * v / (2.0 * cfg.decel) + CURVE_CHORD, side="right")) + 1, len(cum))
+        seg = np.diff(pts[i0:i1], axis=0)
+        if len(seg) < 2:
+            return v
+        heading = np.arctan2(seg[:, 1], seg[:, 0])
+        mid = 0.5 * (cum[i0 : i1 - 1] + cum[i0 + 1 : i1])  # arc length of each segment's middle
+        j = np.searchsorted(mid, mid + CURVE_CHORD)  # the segment a chord further on
+        k = np.flatnonzero(j < len(mid))
+        if not len(k):
+            return v
+        j = j[k]
+        curvature = np.abs(wrap_angle(heading[j] - heading[k])) / (mid[j] - mid[k])
+        ahead = np.maximum(0.5 * (mid[j] + mid[k]) - s, 0.0)
+        allowed = np.sqrt(cfg.max_lateral_accel / np.maximum(curvature, 1e-9) + 2.0 * cfg.decel * ahead)
+        return min(v, float(allowed.min()))
+
+    def _approach(self, gap: float, dt: float | None, v_end: float = 0.0) -> float:
+        """Speed from which the follower can slow to ``v_end`` within ``gap`` at ``decel`` (and within one step)."""
         gap = max(0.0, gap)
-        v = math.sqrt(2.0 * self._cfg.decel * gap)
-        return min(v, gap / dt) if dt else v
+        v = math.sqrt(v_end * v_end + 2.0 * self._cfg.decel * gap)
+        return min(v, v_end + gap / dt) if dt else v
