@@ -45,7 +45,7 @@ class FollowerConfig(Section):
     theta_e_max_deg: float = _float(60.0, "heading error that starts the recovery procedure (deg)", gt=0, lt=90)
     follow_distance: float = _float(1.0, "distance kept behind the person along the path (m)", ge=0.3, le=5.0)
     decel: float = _float(0.4, "deceleration used to close in on the follow distance (m/s^2)", gt=0, le=3.0)
-    time_gap_s: float = _float(0.4, "the gap kept grows by the person's speed times this (s): the cruise gap", ge=0, le=3.0)
+    time_gap_s: float = _float(0.5, "the gap kept grows by the person's speed times this (s): the cruise gap", ge=0, le=3.0)
     gap_gain: float = _float(1.0, "speed added per metre of gap beyond the cruise gap, up to robot.max_v (1/s)", gt=0, le=10.0)
     max_lateral_accel: float = _float(0.8, "lateral acceleration bound that limits the speed where the path turns (m/s^2)", gt=0, le=5.0)
     lookback_m: float = _float(0.5, "how far behind its last closest point the follower may search (m)", ge=0, le=5)

@@ -25,7 +25,8 @@ Speed. u1 comes from the gap to the person along the path: the person's speed v_
 ``gap_gain`` per metre beyond the cruise gap ``follow_distance + time_gap_s * v_p``, up to robot.max_v (a
 constant time-gap policy, as in adaptive cruise control), never below the plain approach of the paper's
 follower (u1, slowing at ``decel`` to stop at the follow distance), and limited where the path turns so that u1^2 * curvature stays within ``max_lateral_accel``
-(reached at ``decel`` before the turn). Stability at speed: in closed loop the heading error decays at
+(reached at ``decel`` before the turn); the end of the buffer, which grows as the person walks, needs the
+robot to be able to slow to the person's speed there, not to stop. Stability at speed: in closed loop the heading error decays at
 the rate u1 / l1 and the lateral error at k0 l1 u1; sampled every dt, both stay monotone while
 u1 dt / l1 < 1 and k0 l1 u1 dt < 1, i.e. u1 < 4.5 m/s at 30 Hz with l1 = 0.15 m and k0 = 20: the base's
 1 m/s is well inside (checked at start-up against robot.max_v and loop.rate_hz).
@@ -235,12 +236,13 @@ class PathFollower:
         remaining = max(0.0, self.length - proj.s)
         v_max = cfg.u1
         gap = None if beyond_end is None else remaining + cfg.l1 + beyond_end
+        walking = max(0.0, person_speed) if gap is not None and person_speed is not None and math.isfinite(person_speed) else None
         if gap is not None:
             # Hysteresis: once at the follow distance, wait for the person to walk on rather than creep
             # after every centimetre of estimate noise.
             excess = gap - cfg.follow_distance
             self._holding = excess < _RESUME_BEYOND if self._holding else excess <= _HOLD_WITHIN
-            v_max = 0.0 if self._holding else self._pursuit(gap, person_speed, dt)
+            v_max = 0.0 if self._holding else self._pursuit(gap, walking, dt)
 
         if self._recovering and abs(theta_e) < cfg.theta_e_max and abs(proj.d) <= cfg.recovery_tolerance:
             self._recovering = False
@@ -254,7 +256,7 @@ class PathFollower:
 
         if self._holding:
             return FollowerCommand(0.0, 0.0, "hold", proj.d, theta_e, remaining, gap)
-        u1 = min(v_max, self._approach(remaining, dt))
+        u1 = min(v_max, self._approach(remaining, dt, walking or 0.0))  # the buffer grows as the person walks
         u1 = min(u1, self._turn_limit(proj.s, u1))
         u2 = morin_samson(u1, proj.d, theta_e, cfg.k0, cfg.l1, cfg.l2)
         v, omega = clamp_twist(u1, u2, self._robot.max_v, self._robot.max_omega)
@@ -284,14 +286,14 @@ class PathFollower:
         v, omega = clamp_twist(v, omega, self._robot.max_v, self._robot.max_omega)
         return FollowerCommand(v, omega, "recovery", d, theta_e, remaining)
 
-    def _pursuit(self, gap: float, person_speed: float | None, dt: float | None) -> float:
-        """The gap controller: the person's speed plus gap_gain per metre beyond the cruise gap, within
-        [0, robot.max_v], but never slower than the plain approach (u1, slowing at ``decel`` to a stop at
-        the follow distance: a person standing is reached in finite time, not crept up on) and never so fast
-        that the robot could not slow to the person's speed by the follow distance."""
+    def _pursuit(self, gap: float, walking: float | None, dt: float | None) -> float:
+        """The gap controller: the person's speed (``walking``, None: unknown) plus gap_gain per metre
+        beyond the cruise gap, within [0, robot.max_v], but never slower than the plain approach (u1,
+        slowing at ``decel`` to a stop at the follow distance: a person standing is reached in finite time,
+        not crept up on) and never so fast that the robot could not slow to the person's speed by the
+        follow distance."""
         cfg = self._cfg
         excess = gap - cfg.follow_distance
-        walking = max(0.0, person_speed) if person_speed is not None and math.isfinite(person_speed) else None
         v_p = cfg.u1 if walking is None else walking
         cruise_gap = cfg.follow_distance + cfg.time_gap_s * v_p
         v_gap = min(max(v_p + cfg.gap_gain * (gap - cruise_gap), 0.0), self._robot.max_v)

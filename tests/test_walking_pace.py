@@ -1,0 +1,72 @@
+"""A person walking at a normal pace, followed by the whole pipeline on the simulated clock."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pfd.config import PfdConfig
+from pfd.daemon.loop import ControlLoop
+from pfd.evaluation.trials import TrialRecorder, build_bench
+from pfd.pipeline import build_pipeline
+from pfd.sim_drivers.course import Course, course_from_dict
+
+
+def hall(speed: float) -> Course:
+    """A 30 m x 6 m hall; the person asks to be followed (standing 2.5 s), then walks 18 m straight on."""
+    return course_from_dict(
+        {
+            "name": "hall",
+            "wall": [{"points": [[-3.0, -3.0], [27.0, -3.0], [27.0, 3.0], [-3.0, 3.0], [-3.0, -3.0]]}],
+            "person": {"path": [[1.2, 0.0], [19.2, 0.0]], "speed": speed, "start_after": 2.5, "height": 1.75},
+            "robot": {"pose": [0.0, 0.0, 0.0]},
+        }
+    )
+
+
+def follow(speed: float) -> tuple[object, np.ndarray, np.ndarray, np.ndarray]:
+    """Run the hall at ``speed``: the trial's result, and per tick the gap, the robot's speed and how far
+    the person has walked."""
+    cfg = PfdConfig()
+    course = hall(speed)
+    bench, devices = build_bench(course, cfg, seed=0)
+    pipeline = build_pipeline(course, cfg)
+    recorder = TrialRecorder.for_pipeline(course, cfg, bench.world, 0, pipeline)
+    loop = ControlLoop(devices, pipeline, cfg.loop.rate_hz, before_tick=lambda t: bench.advance(t - bench.t))
+    devices.pan.home()
+    gaps, speeds, walked = [], [], []
+    k = 0
+    while True:
+        out = loop.tick(k / cfg.loop.rate_hz)
+        world = bench.world
+        walked.append(world.person_position[0] - 1.2)
+        gaps.append(np.nan if out.gap is None else out.gap)
+        speeds.append(world.robot_twist.v)
+        if not recorder.record_tick(out):
+            break
+        k += 1
+    return recorder.result(), np.array(gaps), np.array(speeds), np.array(walked)
+
+
+FOLLOW_DISTANCE = PfdConfig().follower.follow_distance
+
+
+def test_a_person_walking_faster_than_u1_is_kept_within_half_a_metre_of_the_follow_distance() -> None:
+    """0.8 m/s, above the paper's u1 = 0.5 m/s and within the base's 1 m/s: the robot walks with them."""
+    result, gaps, speeds, walked = follow(0.8)
+    assert result.completion_ratio > 0.995 and result.loss_of_track_events == 0 and result.collisions == 0
+    straight = (walked > 6.0) & (walked < 17.0)  # settled, and before the person stops at the end
+    assert straight.sum() > 200
+    assert np.nanmax(np.abs(gaps[straight] - FOLLOW_DISTANCE)) <= 0.5
+    assert np.nanmin(gaps) >= FOLLOW_DISTANCE - 0.1
+    assert np.median(speeds[straight]) == pytest.approx(0.8, abs=0.03)  # with the person, not at u1
+
+
+def test_a_person_walking_at_the_bases_top_speed_is_kept_up_with() -> None:
+    """1 m/s is robot.max_v: the gap the start left cannot be closed, but it does not grow either."""
+    result, gaps, speeds, walked = follow(1.0)
+    assert result.completion_ratio > 0.995 and result.loss_of_track_events == 0 and result.collisions == 0
+    straight = np.flatnonzero((walked > 6.0) & (walked < 17.0))
+    assert np.median(speeds[straight]) == pytest.approx(1.0, abs=0.02)
+    assert abs(gaps[straight[-1]] - gaps[straight[0]]) < 0.1
+    assert np.nanmax(gaps) < 3.0  # well within the detector's range
