@@ -12,6 +12,7 @@ from pfd.control.path_generation import (
     BSplineResampler,
     CentredMovingAverage,
     PathGenerator,
+    STANDING_S,
     PositionFilter,
     bspline_segment,
 )
@@ -255,3 +256,45 @@ def test_resampler_starts_on_the_first_control_point_and_follows_a_straight_line
     pts = np.vstack(out)
     np.testing.assert_allclose(pts[:, 1], 2.0, atol=1e-12)
     np.testing.assert_allclose(np.diff(pts[:, 0]), 0.02, atol=1e-5)
+
+
+def test_the_path_is_completed_to_where_a_person_stopped() -> None:
+    """Walking 30 Hz observations, then standing: after STANDING_S the path runs on to the standing
+    point (it trails by the smoothing and the spline until then), and on when they walk on."""
+    gen = PathGenerator(CFG)
+    dt, t = 1.0 / 30.0, 0.0
+    for k in range(90):  # 3 s at 0.8 m/s along x
+        gen.add(t, [0.8 * t, 0.0])
+        t += dt
+    stop = np.array([0.8 * (t - dt), 0.0])
+    trailing = float(stop[0] - gen.path[-1, 0])
+    assert trailing > 0.3  # the moving average and the spline hold the newest points back
+    for _ in range(int((STANDING_S - 0.25) / dt)):  # standing, within the jitter radius: nothing yet
+        assert not len(gen.add(t, stop + [0.01, 0.0]))
+        t += dt
+    for _ in range(10):
+        gen.add(t, stop + [0.01, 0.0])
+        t += dt
+    path = gen.path
+    assert np.hypot(*(path[-1] - stop)) < CFG.jitter_radius + 1e-9  # ends where they stand
+    assert np.all(np.diff(path[:, 0]) > 0) and np.abs(path[:, 1]).max() < 1e-9  # straight on, no loop back
+    steps = np.hypot(*np.diff(path, axis=0).T)
+    assert steps.max() <= CFG.spacing * 1.001  # evenly spaced as the rest of the path (the arc length inversion is to 1e-4)
+    ended = len(path)
+    for _ in range(30):  # stands on: the path stays ended
+        gen.add(t, stop)
+        t += dt
+    assert len(gen.path) == ended
+    for k in range(60):  # walks on
+        gen.add(t, stop + [0.8 * (k + 1) * dt, 0.0])
+        t += dt
+    assert gen.path[-1, 0] > stop[0] + 0.5 and np.all(np.diff(gen.path[:, 0]) > -1e-9)
+
+
+def test_a_walking_person_never_ends_the_path() -> None:
+    gen = PathGenerator(CFG)
+    dt = 1.0 / 30.0
+    for k in range(300):  # 10 s at 0.2 m/s: slow, but walking
+        gen.add(k * dt, [0.2 * k * dt, 0.0])
+    assert not gen._ended
+    assert gen.path[-1, 0] < 0.2 * 10.0 - 0.2  # still trailing the newest observations

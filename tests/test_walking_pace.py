@@ -12,23 +12,23 @@ from pfd.pipeline import build_pipeline
 from pfd.sim_drivers.course import Course, course_from_dict
 
 
-def hall(speed: float) -> Course:
-    """A 30 m x 6 m hall; the person asks to be followed (standing 2.5 s), then walks 18 m straight on."""
+def hall(speed: float, length: float = 18.0) -> Course:
+    """A 30 m x 6 m hall; the person asks to be followed (standing 2.5 s), then walks ``length`` straight on."""
     return course_from_dict(
         {
             "name": "hall",
             "wall": [{"points": [[-3.0, -3.0], [27.0, -3.0], [27.0, 3.0], [-3.0, 3.0], [-3.0, -3.0]]}],
-            "person": {"path": [[1.2, 0.0], [19.2, 0.0]], "speed": speed, "start_after": 2.5, "height": 1.75},
+            "person": {"path": [[1.2, 0.0], [1.2 + length, 0.0]], "speed": speed, "start_after": 2.5, "height": 1.75},
             "robot": {"pose": [0.0, 0.0, 0.0]},
         }
     )
 
 
-def follow(speed: float) -> tuple[object, np.ndarray, np.ndarray, np.ndarray]:
+def follow(speed: float, length: float = 18.0) -> tuple[object, np.ndarray, np.ndarray, np.ndarray]:
     """Run the hall at ``speed``: the trial's result, and per tick the gap, the robot's speed and how far
     the person has walked."""
     cfg = PfdConfig()
-    course = hall(speed)
+    course = hall(speed, length)
     bench, devices = build_bench(course, cfg, seed=0)
     pipeline = build_pipeline(course, cfg)
     recorder = TrialRecorder.for_pipeline(course, cfg, bench.world, 0, pipeline)
@@ -70,3 +70,13 @@ def test_a_person_walking_at_the_bases_top_speed_is_kept_up_with() -> None:
     assert np.median(speeds[straight]) == pytest.approx(1.0, abs=0.02)
     assert abs(gaps[straight[-1]] - gaps[straight[0]]) < 0.1
     assert np.nanmax(gaps) < 3.0  # well within the detector's range
+
+
+def test_a_person_who_gets_away_and_stops_6_m_off_is_found_again_and_reached() -> None:
+    """1.5 m/s, half again the base's top speed, for 10 m: beyond the detector's 4.5 m the target is lost;
+    the robot drives on along their path, finds them standing 6-7 m away and closes to the follow distance."""
+    result, gaps, speeds, walked = follow(1.5, length=10.0)
+    assert result.loss_of_track_events == 1  # lost once, found again (not a new target: nobody else is there)
+    assert result.completion_ratio > 0.995 and result.collisions == 0
+    assert np.nanmax(gaps) > 4.5  # they did get out of the detector's range
+    assert gaps[-1] == pytest.approx(FOLLOW_DISTANCE, abs=0.05) and speeds[-1] == 0.0

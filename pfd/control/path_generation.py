@@ -23,6 +23,10 @@ from pfd.geometry import FloatArray
 
 _EMPTY = np.zeros((0, 2))
 
+STANDING_S = 1.0
+"""A person whose position stays within the jitter radius this long (s) has stopped (see PathGenerator.add):
+slower than a walk (0.15 m/s at the default jitter radius)."""
+
 # Uniform cubic B-spline basis: a segment is [1, u, u^2, u^3] @ _BASIS @ (4 control points).
 _BASIS = np.array(
     [
@@ -83,6 +87,7 @@ class PositionFilter:
         self._history: deque[tuple[float, FloatArray]] = deque(maxlen=2)
         self._chain: list[tuple[float, FloatArray]] = []
         self._counts: dict[str, int] = {f.name: 0 for f in fields(FilterCounts)}
+        self.last_rule = ""  # the rule that rejected the last observation ("" if it was accepted)
 
     @property
     def counts(self) -> FilterCounts:
@@ -130,14 +135,21 @@ class PositionFilter:
         self._chain = [(t, p)]
         return 1
 
+    @property
+    def last_accepted(self) -> tuple[float, FloatArray] | None:
+        """The reference: the last accepted (time, point), None before the first."""
+        return self._history[-1] if self._history else None
+
     def _take(self, t: float, p: FloatArray) -> bool:
         self._history.append((t, p))
         self._chain = []
         self._counts["accepted"] += 1
+        self.last_rule = ""
         return True
 
     def _reject(self, rule: str) -> bool:
         self._counts[rule] += 1
+        self.last_rule = rule
         return False
 
 
@@ -170,6 +182,16 @@ class CentredMovingAverage:
             return np.mean(self._window, axis=0)
         return None
 
+    def flush(self, point: FloatArray) -> list[FloatArray]:
+        """The smoothed points still held back, completed as if the stream stayed at ``point`` (its last
+        point), ending on it."""
+        out = []
+        for _ in range(2 * self._half):
+            smoothed = self.push(point)
+            if smoothed is not None:
+                out.append(smoothed)
+        return out + [point]
+
 
 class BSplineResampler:
     """Uniform cubic B-spline through a stream of control points, emitted at equal arc length.
@@ -200,6 +222,12 @@ class BSplineResampler:
         self._control.append(control)
         return self._resample(np.array(self._control))
 
+    def end_at(self, control: FloatArray) -> FloatArray:
+        """Add ``control`` as the last control point, repeated so that the curve ends exactly on it (as
+        the first is, to start on it); the newly emitted points."""
+        out = [self.push(control) for _ in range(3)]
+        return np.vstack(out) if out else _EMPTY.copy()
+
     def _resample(self, ctrl: FloatArray) -> FloatArray:
         polygon = float(np.sum(np.hypot(*np.diff(ctrl, axis=0).T)))  # bounds the segment's length
         n = max(16, int(math.ceil(polygon / (self._spacing / 8.0))))
@@ -222,6 +250,7 @@ class PathGenerator:
         self._smoother = CentredMovingAverage(cfg.smoothing_span)
         self._spline = BSplineResampler(cfg.spacing)
         self._chunks: list[FloatArray] = []
+        self._ended = False
 
     def reset(self) -> None:
         """Start a new path."""
@@ -229,6 +258,7 @@ class PathGenerator:
         self._smoother.reset()
         self._spline.reset()
         self._chunks = []
+        self._ended = False
 
     @property
     def counts(self) -> FilterCounts:
@@ -246,17 +276,36 @@ class PathGenerator:
         """Feed one person position (F0, metres) observed at time ``t``; the path points it adds, (K, 2).
 
         The path trails the newest accepted position by half the smoothing span and one spline segment
-        (in accepted points); the distance from its end to the person is for the caller to bridge.
+        (in accepted points); the distance from its end to the person is for the caller to bridge. A
+        person who stays within the jitter radius for STANDING_S has stopped: the path is then completed
+        to where they stand (the smoothing and the spline ended on that point), so a robot far behind
+        someone who stopped, or who was found again further on after a loss, does not stop at an end of
+        the path that trails them by metres.
         """
         p = np.array(point_f0, dtype=float).reshape(-1)
         if p.shape != (2,):
             raise ValueError(f"expected a 2D point, got shape {np.shape(point_f0)}")
         if not self._filter.accept(t, p):
+            last = self._filter.last_accepted
+            if self._filter.last_rule == "jitter" and not self._ended and last is not None and t - last[0] >= STANDING_S:
+                return self._end_at(last[1])
             return _EMPTY.copy()
+        if self._ended:  # walking on from where the path was ended: a new start there
+            self._smoother.reset()
+            self._ended = False
         smoothed = self._smoother.push(p)
         if smoothed is None:
             return _EMPTY.copy()
         new = self._spline.push(smoothed)
+        if len(new):
+            self._chunks.append(new)
+        return new
+
+    def _end_at(self, point: FloatArray) -> FloatArray:
+        """Complete the path to ``point``, where the person stands."""
+        self._ended = True
+        pieces = [self._spline.push(q) for q in self._smoother.flush(point)[:-1]] + [self._spline.end_at(point)]
+        new = np.vstack(pieces) if pieces else _EMPTY.copy()
         if len(new):
             self._chunks.append(new)
         return new
