@@ -127,6 +127,8 @@ class TrackingConfig(Section):
     signature_width_tolerance: float = _float(0.12, "... and at most this much wider across the shoulders (m)", gt=0, le=1)
     process_noise: float = _float(2.0, "white-acceleration noise of the motion model (m/s^2)", gt=0, le=50)
     measurement_noise: float = _float(0.08, "standard deviation of a detection (m)", gt=0, le=2)
+    search_s: float = _float(10.0, "after losing the target, the robot drives on along their path and looks for them this long, then stops and waits (s)", gt=0, le=600)
+    search_distance_m: float = _float(2.0, "... and on past where they were last seen, along their heading, at most this far (m)", ge=0, le=20)
     carry_s: float = _float(3.0, "a tracked target no full-body detection finds (bending, sitting, too close for the head to be in view) is followed by the points where it stands for at most this long (s)", ge=0, le=30)
 
     @model_validator(mode="after")

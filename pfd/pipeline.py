@@ -64,7 +64,7 @@ class TickOutputs:
     v: float
     omega: float
     pan_rate: float
-    mode: str  # follower mode, or "stopped" when a safety input forbids motion
+    mode: str  # follower mode, "stopped" when a safety input forbids motion, "lost" when the search is over
     stop_reason: str  # empty unless the base was held at zero for safety
     track: TrackState | None
     n_detections: int  # people seen in the frame processed this tick (-1: no new frame)
@@ -73,17 +73,20 @@ class TickOutputs:
     gap: float | None  # path distance from the robot to the person
     frame_processed: bool = False
     follower: FollowerCommand | None = None
-    person_f0: FloatArray | None = field(default=None)  # the target's estimate at tick time
+    person_f0: FloatArray | None = field(default=None)  # the target's estimate at tick time (searching: where they are looked for)
     pose: Pose2D | None = None  # the robot's pose at tick time (odometry; the map's frame in adaptive mode)
     localization: LocalizationEstimate | None = None  # adaptive mode: the filter's estimate this tick
     replanned: bool = False  # adaptive mode: new_path is a new plan that replaced the follower's buffer
     detections_fk: FloatArray | None = None  # (N, 2) people seen in the frame processed this tick, in its Fk
     frame_untrusted: bool = False  # this tick's new frame held too little depth to be used (covered, blinded)
-    engagement: str = "idle"  # idle (nobody asked to be followed), following, or searching (the target is lost)
+    engagement: str = "idle"  # idle (nobody asked to be followed), following, searching (the target is lost) or lost (searched in vain)
     bodies: FloatArray | None = None  # (N, 2) height and shoulder width of each of detections_fk (NaN: unmeasured)
 
 
 FLOOR_SEARCH_EVERY_S = 1.0
+
+SEARCH_MIN_SPEED = 0.1
+"""A target last seen slower than this (m/s) was standing: they are looked for where they stood."""
 """Between frames the floor is refined from the last one; a full search runs at least this often (s of
 frame time), and whenever the refined floor is lost."""
 
@@ -125,6 +128,7 @@ class FollowPipeline:
         self._last_frame_seq: int | None = None
         self._last_tracker_update = float("-inf")
         self._track: TrackState | None = None
+        self._last_seen: tuple[float, FloatArray, FloatArray] | None = None  # (t, position, velocity) last measured
         self._replanned = False
         self._laser_pose = _laser_pose(cfg)
         self._floor_prior = Floor.from_mount(float(cfg.robot.camera_height), cfg.robot.camera_tilt)
@@ -188,16 +192,18 @@ class FollowPipeline:
         if self._track.measured and not self._carried:
             self._last_full_t = frame.t
         new = np.zeros((0, 2))
-        if self._track.measured and self._track.position is not None:
+        # Searching, the path goes on past where the target was last seen, along their heading.
+        target = self._track.position if self._track.measured else self._search_point(frame.t)
+        if target is not None and (self._track.measured or self.engagement.state == "searching"):
             if self.navigator is not None:
                 used_up = self.follower.used_up(pose)
-                plan = self.navigator.maybe_replan(pose, self._track.position, self.follower.path, used_up)
+                plan = self.navigator.maybe_replan(pose, target, self.follower.path, used_up)
                 if plan is not None:
                     self.follower.replace(plan.path)
                     self._replanned = True
                     new = plan.path
             else:
-                new = self.path.add(frame.t, self._track.position)
+                new = self.path.add(frame.t, target)
                 if len(new):
                     self.follower.extend(new)
         return len(fk), new
@@ -255,7 +261,9 @@ class FollowPipeline:
             self._track = self.tracker.update(t, candidates)
         if self._track.detection is not None:
             self.engagement.learner.add(*body[self._track.detection])
-        self.engagement.track(self._track.lost)
+        self.engagement.track(t, self._track.lost)
+        if self._track.measured and self._track.position is not None:
+            self._last_seen = (t, self._track.position.copy(), self._track.velocity.copy())
         self._last_tracker_update = t
 
     def release(self) -> None:
@@ -263,6 +271,7 @@ class FollowPipeline:
         self.engagement.release(self.tracker.predict(self._track.t) if self._track is not None else None)
         self.tracker.release()
         self._track = None
+        self._last_seen = None
         self.path.reset()
         self.follower.replace(np.zeros((0, 2)))
 
@@ -282,12 +291,31 @@ class FollowPipeline:
         if inp.t - self._last_tracker_update >= self.cfg.tracking.loss_timeout_s:
             self._update_tracker(inp.t, np.zeros((0, 2)), inp.odometry.pose, inp.pan.angle)
 
-    def _person_speed(self) -> float | None:
-        """The target's speed from the tracker (m/s), None while there is no target or it is lost."""
+    def _person_speed(self, t: float) -> float | None:
+        """The target's speed from the tracker (m/s): while searching, the speed at which the search point
+        moves on (0 once it has gone ``search_distance_m``); None without a target."""
         track = self._track
-        if track is None or track.position is None or track.lost:
+        if track is None or track.position is None:
             return None
-        return float(np.hypot(*track.velocity))
+        if not track.lost:
+            return float(np.hypot(*track.velocity))
+        if self._last_seen is None or self.engagement.state != "searching":
+            return 0.0
+        t0, _, v = self._last_seen
+        speed = float(np.hypot(*v))
+        return speed if speed * (t - t0) < self.cfg.tracking.search_distance_m else 0.0
+
+    def _search_point(self, t: float) -> FloatArray | None:
+        """Where a lost target is looked for at ``t``: from where they were last seen, on along their
+        heading at their speed, at most ``search_distance_m`` (F0); None before they were ever seen."""
+        if self._last_seen is None:
+            return None
+        t0, p, v = self._last_seen
+        speed = float(np.hypot(*v))
+        if speed < SEARCH_MIN_SPEED:  # they were standing: look where they stood
+            return p.copy()
+        ahead = min(speed * max(0.0, t - t0), self.cfg.tracking.search_distance_m)
+        return p + v / speed * ahead
 
     def _beyond_end(self, person: FloatArray | None) -> float | None:
         """Straight distance from the end of the follower's buffer to the person (None if either is unknown)."""
@@ -337,8 +365,10 @@ class FollowPipeline:
             self._notice_silent_camera(inp)
         self.engagement_status = self.engagement.as_json()
 
-        # Lost, the camera keeps looking where the target was heading (the prediction coasts to a stop there).
+        # Lost, the camera looks where the target is searched for (on along their heading), as the robot drives.
         person = self.tracker.predict(inp.t) if self._track is not None else None
+        if self._track is not None and self._track.lost and self.engagement.state != "idle":
+            person = self._search_point(inp.t)
 
         pan_rate = 0.0
         if inp.pan is not None and inp.odometry is not None:
@@ -358,7 +388,12 @@ class FollowPipeline:
             )  # fmt: skip
 
         assert inp.odometry is not None and inp.scan is not None  # guaranteed by stop_reason
-        cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person), self._person_speed())
+        if self.engagement.state == "lost":  # searched for search_s in vain: wait for them where we are
+            return TickOutputs(
+                inp.t, 0.0, 0.0, pan_rate, "lost", "", self._track, n_det, new, 1.0, None, processed, None, person, pose,
+                estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
+            )  # fmt: skip
+        cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person), self._person_speed(inp.t))
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
         return TickOutputs(

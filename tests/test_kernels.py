@@ -172,7 +172,7 @@ def test_shape_rules_must_all_be_given() -> None:
 
 
 @settings(max_examples=100, deadline=None)
-@given(hnp.arrays(np.float32, hnp.array_shapes(min_dims=2, max_dims=2, max_side=25), elements=st.sampled_from([-np.inf, 0.5, 1.2, 1.5, 1.7, 1.75, 1.9, 2.5])), st.integers(1, 4))
+@given(hnp.arrays(np.float32, hnp.array_shapes(min_dims=2, max_dims=2, max_side=25), elements=st.sampled_from([float(np.float32(v)) for v in (-np.inf, 0.5, 1.2, 1.5, 1.7, 1.75, 1.9, 2.5)])), st.integers(1, 4))
 def test_local_peaks_are_the_cells_equal_to_scipys_maximum_filter(hmap: np.ndarray, radius: int) -> None:
     """scipy.ndimage.maximum_filter, mode "constant" with -inf beyond the edges, is the reference (its docs)."""
     local_max = ndimage.maximum_filter(hmap, size=2 * radius + 1, mode="constant", cval=-np.inf)

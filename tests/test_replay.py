@@ -49,9 +49,9 @@ def test_a_replay_gives_the_recorded_commands_and_the_trials_metrics(cfg, short_
 
 def test_a_replay_with_another_configuration_shows_where_the_commands_change(cfg, short_course, tmp_path):
     _record(short_course, cfg, tmp_path, 8.0)
-    report = replay(tmp_path, with_overrides(cfg, follower={"u1": 0.3}))
+    report = replay(tmp_path, with_overrides(cfg, follower={"follow_distance": 1.6}))
     assert report.ticks == 240
-    assert report.same_commands < report.ticks and report.max_difference > 0.1  # u1 0.5 -> 0.3 m/s shows
+    assert report.same_commands < report.ticks and report.max_difference > 0.1  # 1.0 -> 1.6 m behind shows
 
 
 def test_pfd_replay_prints_the_comparison_and_the_metrics(cfg, short_course, tmp_path, capsys):

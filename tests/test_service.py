@@ -29,8 +29,8 @@ from pfd.sim_drivers.course import course_from_dict
 # --- States ---------------------------------------------------------------------------------------
 
 
-def _out(stop_reason="", track=None):
-    engagement = "idle" if track is None else "searching" if track.lost else "following"
+def _out(stop_reason="", track=None, engagement=None):
+    engagement = engagement or ("idle" if track is None else "searching" if track.lost else "following")
     return TickOutputs(
         1.0, 0.0, 0.0, 0.0, "stopped" if stop_reason else "idle", stop_reason, track, -1, np.zeros((0, 2)), 1.0, None, engagement=engagement
     )
@@ -49,8 +49,10 @@ def test_states_follow_the_daemon_from_start_to_following_and_lost():
     assert m.tick(2.0, _out(), pan_homed=True).state == DaemonState.WAITING_FOR_PERSON
     assert m.tick(3.0, _out(track=_track()), pan_homed=True).state == DaemonState.FOLLOWING
     assert m.tick(3.1, _out(track=_track()), pan_homed=True) is None  # no change, no news
-    lost = m.tick(4.0, _out(track=_track(lost=True)), pan_homed=True)
-    assert (lost.state, lost.previous) == (DaemonState.LOST, DaemonState.FOLLOWING)
+    searching = m.tick(4.0, _out(track=_track(lost=True)), pan_homed=True)
+    assert (searching.state, searching.previous) == (DaemonState.SEARCHING, DaemonState.FOLLOWING)
+    lost = m.tick(4.5, _out(track=_track(lost=True), engagement="lost"), pan_homed=True)  # searched long enough
+    assert (lost.state, lost.previous) == (DaemonState.LOST, DaemonState.SEARCHING) and "stopped" in lost.reason
     assert m.tick(5.0, _out(track=_track()), pan_homed=True).state == DaemonState.FOLLOWING
     assert m.since == 5.0
     released = m.tick(6.0, _out(), pan_homed=True)  # `pfd release`: waiting for someone to engage again

@@ -80,3 +80,32 @@ def test_a_person_who_gets_away_and_stops_6_m_off_is_found_again_and_reached() -
     assert result.completion_ratio > 0.995 and result.collisions == 0
     assert np.nanmax(gaps) > 4.5  # they did get out of the detector's range
     assert gaps[-1] == pytest.approx(FOLLOW_DISTANCE, abs=0.05) and speeds[-1] == 0.0
+
+
+def test_a_target_who_stays_out_of_reach_is_searched_for_then_waited_for() -> None:
+    """1.5 m/s for 20 m: lost; the robot drives on along their path and past where they were last seen
+    (at most search_distance_m), the camera on where they are searched for; after search_s it stops."""
+    cfg = PfdConfig()
+    course = hall(1.5, length=20.0)
+    bench, devices = build_bench(course, cfg, seed=0)
+    pipeline = build_pipeline(course, cfg)
+    loop = ControlLoop(devices, pipeline, cfg.loop.rate_hz, before_tick=lambda t: bench.advance(t - bench.t))
+    devices.pan.home()
+    outs, robot_x = [], []
+    for k in range(int(30.0 * cfg.loop.rate_hz)):
+        outs.append(loop.tick(k / cfg.loop.rate_hz))
+        robot_x.append(bench.world.robot_pose.x)
+    states = [o.engagement for o in outs]
+    lost_at = states.index("searching")
+    assert "lost" in states[lost_at:]
+    gave_up = lost_at + states[lost_at:].index("lost")
+    assert (outs[gave_up].t - outs[lost_at].t) == pytest.approx(cfg.tracking.search_s, abs=0.1)
+    assert all(s == "searching" for s in states[lost_at:gave_up]) and all(s == "lost" for s in states[gave_up:])
+    assert all(o.v == 0.0 and o.omega == 0.0 and o.mode == "lost" for o in outs[gave_up:])
+    last_seen = pipeline._last_seen
+    assert last_seen is not None
+    seen_x = last_seen[1][0]
+    # The robot went on past where the person was last seen, but no further than the search distance allows.
+    assert robot_x[gave_up] > seen_x - FOLLOW_DISTANCE - 0.5
+    assert max(robot_x) <= seen_x + cfg.tracking.search_distance_m - FOLLOW_DISTANCE + 0.2
+    assert np.hypot(*(outs[gave_up].person_f0 - last_seen[1])) == pytest.approx(cfg.tracking.search_distance_m, abs=0.01)

@@ -269,7 +269,7 @@ TICK = _obj(
                 "new_path": _array(XY),
                 "engagement": STRING,
             },
-            "What the tick decided; engagement: idle, following or searching",
+            "What the tick decided; engagement: idle, following, searching or lost",
             optional=("engagement",),
         ),
         "request": STRING,

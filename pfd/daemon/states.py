@@ -1,6 +1,7 @@
 """What the daemon is doing, as one state an operator (and systemd's STATUS=) can read.
 
-STARTING -> HOMING -> WAITING_FOR_PERSON -> FOLLOWING <-> LOST (-> WAITING_FOR_PERSON on release), and
+STARTING -> HOMING -> WAITING_FOR_PERSON -> FOLLOWING <-> SEARCHING (-> LOST after tracking.search_s;
+back to FOLLOWING when the target is found again; -> WAITING_FOR_PERSON on release), and
 SAFE_STOP from any state while the base is held at zero for safety (a stale scan or odometry, a base error or e-stop, a lost localization,
 a loop that overran badly, shutdown). SAFE_STOP ends by itself when the reason clears: the state is
 derived afresh at every tick from that tick's outputs, so it can never stick in a state the inputs no
@@ -22,6 +23,7 @@ class DaemonState(str, Enum):
     HOMING = "homing"
     WAITING_FOR_PERSON = "waiting_for_person"
     FOLLOWING = "following"
+    SEARCHING = "searching"
     LOST = "lost"
     SAFE_STOP = "safe_stop"
 
@@ -73,5 +75,7 @@ class StateMachine:
         if out.engagement == "idle":
             return self._go(t, DaemonState.WAITING_FOR_PERSON, WAITING_HOW)
         if out.engagement == "searching":
-            return self._go(t, DaemonState.LOST, "target out of sight: only they are taken up again; driving the last path")
+            return self._go(t, DaemonState.SEARCHING, "target out of sight: driving on along their path to look for them; only they are taken up again")
+        if out.engagement == "lost":
+            return self._go(t, DaemonState.LOST, "target not found: stopped, waiting for them to come back into view (or `pfd release`)")
         return self._go(t, DaemonState.FOLLOWING)

@@ -86,12 +86,13 @@ class Engagement:
 
     ``choose`` is asked with each frame's people while nobody is engaged and returns the index of the
     one to follow, if any. :meth:`follow` arms a one-off pick of the nearest person in front, :meth:`release`
-    drops the target, :meth:`track` follows the track between following and searching.
+    drops the target, :meth:`track` follows the track between following, searching and lost.
     """
 
     def __init__(self, cfg: TrackingConfig) -> None:
         self.cfg = cfg
-        self.state = "idle"  # idle | following | searching
+        self.state = "idle"  # idle | following | searching | lost
+        self._lost_since: float | None = None  # when the target's track was lost
         self.how = ""  # how the target engaged: "standing still" or "follow command"
         self._candidates: list[_Candidate] = []
         self._follow_until = -math.inf
@@ -106,15 +107,23 @@ class Engagement:
         """Let the target go: back to waiting for someone to engage. ``where`` (F0) is where the target
         was: whoever stands there does not engage by standing until they have left the spot."""
         self.state, self.how = "idle", ""
+        self._lost_since = None
         self._released = None if where is None else np.asarray(where, dtype=float).copy()
         self._candidates.clear()
         self._follow_until = -math.inf
         self.learner = SignatureLearner()
 
-    def track(self, lost: bool) -> None:
-        """The engaged target's track is lost (searching: only a match is taken up again) or held."""
-        if self.state != "idle":
-            self.state = "searching" if lost else "following"
+    def track(self, t: float, lost: bool) -> None:
+        """The engaged target's track at ``t`` is lost or held. Lost, the robot searches for them for
+        ``search_s`` (only a match is taken up again), then waits for them ("lost")."""
+        if self.state == "idle":
+            return
+        if not lost:
+            self.state, self._lost_since = "following", None
+            return
+        if self._lost_since is None:
+            self._lost_since = t
+        self.state = "searching" if t - self._lost_since < self.cfg.search_s else "lost"
 
     @property
     def follow_pending(self) -> bool:
@@ -162,6 +171,7 @@ class Engagement:
 
     def _engage(self, index: int, how: str) -> int:
         self.state, self.how = "following", how
+        self._lost_since = None
         self._candidates.clear()
         self._follow_until = -math.inf
         return index
