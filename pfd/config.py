@@ -108,6 +108,8 @@ class SafetyConfig(Section):
         ge=0, le=1,
     )
     ahead_deg: float = _float(60.0, "beams within this angle of the scanner's forward axis are the ones ahead (deg)", gt=0, le=135)
+    detour_below: float = _float(0.5, "a command the laser would slow below this share of its speed for detour_after_s is taken past the obstacle on an arc (0: never)", ge=0, le=1)
+    detour_after_s: float = _float(0.5, "... after this long (s)", ge=0, le=10)
 
 
 class TrackingConfig(Section):

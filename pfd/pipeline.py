@@ -24,10 +24,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pfd.config import PfdConfig
+from pfd.control.detour import Detour, choose_detour
 from pfd.control.pan import PanController
 from pfd.control.path_follower import FollowerCommand, PathFollower
 from pfd.control.path_generation import PathGenerator
-from pfd.control.safety import SafetyResult, apply, blind_reason, speed_scale
+from pfd.control.safety import SafetyResult, apply, blind_reason, scan_points_fm, speed_scale
 from pfd.drivers.interfaces import BaseStatus, DepthFrame, LaserScan, Odometry, PanState
 from pfd.geometry import FloatArray, Pose2D, bearing, kinect_to_world, world_to_kinect
 from pfd.perception.depth_points import valid_share
@@ -87,6 +88,16 @@ FLOOR_SEARCH_EVERY_S = 1.0
 
 SEARCH_MIN_SPEED = 0.1
 """A target last seen slower than this (m/s) was standing: they are looked for where they stood."""
+
+DETOUR_PATH_M = 3.0
+"""A detour is scored against this much of the path ahead (m)."""
+
+DETOUR_HOLD_S = 1.0
+"""Once under way, a detour is taken up again at once for this long (s), not after detour_after_s."""
+
+STALL_SPEED = 0.05
+STALL_S = 2.0
+"""Following at under STALL_SPEED (m/s) for more than STALL_S (s) is a stall, reported as such."""
 """Between frames the floor is refined from the last one; a full search runs at least this often (s of
 frame time), and whenever the refined floor is lost."""
 
@@ -129,6 +140,9 @@ class FollowPipeline:
         self._last_tracker_update = float("-inf")
         self._track: TrackState | None = None
         self._last_seen: tuple[float, FloatArray, FloatArray] | None = None  # (t, position, velocity) last measured
+        self._slowed_since: float | None = None  # since when the laser slows the follower's command (detour)
+        self._detour_until = -math.inf
+        self._creeping_since: float | None = None  # since when the robot creeps while following (stall)
         self._replanned = False
         self._laser_pose = _laser_pose(cfg)
         self._floor_prior = Floor.from_mount(float(cfg.robot.camera_height), cfg.robot.camera_tilt)
@@ -396,10 +410,46 @@ class FollowPipeline:
         cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person), self._person_speed(inp.t))
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
+        mode, scale = cmd.mode, safety.scale
+        detour = self._detour(inp, inp.odometry.pose, cmd, safety)
+        if detour is not None:
+            v, omega = apply(detour.v, detour.omega, detour.scale)
+            mode, scale = "detour", detour.scale
+        if self._stalled(inp.t, mode, v):
+            mode = "stalled"
         return TickOutputs(
-            inp.t, v, omega, pan_rate, cmd.mode, "", self._track, n_det, new, safety.scale, cmd.gap, processed, cmd, person, pose,
+            inp.t, v, omega, pan_rate, mode, "", self._track, n_det, new, scale, cmd.gap, processed, cmd, person, pose,
             estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
         )  # fmt: skip
+
+    def _detour(self, inp: TickInputs, pose: Pose2D, cmd: FollowerCommand, safety: SafetyResult) -> Detour | None:
+        """An arc past what slows the follower's command below ``safety.detour_below`` for
+        ``detour_after_s`` (at once while a detour is under way), or None (see :mod:`pfd.control.detour`)."""
+        cfg = self.cfg.safety
+        slowed = cmd.mode == "follow" and cmd.v > 0.0 and safety.scale < cfg.detour_below
+        if not slowed:
+            self._slowed_since = None
+            return None
+        if self._slowed_since is None:
+            self._slowed_since = inp.t
+        if inp.t - self._slowed_since < cfg.detour_after_s and inp.t >= self._detour_until:
+            return None
+        assert inp.scan is not None
+        points = scan_points_fm(inp.scan, self._laser_pose)
+        ahead = pose.inverse_apply(self.follower.path_ahead(DETOUR_PATH_M))
+        found = choose_detour(points, ahead, cmd.v, self.cfg.robot, cfg)
+        if found is not None:
+            self._detour_until = inp.t + DETOUR_HOLD_S
+        return found
+
+    def _stalled(self, t: float, mode: str, v: float) -> bool:
+        """Whether the robot, meant to follow, has crept slower than STALL_SPEED for over STALL_S."""
+        if mode not in ("follow", "detour") or abs(v) >= STALL_SPEED:
+            self._creeping_since = None
+            return False
+        if self._creeping_since is None:
+            self._creeping_since = t
+        return t - self._creeping_since > STALL_S
 
 
 def build_pipeline(course: Course | None, cfg: PfdConfig, seed: int = 0) -> FollowPipeline:

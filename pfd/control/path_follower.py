@@ -175,6 +175,14 @@ class PathFollower:
 
     # --- Geometry ---------------------------------------------------------------------------
 
+    def path_ahead(self, length: float) -> FloatArray:
+        """The buffered path from the last closest point of P on, at most ``length`` of it (F0, (N, 2))."""
+        if len(self._points) < 2:
+            return self._points.copy()
+        i0 = max(int(np.searchsorted(self._cum, self._s, side="right")) - 1, 0)
+        i1 = int(np.searchsorted(self._cum, self._s + length, side="right")) + 1
+        return self._points[i0:i1].copy()
+
     def control_point(self, pose: Pose2D) -> FloatArray:
         """P = Pm + R(theta_m) (l1, l2) in F0."""
         return pose.apply([self._cfg.l1, self._cfg.l2])

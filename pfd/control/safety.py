@@ -123,6 +123,18 @@ def speed_scale(
     points = scan_points_fm(scan, laser_pose_fm)
     if not len(points):
         return SafetyResult(1.0, math.inf, 0)
+    nearest = _nearest_swept(points, robot, cfg, v, omega)
+    return SafetyResult(_ramp(nearest, cfg), nearest, len(points))
+
+
+def scale_for_points(points: FloatArray, robot: RobotConfig, cfg: SafetyConfig, v: float, omega: float) -> float:
+    """:func:`speed_scale` for obstacle points already in Fm (N, 2)."""
+    return _ramp(_nearest_swept(points, robot, cfg, v, omega), cfg) if len(points) else 1.0
+
+
+def _nearest_swept(points: FloatArray, robot: RobotConfig, cfg: SafetyConfig, v: float, omega: float) -> float:
+    """Distance from the footprint to the nearest of ``points`` (Fm) in the region the motion (v, omega)
+    sweeps; inf when none is in it."""
     front, rear = robot.front, robot.rear
     if v < 0.0:  # backwards: mirror so the motion is forward; the curvature omega / v is unchanged
         points = points * np.array([-1.0, 1.0])
@@ -136,9 +148,8 @@ def speed_scale(
         radius = v / omega
     swept = _in_swept_region(points, front, rear, half, cfg.corridor_margin, cfg.slow_distance, radius)
     if not swept.any():
-        return SafetyResult(1.0, math.inf, len(points))
-    nearest = float(footprint_distance(points[swept], front, rear, half).min())
-    return SafetyResult(_ramp(nearest, cfg), nearest, len(points))
+        return math.inf
+    return float(footprint_distance(points[swept], front, rear, half).min())
 
 
 def _ramp(distance: float, cfg: SafetyConfig) -> float:

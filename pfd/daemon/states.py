@@ -23,6 +23,7 @@ class DaemonState(str, Enum):
     HOMING = "homing"
     WAITING_FOR_PERSON = "waiting_for_person"
     FOLLOWING = "following"
+    STALLED = "stalled"
     SEARCHING = "searching"
     LOST = "lost"
     SAFE_STOP = "safe_stop"
@@ -78,4 +79,6 @@ class StateMachine:
             return self._go(t, DaemonState.SEARCHING, "target out of sight: driving on along their path to look for them; only they are taken up again")
         if out.engagement == "lost":
             return self._go(t, DaemonState.LOST, "target not found: stopped, waiting for them to come back into view (or `pfd release`)")
+        if out.mode == "stalled":
+            return self._go(t, DaemonState.STALLED, "held up: the laser keeps the robot under 5 cm/s and no arc leads past the obstacle")
         return self._go(t, DaemonState.FOLLOWING)
