@@ -413,6 +413,22 @@ class PfdConfig(Section):
     telemetry: TelemetryConfig = TelemetryConfig()
     service: ServiceConfig = ServiceConfig()
 
+    @model_validator(mode="after")
+    def _stops_within_the_lasers_band(self) -> PfdConfig:
+        """The laser slows the robot from slow_distance to stop at stop_distance; at robot.max_v the base,
+        braking at robot.max_accel, must be able to stop within that band, or it reaches what it slows
+        for (a person who stops, a box round a corner) before it has stopped."""
+        robot, safety = self.robot, self.safety
+        band = safety.slow_distance - safety.stop_distance
+        need = robot.max_v**2 / (2.0 * robot.max_accel)
+        if need > band:
+            raise ValueError(
+                f"robot.max_v: at {robot.max_v:g} m/s the base needs {need:.2f} m to stop at robot.max_accel {robot.max_accel:g} m/s^2, "
+                f"more than the laser's slowing band ({safety.slow_distance:g} - {safety.stop_distance:g} = {band:.2f} m): "
+                "lower robot.max_v or widen safety.slow_distance"
+            )
+        return self
+
 
 def _dotted_key(loc: tuple[Any, ...]) -> str:
     """pydantic's error location as the file's key: ``obstacle[2].polygon``, ``follower.k0``."""
@@ -434,7 +450,10 @@ def validation_error(source: str, exc: ValidationError, error: type[ConfigError]
         reason = err["msg"]
         if not isinstance(err.get("input"), (dict, list)):
             reason += f" (got {err['input']!r})"
-    return error(source, _dotted_key(err["loc"]), reason)
+    key = _dotted_key(err["loc"])
+    if not key and kind == "value_error":  # a check across sections names its key first: "robot.max_v: ..."
+        key, _, reason = reason.removeprefix("Value error, ").partition(": ")
+    return error(source, key, reason)
 
 
 def parse_toml(path: Path) -> dict[str, Any]:

@@ -35,6 +35,9 @@ def test_example_file_is_valid_and_complete():
         ("[path]\nsmoothing_span = 2.5\n", "path.smoothing_span", "valid integer"),
         ("[nope]\n", "nope", "unknown key"),
         ("algorithm = \"teleport\"\n", "algorithm", "path-following"),
+        # Faster than the base can stop within the laser's slowing band (1.5^2 / 2 = 1.13 m > 0.7 m).
+        ("[robot]\nmax_v = 1.5\n", "robot.max_v", "needs 1.12 m to stop"),
+        ("[robot]\nmax_accel = 0.5\n", "robot.max_v", "more than the laser's slowing band"),
     ],
 )
 def test_bad_values_name_file_key_and_reason(tmp_path, text, key, reason):
@@ -60,3 +63,9 @@ def test_syntax_error_and_missing_file(tmp_path):
         load_config(f)
     with pytest.raises(ConfigError, match="file not found"):
         load_config(tmp_path / "absent.toml")
+
+
+def test_a_faster_robot_is_accepted_with_a_wider_slowing_band(tmp_path):
+    f = tmp_path / "fast.toml"
+    f.write_text("[robot]\nmax_v = 1.5\n[safety]\nslow_distance = 1.5\n")
+    assert load_config(f).robot.max_v == 1.5
