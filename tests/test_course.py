@@ -172,6 +172,10 @@ BAD_CASES = [
     ("sway too close to obstacle", ("start_after = 1.0\n", "start_after = 1.0\nwander = 0.1\nsway = 0.06\n"), "person.path", "0.51 m clearance"),
     # The bystander passes 0.95 m from the wall's face: a body (0.18 m) fits, 2 x 0.4 m of wander does not.
     ("bystander wander into a wall", ("speed = 0.8", "speed = 0.8\nwander = 0.4"), "bystander[0].path", "wall[0]"),
+    ("pause of no time", (PERSON, PERSON + "[[person.pause]]\nat = 1.0\nseconds = 0.0\n"), "person.pause[0].seconds", "greater than 0"),
+    ("pause before the path", (PERSON, PERSON + "[[person.pause]]\nat = -1.0\nseconds = 2.0\n"), "person.pause[0].at", "greater than or equal to 0"),
+    ("pace of zero", (PERSON, PERSON + "[[person.pace]]\nat = 1.0\nspeed = 0.0\n"), "person.pace[0].speed", "greater than 0"),
+    ("pause without a duration", (PERSON, PERSON + "[[person.pause]]\nat = 1.0\n"), "person.pause[0].seconds", "missing"),
 ]
 
 
@@ -433,3 +437,26 @@ def test_slalom_has_people_standing_still_and_a_group_clear_of_the_way() -> None
     # The person walks past the group: it is in front of the robot's camera near the end of the path.
     members = np.array([p.position for p in course.standing if p.member >= 0])
     assert members[:, 0].min() > course.person.path[-1, 0]
+
+
+def test_a_walker_stops_and_changes_pace_where_the_course_says() -> None:
+    """10 m at 1 m/s from t = 2 s, a 3 s stop at 4 m, 1.5 m/s from 7 m on."""
+    w = Walker(np.array([[0.0, 0.0], [10.0, 0.0]]), 1.0, start_after=2.0, pauses=((4.0, 3.0),), paces=((7.0, 1.5),))
+    assert w.distance_walked(1.0) == 0.0 and w.speed_at(1.0) == 0.0
+    assert w.distance_walked(4.0) == pytest.approx(2.0) and w.speed_at(4.0) == 1.0
+    assert w.distance_walked(6.5) == pytest.approx(4.0) and w.speed_at(6.5) == 0.0  # stopped: 6 s to 9 s
+    assert w.distance_walked(9.0) == pytest.approx(4.0)
+    assert w.distance_walked(11.0) == pytest.approx(6.0)
+    assert w.distance_walked(13.0) == pytest.approx(8.5) and w.speed_at(13.0) == 1.5  # 7 m at 12 s, then 1.5 m/s
+    assert w.end_time == pytest.approx(12.0 + 3.0 / 1.5)
+    assert w.distance_walked(30.0) == pytest.approx(10.0) and w.finished(14.01) and w.speed_at(20.0) == 0.0
+    t = np.linspace(0.0, 20.0, 2001)
+    s = np.array([w.distance_walked(x) for x in t])
+    assert np.all(np.diff(s) >= 0) and np.all(np.diff(s) <= 1.5 * (t[1] - t[0]) + 1e-12)  # continuous, never faster
+
+
+def test_a_course_file_gives_pauses_and_changes_of_pace(tmp_path: Path) -> None:
+    text = GOOD.replace("start_after = 1.0\n", "start_after = 1.0\n[[person.pause]]\nat = 2.0\nseconds = 4.0\n[[person.pace]]\nat = 3.0\nspeed = 1.2\n", 1)
+    person = load_course(str(write(tmp_path, text))).person
+    assert person.pauses == ((2.0, 4.0),) and person.paces == ((3.0, 1.2),)
+    assert person.end_time == pytest.approx(1.0 + 3.0 / 0.5 + 4.0 + (person.length - 3.0) / 1.2)

@@ -185,7 +185,11 @@ class Wall:
 
 @dataclass(frozen=True, eq=False)
 class Walker:
-    """Someone walking a polyline at constant speed, starting after ``start_after`` and then standing at its end.
+    """Someone walking a polyline, starting after ``start_after`` and then standing at its end.
+
+    They walk at ``speed``, changing pace where ``paces`` say ((metres walked, new speed), ...) and stopping
+    where ``pauses`` say ((metres walked, seconds), ...), as people do: for a word with someone, a door, a
+    look at their phone.
 
     ``wander`` and ``sway`` (m) describe how far off the marks they actually walk (see :class:`Gait`); the
     methods here give the marked path itself. ``height`` is their stature (m), ``arms_out`` holds their arms
@@ -201,7 +205,14 @@ class Walker:
     arms_out: bool = False
     dark_hair: bool = True
     dark_clothes: bool = False
+    paces: tuple[tuple[float, float], ...] = ()
+    pauses: tuple[tuple[float, float], ...] = ()
     _cum: FloatArray = field(init=False, repr=False)
+    # The walk as pieces of constant speed: each starts at time _ts[i], distance _ss[i], at speed _vs[i].
+    _ts: list[float] = field(init=False, repr=False)
+    _ss: list[float] = field(init=False, repr=False)
+    _vs: list[float] = field(init=False, repr=False)
+    _end_time: float = field(init=False, repr=False)
     # The same as Python floats, for the scalar lookups the simulation makes every physics step.
     _cum_list: list[float] = field(init=False, repr=False)
     _xs: list[float] = field(init=False, repr=False)
@@ -225,6 +236,34 @@ class Walker:
         object.__setattr__(self, "_cum_list", self._cum.tolist())
         object.__setattr__(self, "_xs", self.path[:, 0].tolist())
         object.__setattr__(self, "_ys", self.path[:, 1].tolist())
+        self._schedule()
+
+    def _schedule(self) -> None:
+        """The time-distance pieces of the walk, from the paces and pauses along the path."""
+        for at, speed in self.paces:
+            if not (0.0 <= at and speed > 0):
+                raise ValueError(f"a change of pace needs a distance >= 0 and a speed > 0, got ({at}, {speed})")
+        for at, seconds in self.pauses:
+            if not (0.0 <= at and seconds > 0):
+                raise ValueError(f"a pause needs a distance >= 0 and a duration > 0, got ({at}, {seconds})")
+        length = self.length
+        events = sorted([(min(at, length), 1, v) for at, v in self.paces] + [(min(at, length), 0, d) for at, d in self.pauses])
+        t, s, v = self.start_after, 0.0, self.speed
+        pieces = [(t, s, v)]
+        for at, kind, value in events:  # pauses before changes of pace at the same spot
+            t += (at - s) / v
+            s = at
+            if kind == 0:
+                pieces.append((t, s, 0.0))
+                t += value
+            else:
+                v = value
+            pieces.append((t, s, v))
+        ts, ss, vs = (list(column) for column in zip(*pieces))
+        object.__setattr__(self, "_ts", ts)
+        object.__setattr__(self, "_ss", ss)
+        object.__setattr__(self, "_vs", vs)
+        object.__setattr__(self, "_end_time", t + (length - s) / v)
 
     @property
     def length(self) -> float:
@@ -234,11 +273,20 @@ class Walker:
     @property
     def end_time(self) -> float:
         """Time at which the walker reaches the end of the path (s)."""
-        return self.start_after + self.length / self.speed
+        return self._end_time
 
     def distance_walked(self, t: float) -> float:
         """Arc length along the path reached at time ``t``."""
-        return min(max((t - self.start_after) * self.speed, 0.0), self._cum_list[-1])
+        if t <= self.start_after:
+            return 0.0
+        i = bisect_right(self._ts, t) - 1
+        return min(self._ss[i] + self._vs[i] * (t - self._ts[i]), self._cum_list[-1])
+
+    def speed_at(self, t: float) -> float:
+        """How fast the walker walks at time ``t`` (0 before the start, while paused and once finished)."""
+        if t < self.start_after or t >= self._end_time:
+            return 0.0
+        return self._vs[bisect_right(self._ts, t) - 1]
 
     def _segment(self, s: float) -> int:
         return min(bisect_right(self._cum_list, s) - 1, len(self._cum_list) - 2)
@@ -493,6 +541,16 @@ class _PersonModel(_Strict):
     dark_clothes: bool = False
 
 
+class _PaceModel(_Strict):
+    at: float = Field(ge=0, le=10_000)  # metres walked along the path
+    speed: float = Field(gt=0, le=5)
+
+
+class _PauseModel(_Strict):
+    at: float = Field(ge=0, le=10_000)  # metres walked along the path
+    seconds: float = Field(gt=0, le=600)
+
+
 class _WalkerModel(_PersonModel):
     path: list[_Point]
     speed: float = Field(gt=0, le=5)
@@ -500,6 +558,8 @@ class _WalkerModel(_PersonModel):
     wander: float = Field(0.0, ge=0, le=MAX_WANDER)
     sway: float = Field(0.0, ge=0, le=MAX_WANDER)
     arms_out: bool = False
+    pace: list[_PaceModel] = []
+    pause: list[_PauseModel] = []
 
 
 class _StandingModel(_PersonModel):
@@ -622,7 +682,10 @@ def _check_standing(source: str, course: Course, robot_width: float, parts: list
 
 
 def _walker(m: _WalkerModel, height: float) -> Walker:
-    return Walker(np.array(m.path), m.speed, m.start_after, m.wander, m.sway, height, m.arms_out, m.dark_hair, m.dark_clothes)
+    return Walker(
+        np.array(m.path), m.speed, m.start_after, m.wander, m.sway, height, m.arms_out, m.dark_hair, m.dark_clothes,
+        tuple((p.at, p.speed) for p in m.pace), tuple((p.at, p.seconds) for p in m.pause),
+    )
 
 
 def _standing(source: str, m: _CourseModel, seed: int) -> tuple[Standing, ...]:
