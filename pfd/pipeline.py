@@ -28,7 +28,7 @@ from pfd.control.detour import Detour, choose_detour
 from pfd.control.pan import PanController
 from pfd.control.path_follower import FollowerCommand, PathFollower
 from pfd.control.path_generation import PathGenerator
-from pfd.control.safety import SafetyResult, apply, blind_reason, scan_points_fm, speed_scale
+from pfd.control.safety import SafetyResult, apply, blind_reason, scale_for_points, scan_points_fm, speed_scale
 from pfd.drivers.interfaces import BaseStatus, DepthFrame, LaserScan, Odometry, PanState
 from pfd.geometry import FloatArray, Pose2D, bearing, kinect_to_world, world_to_kinect
 from pfd.perception.depth_points import valid_share
@@ -91,6 +91,9 @@ SEARCH_MIN_SPEED = 0.1
 
 DETOUR_PATH_M = 3.0
 """A detour is scored against this much of the path ahead (m)."""
+
+TARGET_CLEARANCE = 0.6
+"""Laser points this close to the target's estimate (m) are the target (legs, a bag) when deciding on a detour."""
 
 DETOUR_HOLD_S = 1.0
 """Once under way, a detour is taken up again at once for this long (s), not after detour_after_s."""
@@ -248,7 +251,9 @@ class FollowPipeline:
         people = [(*p.centre, *((math.nan, math.nan) if p.partial else (p.height, p.shoulder_width))) for p in found.people]
         if found.near is not None:
             people.append((*found.near, math.nan, math.nan))
-            self._carried = True
+            # A body running off the top of the image is someone too close for their head: as good as a
+            # full detection, carried as long as they stand there; anything lower only for carry_s.
+            self._carried = not found.near_reaches_top
         return np.array(people, dtype=float).reshape(-1, 4)
 
     def _update_tracker(self, t: float, people_f0: FloatArray, pose: Pose2D, pan_angle: float, body: FloatArray | None = None) -> None:
@@ -411,7 +416,7 @@ class FollowPipeline:
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
         mode, scale = cmd.mode, safety.scale
-        detour = self._detour(inp, inp.odometry.pose, cmd, safety)
+        detour = self._detour(inp, inp.odometry.pose, cmd, safety, person)
         if detour is not None:
             v, omega = apply(detour.v, detour.omega, detour.scale)
             mode, scale = "detour", detour.scale
@@ -422,11 +427,18 @@ class FollowPipeline:
             estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
         )  # fmt: skip
 
-    def _detour(self, inp: TickInputs, pose: Pose2D, cmd: FollowerCommand, safety: SafetyResult) -> Detour | None:
+    def _detour(self, inp: TickInputs, pose: Pose2D, cmd: FollowerCommand, safety: SafetyResult, person: FloatArray | None) -> Detour | None:
         """An arc past what slows the follower's command below ``safety.detour_below`` for
-        ``detour_after_s`` (at once while a detour is under way), or None (see :mod:`pfd.control.detour`)."""
+        ``detour_after_s`` (at once while a detour is under way), or None (see :mod:`pfd.control.detour`).
+        The target is never detoured round: what slows the robot near them is them, or beside them."""
         cfg = self.cfg.safety
         slowed = cmd.mode == "follow" and cmd.v > 0.0 and safety.scale < cfg.detour_below
+        assert inp.scan is not None
+        points = scan_points_fm(inp.scan, self._laser_pose) if slowed else np.zeros((0, 2))
+        if slowed and person is not None:
+            target = pose.inverse_apply(person)
+            others = points[np.hypot(*(points - target).T) > TARGET_CLEARANCE]
+            slowed = scale_for_points(others, self.cfg.robot, cfg, cmd.v, cmd.omega) < cfg.detour_below
         if not slowed:
             self._slowed_since = None
             return None
@@ -434,8 +446,6 @@ class FollowPipeline:
             self._slowed_since = inp.t
         if inp.t - self._slowed_since < cfg.detour_after_s and inp.t >= self._detour_until:
             return None
-        assert inp.scan is not None
-        points = scan_points_fm(inp.scan, self._laser_pose)
         ahead = pose.inverse_apply(self.follower.path_ahead(DETOUR_PATH_M))
         found = choose_detour(points, ahead, cmd.v, self.cfg.robot, cfg)
         if found is not None:

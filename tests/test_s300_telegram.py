@@ -240,8 +240,15 @@ def test_one_percent_corruption_loses_only_touched_telegrams(seed: int) -> None:
         pos += len(telegram)
     stream, hit = _corrupt(b"".join(parts), 0.01, rng)
     touched = {k for k, (a, b) in enumerate(spans) if any(a <= i < b for i in hit)}
+    # CRC-16 lets one corruption in 65536 through: a telegram whose damage left its header alone and its CRC
+    # matching is a valid telegram to any reader (over a run of this test, some 2 % of the time).
+    undetectable = {
+        k for k in touched
+        if not any(spans[k][0] <= i < spans[k][0] + 24 for i in hit)  # the 24 header bytes
+        and ref_crc(stream[spans[k][0] + 4 : spans[k][1] - 2]) == int.from_bytes(stream[spans[k][1] - 2 : spans[k][1]], "little")
+    }
     out, p = parse(*(stream[i : i + 64] for i in range(0, len(stream), 64)))
-    expected = [1000 + k for k in range(150) if k not in touched]
+    expected = [1000 + k for k in range(150) if k not in touched or k in undetectable]
     assert [t.scan_number for t in out] == expected
     assert len(expected) > 50  # the test means something
     assert p.counters.telegrams == len(expected)

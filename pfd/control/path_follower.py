@@ -266,7 +266,7 @@ class PathFollower:
             return FollowerCommand(0.0, 0.0, "hold", proj.d, theta_e, remaining, gap)
         u1 = min(v_max, self._approach(remaining, dt, walking or 0.0))  # the buffer grows as the person walks
         u1 = min(u1, self._turn_limit(proj.s, u1))
-        u2 = morin_samson(u1, proj.d, theta_e, cfg.k0, cfg.l1, cfg.l2)
+        u2 = morin_samson(u1, proj.d, theta_e, self._lateral_gain(u1), cfg.l1, cfg.l2)
         v, omega = clamp_twist(u1, u2, self._robot.max_v, self._robot.max_omega)
         return FollowerCommand(v, omega, "follow", proj.d, theta_e, remaining, gap)
 
@@ -293,6 +293,13 @@ class PathFollower:
         v = min(v_max, self._approach(to_go, dt)) if self._driving else 0.0
         v, omega = clamp_twist(v, omega, self._robot.max_v, self._robot.max_omega)
         return FollowerCommand(v, omega, "recovery", d, theta_e, remaining)
+
+    def _lateral_gain(self, u1: float) -> float:
+        """k0, lowered above the nominal speed u1 so that the lateral error still decays at k0 l1 u1 (its
+        rate at u1) per second, not faster: at walking pace the full gain asks for turn rates and turn
+        accelerations beyond the base's, and the robot weaves."""
+        cfg = self._cfg
+        return cfg.k0 * min(1.0, cfg.u1 / u1) if u1 > 0 else cfg.k0
 
     def _pursuit(self, gap: float, walking: float | None, dt: float | None) -> float:
         """The gap controller: the person's speed (``walking``, None: unknown) plus gap_gain per metre

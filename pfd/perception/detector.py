@@ -171,6 +171,7 @@ class Detections:
     floor: Floor
     rejected: list[Rejection] = field(default_factory=list)
     near: tuple[float, float] | None = None
+    near_reaches_top: bool = False  # the body at ``near`` runs off the top of the image: someone standing too close for their head
 
 
 def detect(
@@ -185,7 +186,9 @@ def detect(
     ``near`` is where a tracked target is expected (Fk, the body's axis). When no person is found within
     NEAR_RADIUS of it, the points standing there (a body of BODY_MIN_HEIGHT or more, within NEAR_RADIUS)
     are reported as :attr:`Detections.near`, the axis behind their middle: a person bending, sitting or
-    too close for the head to be in view is not a person to the full-body tests, but is still there.
+    too close for the head to be in view is not a person to the full-body tests, but is still there
+    (:attr:`Detections.near_reaches_top`: the body runs off the top of the image, as a person standing
+    too close does and a crouching one does not).
 
     ``floor_hint`` is the floor fitted to the previous frame of the same camera: the fit starts from it
     instead of searching (see :func:`pfd.perception.floor.fit_floor`).
@@ -196,14 +199,17 @@ def detect(
     floor = fit_floor(points.xyz(spread(len(points.z), REFINE_SIZE)), prior, cfg, floor_hint) if cfg.floor_fit else prior
     rejected: list[Rejection] = []
     people = _people(points, floor, cfg, np.shape(frame.depth_m), rejected)
-    body = None
+    body, reaches_top = None, False
     if near is not None and all(math.dist(p.centre, near) > NEAR_RADIUS for p in people):
-        body = _body_near(points, floor, near, cfg)
-    return Detections(people, floor, rejected, body)
+        found = _body_near(points, floor, near, cfg)
+        if found is not None:
+            body, reaches_top = found
+    return Detections(people, floor, rejected, body, reaches_top)
 
 
-def _body_near(points: Cloud, floor: Floor, near: tuple[float, float], cfg: DetectorConfig) -> tuple[float, float] | None:
-    """The axis of the body standing within NEAR_RADIUS of ``near`` (Fk), or None when too little is there."""
+def _body_near(points: Cloud, floor: Floor, near: tuple[float, float], cfg: DetectorConfig) -> tuple[tuple[float, float], bool] | None:
+    """The axis of the body standing within NEAR_RADIUS of ``near`` (Fk) and whether it runs off the top of
+    the image, or None when too little is there."""
     height = points.height(floor)
     forward, left = points.on_floor(floor)
     # Where the near surface of a body standing there would be: NEAR_RADIUS around the expected axis.
@@ -216,7 +222,8 @@ def _body_near(points: Cloud, floor: Floor, near: tuple[float, float], cfg: Dete
     x, y = order_statistic(forward[there], 0.5), order_statistic(left[there], 0.5)
     r = math.hypot(x, y)
     k = (r + BODY_HALF_DEPTH) / r if r > 0 else 1.0
-    return x * k, y * k
+    reaches_top = bool(points.pixels[there].min() < points.shape[1])  # a point on the image's first row
+    return (x * k, y * k), reaches_top
 
 
 def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, tilt: float = 0.0) -> list[PersonDetection]:
