@@ -17,6 +17,7 @@ moved more than 50 cm from where the current path was planned to.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
@@ -86,6 +87,11 @@ class TickOutputs:
 
 FLOOR_SEARCH_EVERY_S = 1.0
 
+WALKED_WINDOW_S = 0.5
+SIGHTINGS = 64
+"""The target's speed is capped by how far they were seen to walk over the last WALKED_WINDOW_S (s) of
+the (at most SIGHTINGS) sightings kept."""
+
 SEARCH_MIN_SPEED = 0.1
 """A target last seen slower than this (m/s) was standing: they are looked for where they stood."""
 
@@ -143,6 +149,7 @@ class FollowPipeline:
         self._last_tracker_update = float("-inf")
         self._track: TrackState | None = None
         self._last_seen: tuple[float, FloatArray, FloatArray] | None = None  # (t, position, velocity) last measured
+        self._sightings: deque[tuple[float, FloatArray]] = deque(maxlen=SIGHTINGS)  # measured target positions since the last loss
         self._slowed_since: float | None = None  # since when the laser slows the follower's command (detour)
         self._detour_until = -math.inf
         self._creeping_since: float | None = None  # since when the robot creeps while following (stall)
@@ -283,6 +290,9 @@ class FollowPipeline:
         self.engagement.track(t, self._track.lost)
         if self._track.measured and self._track.position is not None:
             self._last_seen = (t, self._track.position.copy(), self._track.velocity.copy())
+            self._sightings.append((t, self._track.position.copy()))
+        elif self._track.lost:
+            self._sightings.clear()
         self._last_tracker_update = t
 
     def release(self) -> None:
@@ -291,6 +301,7 @@ class FollowPipeline:
         self.tracker.release()
         self._track = None
         self._last_seen = None
+        self._sightings.clear()
         self.path.reset()
         self.follower.replace(np.zeros((0, 2)))
 
@@ -317,12 +328,28 @@ class FollowPipeline:
         if track is None or track.position is None:
             return None
         if not track.lost:
-            return float(np.hypot(*track.velocity))
+            # Not faster than they were seen to walk over the last WALKED_WINDOW_S: the filter's velocity
+            # lags a person who stops, and after a loss it is a guess (unknown until seen walking: 0).
+            walked = self._walked_speed()
+            return 0.0 if walked is None else min(float(np.hypot(*track.velocity)), walked)
         if self._last_seen is None or self.engagement.state != "searching":
             return 0.0
         t0, _, v = self._last_seen
         speed = float(np.hypot(*v))
         return speed if speed * (t - t0) < self.cfg.tracking.search_distance_m else 0.0
+
+    def _walked_speed(self) -> float | None:
+        """How fast the target moved between its sightings over the last WALKED_WINDOW_S (m/s), None until
+        such a stretch has been seen since the track was last lost."""
+        if len(self._sightings) < 2:
+            return None
+        t1, p1 = self._sightings[-1]
+        for t0, p0 in self._sightings:
+            if t1 - t0 <= WALKED_WINDOW_S:
+                break
+        if t1 - t0 < 0.5 * WALKED_WINDOW_S:
+            return None
+        return float(np.hypot(*(p1 - p0))) / (t1 - t0)
 
     def _search_point(self, t: float) -> FloatArray | None:
         """Where a lost target is looked for at ``t``: from where they were last seen, on along their
@@ -412,7 +439,7 @@ class FollowPipeline:
                 inp.t, 0.0, 0.0, pan_rate, "lost", "", self._track, n_det, new, 1.0, None, processed, None, person, pose,
                 estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
             )  # fmt: skip
-        cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person), self._person_speed(inp.t))
+        cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person), self._person_speed(inp.t), person)
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
         mode, scale = cmd.mode, safety.scale

@@ -335,3 +335,26 @@ def test_a_speed_limit_at_which_equation_1_would_be_unstable_is_refused() -> Non
     with pytest.raises(ConfigError, match="robot.max_v"):
         PathFollower(CFG, RobotConfig(max_v=5.0), rate_hz=30.0)
     PathFollower(CFG, RobotConfig(max_v=1.5), rate_hz=30.0)
+
+
+def test_a_winding_buffer_does_not_take_the_robot_closer_than_the_follow_distance() -> None:
+    """The buffer runs 3 m ahead, loops back and ends 1.5 m in front of the robot, where the person stands:
+    along the buffer the gap is over 5 m, but the robot stops 1 m from the person, not on the buffer's length."""
+    out = line(0.0, 3.0)
+    back = np.column_stack([np.linspace(3.0, 1.6, 71), np.linspace(0.0, 0.5, 71)])[1:]
+    f = PathFollower(CFG, ROBOT)
+    f.extend(np.vstack([out, back]))
+    person = np.array([1.65, 0.5])
+    commands, poses = run(f, Pose2D(0.0, 0.0, 0.0), seconds=10.0, dt=1.0 / 30.0, beyond_end=lambda _: float(np.hypot(*(person - f.path[-1]))))
+    # (run() passes no position: here the same walk with it)
+    f = PathFollower(CFG, ROBOT)
+    f.extend(np.vstack([out, back]))
+    pose, dt = Pose2D(0.0, 0.0, 0.0), 1.0 / 30.0
+    nearest = np.inf
+    for k in range(300):
+        cmd = f.step(k * dt, pose, float(np.hypot(*(person - f.path[-1]))), 0.0, person)
+        pose = move(pose, cmd.v, cmd.omega, dt)
+        nearest = min(nearest, float(np.hypot(*(person - pose.position))))
+    assert nearest >= CFG.follow_distance - 0.01
+    assert cmd.mode == "hold" and cmd.gap == pytest.approx(CFG.follow_distance, abs=0.02)
+    assert min(float(np.hypot(*(person - p.position))) for p in poses) < CFG.follow_distance - 0.2  # without it: too close

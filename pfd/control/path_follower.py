@@ -222,7 +222,9 @@ class PathFollower:
 
     # --- Control ----------------------------------------------------------------------------
 
-    def step(self, t: float, pose: Pose2D, beyond_end: float | None, person_speed: float | None = None) -> FollowerCommand:
+    def step(
+        self, t: float, pose: Pose2D, beyond_end: float | None, person_speed: float | None = None, person_at: ArrayLike | None = None
+    ) -> FollowerCommand:
         """The twist for the robot at ``pose`` (F0) at time ``t``.
 
         ``beyond_end`` is the distance from the buffer's end to the person's estimate (the path is built a
@@ -230,7 +232,9 @@ class PathFollower:
         cruises at u1 and only the end of the buffer and its turns limit the speed. The gap is the path
         distance from Pm to the person: the buffer left ahead of P, plus l1 (P is l1 ahead of Pm), plus
         ``beyond_end``; ``person_speed`` (m/s, None: unknown, taken as u1) sets the speed and the cruise gap
-        (see the module's docstring).
+        (see the module's docstring). With the person's position ``person_at`` (F0) the gap is never taken
+        as more than the straight distance from Pm to them: a buffer that winds (a bridge after a loss, a
+        detour) is longer than the way to the person, and the robot must still stop short of them.
         """
         dt = t - self._last_t if self._last_t is not None and t > self._last_t else None
         self._last_t = t
@@ -244,6 +248,8 @@ class PathFollower:
         remaining = max(0.0, self.length - proj.s)
         v_max = cfg.u1
         gap = None if beyond_end is None else remaining + cfg.l1 + beyond_end
+        if gap is not None and person_at is not None:
+            gap = min(gap, float(np.hypot(*(np.asarray(person_at, dtype=float) - pose.position))))
         walking = max(0.0, person_speed) if gap is not None and person_speed is not None and math.isfinite(person_speed) else None
         if gap is not None:
             # Hysteresis: once at the follow distance, wait for the person to walk on rather than creep
