@@ -30,7 +30,7 @@ from pfd.control.pan import PanController
 from pfd.control.path_follower import FollowerCommand, PathFollower
 from pfd.control.path_generation import PathGenerator
 from pfd.control.safety import SafetyResult, apply, blind_reason, scale_for_points, scan_points_fm, speed_scale
-from pfd.drivers.interfaces import BaseStatus, DepthFrame, LaserScan, Odometry, PanState
+from pfd.drivers.interfaces import BaseLimits, BaseStatus, DepthFrame, LaserScan, Odometry, PanState
 from pfd.geometry import FloatArray, Pose2D, bearing, kinect_to_world, world_to_kinect
 from pfd.perception.depth_points import valid_share
 from pfd.perception.detector import detect
@@ -294,6 +294,25 @@ class FollowPipeline:
         elif self._track.lost:
             self._sightings.clear()
         self._last_tracker_update = t
+
+    def adopt_base_limits(self, limits: BaseLimits) -> str:
+        """Plan within the base's own limits where they are stricter than the configuration's (read from the
+        base at start-up, before anyone is followed), and no faster than the base can stop from within the
+        laser's slowing band at its own braking (the configuration is checked for that, the base's figures
+        only here). Returns why the top speed was lowered below robot.max_v, or an empty string."""
+        r, safety = self.cfg.robot, self.cfg.safety
+        accel = min(r.max_accel, limits.max_accel)
+        stoppable = math.sqrt(2.0 * accel * (safety.slow_distance - safety.stop_distance))
+        max_v = min(r.max_v, limits.max_v, stoppable)
+        robot = r.model_copy(update={"max_v": max_v, "max_omega": min(r.max_omega, limits.max_omega), "max_accel": accel})
+        self.follower = PathFollower(self.cfg.follower, robot, self.cfg.loop.rate_hz)
+        if max_v >= r.max_v:
+            return ""
+        why = f"the base goes at most {limits.max_v:g} m/s" if limits.max_v <= stoppable else (
+            f"the base brakes at {accel:g} m/s^2, so from faster than {stoppable:.2f} m/s it could not stop within the laser's "
+            f"slowing band ({safety.slow_distance:g} - {safety.stop_distance:g} m)"
+        )
+        return f"top speed {max_v:.2f} m/s, below robot.max_v {r.max_v:g}: {why}"
 
     def release(self) -> None:
         """Stop following: the target, its path and its signature are dropped; the robot stops where it is."""

@@ -257,3 +257,20 @@ def test_recovery_mode_slows_by_the_laser_like_every_mode(cfg):
     ranges[np.abs(BEAMS - math.atan2(0.3, -0.2)) < np.radians(3)] = math.hypot(0.3, -0.2)  # a post at (0, 0.3) in Fm
     blocked = run(ranges)
     assert all(o.mode == "recovery" and o.safety_scale == 0.0 and o.omega == 0.0 for o in blocked)
+
+
+def test_the_bases_own_limits_cap_the_followers_top_speed() -> None:
+    """A base that reports stricter limits than the configuration's is planned for within them, and no
+    faster than it can stop from within the laser's slowing band at its own braking."""
+    from pfd.config import PfdConfig
+    from pfd.drivers.interfaces import BaseLimits
+    from pfd.pipeline import FollowPipeline
+
+    pipeline = FollowPipeline(PfdConfig())
+    assert pipeline.adopt_base_limits(BaseLimits(max_v=1.0, max_omega=2.0, max_accel=1.0, max_alpha=4.0)) == ""
+    assert pipeline.follower._robot.max_v == 1.0
+    why = pipeline.adopt_base_limits(BaseLimits(max_v=1.0, max_omega=1.5, max_accel=0.5, max_alpha=4.0))
+    assert pipeline.follower._robot.max_v == pytest.approx((2 * 0.5 * 0.7) ** 0.5)  # 0.84 m/s stops within 0.7 m
+    assert "brakes at 0.5 m/s^2" in why and pipeline.follower._robot.max_omega == 1.5
+    why = pipeline.adopt_base_limits(BaseLimits(max_v=0.6, max_omega=2.0, max_accel=1.0, max_alpha=4.0))
+    assert pipeline.follower._robot.max_v == 0.6 and "at most 0.6 m/s" in why

@@ -219,6 +219,9 @@ async def run_service(
 
         await asyncio.gather(*(start_one(d) for d in devices.all()))
         if not stop.is_set():
+            capped = pipeline.adopt_base_limits(devices.base.limits())
+            if capped:
+                log.warning("base speed capped", reason=capped)
             pan = devices.pan.state()
             if pan is None or not pan.homed:
                 devices.pan.home()
