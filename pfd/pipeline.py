@@ -95,6 +95,12 @@ the (at most SIGHTINGS) sightings kept."""
 SEARCH_MIN_SPEED = 0.1
 """A target last seen slower than this (m/s) was standing: they are looked for where they stood."""
 
+SEARCH_CLEARANCE = 0.35
+SEARCH_STEP = 0.05
+WALL_EXTENT = 0.6
+"""The search goes on along the target's heading only while no wall (returns spread over WALL_EXTENT m or
+more) is within SEARCH_CLEARANCE (m) of the way, checked every SEARCH_STEP (m)."""
+
 DETOUR_PATH_M = 3.0
 """A detour is scored against this much of the path ahead (m)."""
 
@@ -150,6 +156,7 @@ class FollowPipeline:
         self._track: TrackState | None = None
         self._last_seen: tuple[float, FloatArray, FloatArray] | None = None  # (t, position, velocity) last measured
         self._sightings: deque[tuple[float, FloatArray]] = deque(maxlen=SIGHTINGS)  # measured target positions since the last loss
+        self._search_free = math.inf  # how far the search may go on past the last sighting (no wall in the way)
         self._slowed_since: float | None = None  # since when the laser slows the follower's command (detour)
         self._detour_until = -math.inf
         self._creeping_since: float | None = None  # since when the robot creeps while following (stall)
@@ -379,8 +386,30 @@ class FollowPipeline:
         speed = float(np.hypot(*v))
         if speed < SEARCH_MIN_SPEED:  # they were standing: look where they stood
             return p.copy()
-        ahead = min(speed * max(0.0, t - t0), self.cfg.tracking.search_distance_m)
+        ahead = min(speed * max(0.0, t - t0), self.cfg.tracking.search_distance_m, self._search_free)
         return p + v / speed * ahead
+
+    def _clear_ahead(self, inp: TickInputs) -> float:
+        """How far on from the last sighting, along the target's heading, no wall is within SEARCH_CLEARANCE
+        (m, at most search_distance_m): nobody walks on into a wall. A wall is what the laser sees spread
+        over WALL_EXTENT or more; legs (the target's own, walking on along that line) are not."""
+        reach = self.cfg.tracking.search_distance_m
+        if self._last_seen is None or inp.scan is None or inp.odometry is None:
+            return reach
+        _, p, v = self._last_seen
+        speed = float(np.hypot(*v))
+        points = inp.odometry.pose.apply(scan_points_fm(inp.scan, self._laser_pose)) if speed >= SEARCH_MIN_SPEED else np.zeros((0, 2))
+        if not len(points):
+            return reach
+        steps = np.arange(0.0, reach + 1e-9, SEARCH_STEP)
+        ray = p + np.outer(steps, v / speed)
+        dist = np.hypot(ray[:, None, 0] - points[None, :, 0], ray[:, None, 1] - points[None, :, 1])  # (steps, points)
+        for k in np.flatnonzero(dist.min(axis=1) < SEARCH_CLEARANCE).tolist():
+            hit = points[int(np.argmin(dist[k]))]
+            around = points[np.hypot(*(points - hit).T) <= WALL_EXTENT]
+            if float(np.hypot(*(around.max(axis=0) - around.min(axis=0)))) >= WALL_EXTENT:
+                return float(max(steps[k] - SEARCH_STEP, 0.0))
+        return reach
 
     def _beyond_end(self, person: FloatArray | None) -> float | None:
         """Straight distance from the end of the follower's buffer to the person (None if either is unknown)."""
@@ -433,7 +462,11 @@ class FollowPipeline:
         # Lost, the camera looks where the target is searched for (on along their heading), as the robot drives.
         person = self.tracker.predict(inp.t) if self._track is not None else None
         if self._track is not None and self._track.lost and self.engagement.state != "idle":
+            if self.engagement.state == "searching":
+                self._search_free = min(self._search_free, self._clear_ahead(inp))
             person = self._search_point(inp.t)
+        else:
+            self._search_free = math.inf
 
         pan_rate = 0.0
         if inp.pan is not None and inp.odometry is not None:
