@@ -480,17 +480,20 @@ class FollowPipeline:
         reason = self.stop_reason(inp)
         pose = inp.odometry.pose if inp.odometry is not None else None
         if reason:
-            return TickOutputs(
-                inp.t, 0.0, 0.0, pan_rate, "stopped", reason, self._track, n_det, new, 0.0, None, processed, None, person, pose,
-                estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
-            )  # fmt: skip
+            v, omega, mode, scale, cmd = 0.0, 0.0, "stopped", 0.0, None
+        elif self.engagement.state == "lost":  # searched for search_s in vain: wait for them where we are
+            v, omega, mode, scale, cmd = 0.0, 0.0, "lost", 1.0, None
+        else:
+            v, omega, mode, scale, cmd = self._drive(inp, person)
+        return TickOutputs(
+            inp.t, v, omega, pan_rate, mode, reason, self._track, n_det, new, scale, None if cmd is None else cmd.gap, processed, cmd,
+            person, pose, estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
+        )  # fmt: skip
 
+    def _drive(self, inp: TickInputs, person: FloatArray | None) -> tuple[float, float, str, float, FollowerCommand]:
+        """The follower's twist scaled by the laser, or a detour past what would leave it creeping:
+        (v, omega, mode, safety scale, the follower's command)."""
         assert inp.odometry is not None and inp.scan is not None  # guaranteed by stop_reason
-        if self.engagement.state == "lost":  # searched for search_s in vain: wait for them where we are
-            return TickOutputs(
-                inp.t, 0.0, 0.0, pan_rate, "lost", "", self._track, n_det, new, 1.0, None, processed, None, person, pose,
-                estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
-            )  # fmt: skip
         cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person), self._person_speed(inp.t), person)
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
@@ -501,10 +504,7 @@ class FollowPipeline:
             mode, scale = "detour", detour.scale
         if self._stalled(inp.t, mode, v):
             mode = "stalled"
-        return TickOutputs(
-            inp.t, v, omega, pan_rate, mode, "", self._track, n_det, new, scale, cmd.gap, processed, cmd, person, pose,
-            estimate, self._replanned, self._detections, untrusted, self.engagement.state, self._bodies,
-        )  # fmt: skip
+        return v, omega, mode, scale, cmd
 
     def _detour(self, inp: TickInputs, pose: Pose2D, cmd: FollowerCommand, safety: SafetyResult, person: FloatArray | None) -> Detour | None:
         """An arc past what slows the follower's command below ``safety.detour_below`` for
