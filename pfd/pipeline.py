@@ -157,6 +157,7 @@ class FollowPipeline:
         self._last_seen: tuple[float, FloatArray, FloatArray] | None = None  # (t, position, velocity) last measured
         self._sightings: deque[tuple[float, FloatArray]] = deque(maxlen=SIGHTINGS)  # measured target positions since the last loss
         self._search_free = math.inf  # how far the search may go on past the last sighting (no wall in the way)
+        self._guessed_from: float | None = None  # the follower's path length where a search's guessed points begin
         self._slowed_since: float | None = None  # since when the laser slows the follower's command (detour)
         self._detour_until = -math.inf
         self._creeping_since: float | None = None  # since when the robot creeps while following (stall)
@@ -234,10 +235,24 @@ class FollowPipeline:
                     self._replanned = True
                     new = plan.path
             else:
+                self._forget_guesses()
+                if not self._track.measured and self._guessed_from is None:
+                    self._guessed_from = self.follower.length
                 new = self.path.add(frame.t, target)
                 if len(new):
                     self.follower.extend(new)
         return len(fk), new
+
+    def _forget_guesses(self) -> None:
+        """Found again after a search, the target was not where the search guessed: the path the search
+        laid past the last sighting, where the robot has not yet driven, goes, and a new path starts from
+        where they are (a bridge from the robot's place on the path), not round the guess. A guess along
+        the heading of someone rounding a corner runs into the corner's outer wall."""
+        if self._guessed_from is None or not self._track.measured:
+            return
+        self.follower.truncate(self._guessed_from)
+        self.path.reset()
+        self._guessed_from = None
 
     def _expected_fk(self, t: float, pan_angle: float, pose: Pose2D) -> tuple[float, float] | None:
         """Where the tracked target should be in the frame taken at t (Fk), while it may still be carried."""

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from depth_scene import CAMERA_HEIGHT, noisy, person, render
+from depth_scene import CAMERA_HEIGHT, Box, noisy, person, render
 
 from pfd.config import PfdConfig, with_overrides
 from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry, PanState
@@ -104,3 +104,23 @@ def test_the_body_near_a_target_is_only_reported_when_no_person_is_there() -> No
     assert len(standing.people) == 1 and standing.near is None
     nothing = detect(frame, prior, PfdConfig().detector, near=(1.5, -1.0))
     assert nothing.near is None
+
+
+@pytest.mark.parametrize("slant", [False, True])
+def test_a_wall_where_the_target_is_expected_is_not_a_body(slant: bool) -> None:
+    """A wall reaches the top of the image as a tall person close by does. Taken for the target, it would
+    carry a track along itself while the person walks off round a corner: it is not a body, whether seen
+    face on or at a slant, and also where the person, nearer, hides part of it; a person standing
+    before it is."""
+    prior = Floor.from_mount(CAMERA_HEIGHT, 0.0)
+    cfg = PfdConfig().detector
+    wall = Box(1.0, 6.0, 0.9, 1.0, 0.0, 2.6) if slant else Box(3.0, 3.1, -3.0, 3.0, 0.0, 2.6)
+    near = (2.6, 0.75) if slant else (3.0, 0.2)
+    bare = detect(noisy(render([wall]), seed=5), prior, cfg, near=near)
+    assert bare.people == [] and bare.near is None
+    # The person nearer, bent (too low for a full detection): their body beside the expected place hides the wall on one side.
+    hidden = detect(noisy(render([wall, *person(near[0] - 0.7, near[1] - 0.45, 1.0)]), seed=6), prior, cfg, near=near)
+    assert hidden.near is None
+    there = (near[0] - 0.6, near[1] - 0.45 if slant else near[1])
+    before = detect(noisy(render([wall, *person(*there, 1.0)]), seed=7), prior, cfg, near=there)
+    assert before.near is not None and math.dist(before.near, there) < 0.15

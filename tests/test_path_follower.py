@@ -237,6 +237,23 @@ def test_replace_restarts_progress() -> None:
     assert f.remaining_length(Pose2D(2.0, -0.15, math.pi / 2)) == pytest.approx(3.0)
 
 
+def test_truncate_drops_the_buffer_beyond_an_arc_length_but_never_behind_progress() -> None:
+    f = PathFollower(CFG, ROBOT)
+    f.extend(line(0.0, 3.0))
+    f.truncate(1.234)
+    assert f.length == pytest.approx(1.234)
+    assert f.end_point == pytest.approx([1.234, 0.0])
+    f.extend([[1.234, 1.0]])  # what comes next joins where the buffer was cut
+    assert f.length == pytest.approx(2.234)
+    run(f, Pose2D(0.0, 0.0, 0.0), seconds=1.5)
+    reached = f.progress
+    assert reached > 0.3
+    f.truncate(0.1)  # behind P: cut where P is, not behind it
+    assert f.length == pytest.approx(reached)
+    f.truncate(5.0)  # beyond the end: nothing to drop
+    assert f.length == pytest.approx(reached)
+
+
 def test_long_run_keeps_a_bounded_buffer_and_still_follows() -> None:
     """Points fed 2 cm at a time over 60 m: consumed ones are dropped, tracking is unaffected."""
     follower = PathFollower(FollowerConfig(), RobotConfig())

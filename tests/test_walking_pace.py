@@ -109,3 +109,33 @@ def test_a_target_who_stays_out_of_reach_is_searched_for_then_waited_for() -> No
     assert robot_x[gave_up] > seen_x - FOLLOW_DISTANCE - 0.5
     assert max(robot_x) <= seen_x + cfg.tracking.search_distance_m - FOLLOW_DISTANCE + 0.2
     assert np.hypot(*(outs[gave_up].person_f0 - last_seen[1])) == pytest.approx(cfg.tracking.search_distance_m, abs=0.01)
+
+
+def test_a_person_found_again_round_a_corner_is_followed_where_they_walked_not_where_the_search_guessed() -> None:
+    """corner-escape: the person walks off at 1.3 m/s and rounds a corner out of sight. The search guesses
+    them on along the heading they had mid-turn, toward the corner's outer wall; found again, the guess
+    goes from the path, and the wall where they were expected is not taken for them meanwhile. The robot
+    reaches them with one loss and never drives within the laser's slowing band of the outer wall."""
+    from pfd.sim_drivers.course import load_course
+
+    cfg = PfdConfig()
+    course = load_course("corner-escape")
+    bench, devices = build_bench(course, cfg, seed=4)
+    pipeline = build_pipeline(course, cfg, seed=4)
+    recorder = TrialRecorder.for_pipeline(course, cfg, bench.world, 4, pipeline)
+    loop = ControlLoop(devices, pipeline, cfg.loop.rate_hz, before_tick=lambda t: bench.advance(t - bench.t))
+    devices.pan.home()
+    k, tracked_off = 0, 0
+    while True:
+        out = loop.tick(k / cfg.loop.rate_hz)
+        track = out.track
+        if track is not None and track.measured and track.position is not None:
+            tracked_off = max(tracked_off, int(np.hypot(*(track.position - bench.world.person_position)) > 0.5))
+        if not recorder.record_tick(out):
+            break
+        k += 1
+    result = recorder.result()
+    assert result.completion_ratio > 0.995 and result.loss_of_track_events == 1 and result.collisions == 0
+    assert tracked_off == 0  # never measured half a metre from where the person was
+    outer_wall_x = 9.0
+    assert np.max(result.robot_path[:, 0]) < outer_wall_x - cfg.robot.width / 2 - 0.5

@@ -162,6 +162,28 @@ class PathFollower:
         self._cum = np.concatenate([self._cum, base + np.cumsum(steps[keep])])
         self._drop_consumed()
 
+    @property
+    def progress(self) -> float:
+        """Arc length of the last closest point of P (m, on the scale of :attr:`length`)."""
+        return self._s
+
+    def truncate(self, s: float) -> None:
+        """Drop the buffer beyond arc length ``s`` (never behind :attr:`progress`): points that turned out
+        not to be the person's way (a search's guess), so what is appended next joins where P is."""
+        s = max(s, self._s)
+        if len(self._points) < 2 or s >= self.length:
+            return
+        i = int(np.searchsorted(self._cum, s, side="right"))  # points [0, i) are at or before s
+        if i == 0:
+            self.replace(np.zeros((0, 2)))
+            return
+        seg = self._cum[i] - self._cum[i - 1]
+        a = (s - self._cum[i - 1]) / seg if seg > 0 else 0.0
+        cut = self._points[i - 1] + a * (self._points[i] - self._points[i - 1])
+        keep = [self._points[:i]] + ([cut[None, :]] if s - self._cum[i - 1] > _DUPLICATE else [])
+        self._points = np.vstack(keep)
+        self._cum = np.concatenate([self._cum[:i], [s]]) if len(keep) > 1 else self._cum[:i].copy()
+
     def replace(self, points: ArrayLike) -> None:
         """Replace the buffer (a new plan); progress restarts at its beginning."""
         self._points = np.zeros((0, 2))

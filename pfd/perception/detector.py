@@ -72,6 +72,17 @@ BODY_MIN_HEIGHT = 0.6
 """The points at a tracked target's place are a body only if they reach this high (m): a person sitting
 or crouching does, a bag or a step does not."""
 
+SURFACE_RING = 0.25
+SURFACE_DEPTH = 0.15
+SURFACE_EDGE = 0.05
+"""A body stands free: the points at its place are a surface (a wall), not a body, when the same surface
+is not seen to end on either side across the line of sight within SURFACE_RING (m): beyond their
+outermost ones (those within SURFACE_EDGE, m, of the edge) there are points at the edge's distance along
+the line of sight (within SURFACE_DEPTH, m), or nearer ones hiding what is there, and the surface is seen
+to go on on one side at least. A wall reaches the top of the image as a tall person close by does, and
+its points stand wherever the target is expected: taken for the target, it would carry a track along it
+for as long as the wall goes on, while the person walks away behind a corner."""
+
 SCORE_AREA = 0.25
 """Visible body area (m^2) whose worth of points gives a full point-count score ..."""
 
@@ -214,16 +225,45 @@ def _body_near(points: Cloud, floor: Floor, near: tuple[float, float], cfg: Dete
     forward, left = points.on_floor(floor)
     # Where the near surface of a body standing there would be: NEAR_RADIUS around the expected axis.
     there = ((forward - near[0]) ** 2 + (left - near[1]) ** 2 <= NEAR_RADIUS**2) & (height >= cfg.min_point_height) & (height <= cfg.max_point_height)
-    if np.count_nonzero(there) < max(1, int(math.ceil(cfg.min_points / points.sensor_stride**2))):
+    min_points = max(1, int(math.ceil(cfg.min_points / points.sensor_stride**2)))
+    if np.count_nonzero(there) < min_points:
         return None
     h = height[there]
     if float(h.max()) < BODY_MIN_HEIGHT:
         return None
     x, y = order_statistic(forward[there], 0.5), order_statistic(left[there], 0.5)
     r = math.hypot(x, y)
+    if r > 0 and _surface_goes_on(forward, left, height, there, (x / r, y / r), min_points, cfg):
+        return None
     k = (r + BODY_HALF_DEPTH) / r if r > 0 else 1.0
     reaches_top = bool(points.pixels[there].min() < points.shape[1])  # a point on the image's first row
     return (x * k, y * k), reaches_top
+
+
+def _surface_goes_on(
+    forward: FloatArray, left: FloatArray, height: FloatArray, there: NDArray[np.bool_], u: tuple[float, float], min_count: int, cfg: DetectorConfig
+) -> bool:
+    """Whether the points ``there`` (around a body's expected place, seen along the unit line of sight
+    ``u``) are part of a surface that goes on past them (see SURFACE_RING): on neither side does it end in
+    view. On a side, beyond their outermost ones in the image (by bearing, for the width SURFACE_RING
+    makes at the edge's distance), it goes on where at least ``min_count`` points lie at the edge's
+    distance (a wall seen at a slant goes on at a slant), and is hidden where as many lie nearer; on one
+    side at least it must go on."""
+    radial = u[0] * forward + u[1] * left
+    bearing = np.arctan2(u[0] * left - u[1] * forward, radial)
+    standing = (height >= cfg.min_point_height) & (height <= cfg.max_point_height) & ~there
+    b, rad = bearing[there], radial[there]
+    goes_on = False
+    for edge, side in ((float(b.min()), -1.0), (float(b.max()), 1.0)):
+        at_edge = float(np.median(rad[np.abs(b - edge) * rad <= SURFACE_EDGE]))
+        off = side * (bearing - edge)
+        band = standing & (off > 0) & (off <= SURFACE_RING / at_edge)
+        on = np.count_nonzero(band & (np.abs(radial - at_edge) <= SURFACE_DEPTH)) >= min_count
+        hidden = np.count_nonzero(band & (radial < at_edge - SURFACE_DEPTH)) >= min_count
+        if not (on or hidden):
+            return False  # the surface ends there: a body standing free on this side
+        goes_on = goes_on or on
+    return goes_on
 
 
 def detect_people(frame: DepthFrame, camera_height: float, cfg: DetectorConfig, tilt: float = 0.0) -> list[PersonDetection]:
