@@ -130,7 +130,7 @@ def bench_emulated(course_name: str, slow: bool = False) -> None:
             control = await run_service(bench.devices, pipeline, bench.cfg, bench.clock, after_tick=bench.running, handle_signals=False)
         finally:
             await bench.stop()
-        return bench.result(pipeline.tracker.loss_events), control.stats, bench.cpu_fraction, control.stats.held_ticks
+        return bench.result(pipeline.tracker.loss_events, pipeline.stall_events), control.stats, bench.cpu_fraction, control.stats.held_ticks
 
     result, stats, cpu, held = asyncio.run(main())
     durations = np.asarray(stats.tick_durations)

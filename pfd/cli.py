@@ -209,7 +209,7 @@ async def _sim_emulated(course, cfg: PfdConfig):  # type: ignore[no-untyped-def]
         await run_service(bench.devices, pipeline, bench.cfg, bench.clock, after_tick=bench.running)
     finally:
         await bench.stop()
-    result = bench.result(pipeline.tracker.loss_events)
+    result = bench.result(pipeline.tracker.loss_events, pipeline.stall_events)
     if result is None:
         raise PfdError("the run ended before the course was completed")
     if bench.cpu_fraction is not None:

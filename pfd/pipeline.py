@@ -161,6 +161,9 @@ class FollowPipeline:
         self._slowed_since: float | None = None  # since when the laser slows the follower's command (detour)
         self._detour_until = -math.inf
         self._creeping_since: float | None = None  # since when the robot creeps while following (stall)
+        self.stall_events = 0
+        self._stall_counted = False
+        """Times the robot, meant to follow, crept for over STALL_S (each stall counted once)."""
         self._replanned = False
         self._laser_pose = _laser_pose(cfg)
         self._floor_prior = Floor.from_mount(float(cfg.robot.camera_height), cfg.robot.camera_tilt)
@@ -550,10 +553,15 @@ class FollowPipeline:
         """Whether the robot, meant to follow, has crept slower than STALL_SPEED for over STALL_S."""
         if mode not in ("follow", "detour") or abs(v) >= STALL_SPEED:
             self._creeping_since = None
+            self._stall_counted = False
             return False
         if self._creeping_since is None:
             self._creeping_since = t
-        return t - self._creeping_since > STALL_S
+        stalled = t - self._creeping_since > STALL_S
+        if stalled and not self._stall_counted:
+            self.stall_events += 1
+        self._stall_counted = stalled
+        return stalled
 
 
 def build_pipeline(course: Course | None, cfg: PfdConfig, seed: int = 0) -> FollowPipeline:

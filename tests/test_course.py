@@ -50,15 +50,20 @@ def write(tmp_path: Path, text: str) -> Path:
 
 
 def test_builtins_are_listed() -> None:
-    assert {"slalom", "corridor", "short"} <= set(builtin_courses())
+    assert {"slalom", "slalom-slow", "corridor", "short", "stop-and-go", "lamp", "corner-escape"} <= set(builtin_courses())
 
 
-@pytest.mark.parametrize("name", ["slalom", "corridor", "short"])
+@pytest.mark.parametrize("name", builtin_courses())
 def test_builtin_loads(name: str) -> None:
     course = load_course(name)
     assert course.name == name
     assert course.source == f"builtin:{name}"
-    assert course.person.speed == 0.5 and course.person.start_after >= PfdConfig().tracking.engage_s  # stands to engage
+    assert course.person.start_after >= PfdConfig().tracking.engage_s  # stands to engage
+    # At a walking pace, the paper's slow slalom apart (its Table I, at the follower's nominal u1).
+    if name == "slalom-slow":
+        assert course.person.speed == PfdConfig().follower.u1 == 0.5
+    else:
+        assert 1.0 <= course.person.speed <= 1.3
 
 
 def turn_radii(path: np.ndarray) -> np.ndarray:

@@ -104,10 +104,11 @@ def test_the_robot_passes_a_post_the_smoothed_path_cuts_close_to() -> None:
     result, outs, _ = _run(course)
     modes = [o.mode for o in outs]
     assert "detour" in modes and "stalled" not in modes
-    assert result.completion_ratio > 0.99 and result.collisions == 0
-    # Without the detour the same walk leaves the robot stalled beside the post.
+    assert result.completion_ratio > 0.99 and result.collisions == 0 and result.stalls == 0
+    # Without the detour the same walk leaves the robot stalled beside the post: one stall, however long.
     result, outs, _ = _run(course, overrides={"detour_below": 0.0})
     assert "stalled" in [o.mode for o in outs] and result.completion_ratio < 0.9
+    assert result.stalls == 1
 
 
 def test_a_gap_too_narrow_for_the_robot_is_a_stall() -> None:
@@ -115,8 +116,10 @@ def test_a_gap_too_narrow_for_the_robot_is_a_stall() -> None:
     not, and no arc leads past: it stops short (the 0.3 m stop) and says it is stalled."""
     left = {"polygon": [[4.0, 0.25], [4.4, 0.25], [4.4, 1.5], [4.0, 1.5]], "height": 1.0}
     right = {"polygon": [[4.0, -1.5], [4.4, -1.5], [4.4, -0.25], [4.0, -0.25]], "height": 1.0}
-    _, outs, xs = _run(_hall_with([left, right]), seconds=25.0)
+    result, outs, xs = _run(_hall_with([left, right]), seconds=25.0)
     assert max(xs) < 4.0 - 0.25  # never into the gap
+    spells = sum(1 for a, b in zip(outs, outs[1:]) if a.mode != "stalled" and b.mode == "stalled")
+    assert result.stalls == spells >= 1
     stalled = [o for o in outs if o.mode == "stalled"]
     assert stalled and all(abs(o.v) < 0.05 for o in stalled)
     machine = StateMachine()

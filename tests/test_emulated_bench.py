@@ -27,7 +27,7 @@ def _run_emulated(course, cfg, seed, tmp_path):
             health = {name: device.health() for name, device in zip(("pan", "laser", "camera", "base"), bench.devices.all())}
         finally:
             await bench.stop()
-        return bench.result(pipeline.tracker.loss_events), control.stats, health, bench.cpu_fraction
+        return bench.result(pipeline.tracker.loss_events, pipeline.stall_events), control.stats, health, bench.cpu_fraction
 
     return asyncio.run(main())
 

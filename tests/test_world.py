@@ -286,8 +286,8 @@ def test_people_walk_their_paths() -> None:
     course = on_the_marks(load_course("corridor"))
     world = World(course, CFG, 0)
     np.testing.assert_allclose(world.person_position, course.person.path[0])
-    world.step(4.5)  # standing still for start_after, then 1 m at 0.5 m/s
-    np.testing.assert_allclose(world.person_position, [0.5 * (4.5 - course.person.start_after), 0.0], atol=1e-9)
+    world.step(4.5)  # standing still for start_after, then 2 s at 1.1 m/s
+    np.testing.assert_allclose(world.person_position, [1.1 * (4.5 - course.person.start_after), 0.0], atol=1e-9)
     people = world.people_positions()
     assert people.shape == (2, 2)
     np.testing.assert_allclose(people[1], course.bystanders[0].position(4.5))
@@ -302,7 +302,7 @@ def test_people_walk_their_gaits() -> None:
     assert [g.walker for g in world.gaits] == list(course.walkers)
     np.testing.assert_array_equal(world.person_position, course.person.path[0])  # starting on the marks
     off = []
-    for _ in range(45):
+    for _ in range(30):
         world.step(0.5)
         np.testing.assert_array_equal(world.person_position, world.gaits[0].position(world.t))
         np.testing.assert_array_equal(world.people_positions(), [g.position(world.t) for g in world.gaits])

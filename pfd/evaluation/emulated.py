@@ -252,11 +252,11 @@ class EmulatedBench:
         """After each tick: False once the world says the run is over."""
         return self.feed is not None and not self.feed.done.is_set()
 
-    def result(self, loss_events: int) -> TrialResult | None:
-        """The run's metrics from the world's ground truth, with the daemon's loss-of-track count."""
+    def result(self, loss_events: int, stalls: int) -> TrialResult | None:
+        """The run's metrics from the world's ground truth, with the daemon's loss-of-track and stall counts."""
         if self.feed is None or self.feed.result is None:
             return None
-        return dataclasses.replace(self.feed.result, loss_of_track_events=loss_events)
+        return dataclasses.replace(self.feed.result, loss_of_track_events=loss_events, stalls=stalls)
 
     async def stop(self) -> None:
         """Stop the drivers (they leave the devices safe), then the world and its emulators."""

@@ -43,6 +43,7 @@ METRICS = (
     "path_error_mean_m",
     "path_error_max_m",
     "collisions",
+    "stalls",
     "sim_time_s",
     "wall_time_s",
 )
@@ -71,6 +72,7 @@ class TrialResult:
     localization_error_mean_m: float = math.nan  # adaptive only: localized pose against the truth
     replans: int = 0  # adaptive only: paths planned
     plans: list[FloatArray] = field(default_factory=list, repr=False)  # adaptive only: each new follower path
+    stalls: int = 0  # times the robot, meant to follow, crept for over 2 s (pfd.pipeline.STALL_S)
 
     @property
     def adaptive(self) -> bool:
@@ -97,11 +99,20 @@ class TrialRecorder:
     """Ground truth of a run, its end condition and its metrics."""
 
     def __init__(
-        self, course: Course, cfg: PfdConfig, world: World, seed: int, loss_events: Callable[[], int], replans: Callable[[], int] | None = None
+        self,
+        course: Course,
+        cfg: PfdConfig,
+        world: World,
+        seed: int,
+        loss_events: Callable[[], int],
+        replans: Callable[[], int] | None = None,
+        stalls: Callable[[], int] = lambda: 0,
     ) -> None:
-        """``loss_events`` (and ``replans``, adaptive mode) read the pipeline's counters, wherever it runs."""
+        """``loss_events``, ``stalls`` (and ``replans``, adaptive mode) read the pipeline's counters,
+        wherever it runs."""
         self.course, self.cfg, self.world, self.seed = course, cfg, world, seed
         self._loss_events = loss_events
+        self._stalls = stalls
         self._replans = replans
         self._localization_errors: list[float] = []
         self._plans: list[FloatArray] = []
@@ -112,10 +123,10 @@ class TrialRecorder:
 
     @classmethod
     def for_pipeline(cls, course: Course, cfg: PfdConfig, world: World, seed: int, pipeline: FollowPipeline) -> TrialRecorder:
-        """A recorder reading the loss-of-track (and, adaptive, re-plan) counters of a pipeline in this process."""
+        """A recorder reading the loss-of-track, stall (and, adaptive, re-plan) counters of a pipeline in this process."""
         navigator = pipeline.navigator
         replans = (lambda: navigator.replanner.replans) if navigator is not None else None
-        return cls(course, cfg, world, seed, lambda: pipeline.tracker.loss_events, replans)
+        return cls(course, cfg, world, seed, lambda: pipeline.tracker.loss_events, replans, lambda: pipeline.stall_events)
 
     def record_tick(self, out: TickOutputs) -> bool:
         """:meth:`record` for a tick of a pipeline in this process: its speed, pose estimate and new plan."""
@@ -151,6 +162,7 @@ class TrialRecorder:
             np.array(self._person),
             loss_of_track_events=int(self._loss_events()),
             collisions=int(world.collisions),
+            stalls=int(self._stalls()),
             sim_time_s=float(world.elapsed),
             wall_time_s=time.perf_counter() - self._wall_start,
             localization_errors=self._localization_errors,
@@ -173,6 +185,7 @@ def trial_result(
     localization_errors: list[float] | tuple[float, ...] = (),
     replans: int = 0,
     plans: list[FloatArray] | tuple[FloatArray, ...] = (),
+    stalls: int = 0,
 ) -> TrialResult:
     """The paper's metrics of a run from the true robot and person positions, tick by tick (a trial, or a
     replayed recording of one)."""
@@ -196,6 +209,7 @@ def trial_result(
         localization_error_mean_m=float(np.mean(localization_errors)) if len(localization_errors) else math.nan,
         replans=replans,
         plans=list(plans),
+        stalls=stalls,
     )
 
 
@@ -288,6 +302,7 @@ def format_table(algorithm: str, course: Course, results: list[TrialResult], fol
         ("Path error, mean per trial [cm]", "path_error_mean_m", 100.0),
         ("Path error, max per trial [cm]", "path_error_max_m", 100.0),
         ("Collisions per trial", "collisions", 1.0),
+        ("Stalls (crept over 2 s while following) per trial", "stalls", 1.0),
     ]
     if results and results[0].adaptive:
         rows += [("Localization error, mean per trial [cm]", "localization_error_mean_m", 100.0), ("Re-plans per trial", "replans", 1.0)]
