@@ -1,6 +1,6 @@
 """pfd base and all-emulated bench figures: PURE codec, UDP round trips, the daemon's CPU on the emulated bench.
 
-Run ``python benchmarks/bench_emulated.py`` (``--quick``: the short course instead of slalom). Each figure
+Run ``python benchmarks/bench_emulated.py`` (``--quick``: the short course instead of slalom; ``--course NAME``: another). Each figure
 is printed with a ratio against a reference measured in the same process: the codec against bare struct
 packing of the same bytes, the driver's round trip against a bare blocking socket asking the emulator
 the same thing, the daemon's CPU against one core.
@@ -157,12 +157,14 @@ def bench_emulated(course_name: str, slow: bool = False) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer rounds; the short course")
+    p.add_argument("--course", default="slalom", help="the course of the all-emulated runs (default: slalom)")
     args = p.parse_args(argv)
     print(f"pfd base and emulated-bench benchmarks, Python {sys.version.split()[0]}, numpy {np.__version__}")
     bench_codec(20000 if args.quick else 200000)
     bench_round_trip(200 if args.quick else 2000)
-    bench_emulated("short" if args.quick else "slalom")
-    bench_emulated("short" if args.quick else "slalom", slow=True)
+    course = "short" if args.quick else args.course
+    bench_emulated(course)
+    bench_emulated(course, slow=True)
     return 0
 
 
