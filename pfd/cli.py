@@ -13,16 +13,18 @@ import math
 import os
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 from pfd import __version__
 from pfd.allocator import keep_arrays_in_heap
+from pfd.cli_numbers import in_range
+from pfd.output_paths import file_in, file_to_write, folder_to_fill
 from pfd.config import PfdConfig, load_config, render_toml, with_overrides
 from pfd.errors import ConfigError, DataFormatError, PfdError
 from pfd.log import configure_logging
 
 if TYPE_CHECKING:
+    from pfd.daemon.loop import LoopStats
     from pfd.pipeline import TickOutputs
 
 ALGORITHMS = ("path-following", "adaptive")
@@ -39,6 +41,13 @@ def _add_world(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algorithm", choices=ALGORITHMS, default=None, help="person-following strategy (default: from the config)")
     p.add_argument("--seed", type=int, default=None, help="seed of the (first) run (default: from the config)")
     p.add_argument("--render-stride", type=int, default=None, metavar="S", help="render every S-th depth pixel (default: from the config)")
+
+
+SPEED_UP = (0.1, 10.0)
+"""`pfd sim --speed-up`: from slow motion to as fast as a loop of a few milliseconds a tick may keep 30 Hz."""
+
+MAP_RESOLUTION = (0.01, 1.0)
+"""`pfd map render --resolution` (m): from 1 cm to 1 m cells."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -84,7 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("sim", help="run the daemon on the simulated bench: a person walks a course, the robot follows")
     _add_common(sim)
     _add_world(sim)
-    sim.add_argument("--speed-up", type=float, default=1.0, metavar="X", help="run X times faster than real time")
+    sim.add_argument(
+        "--speed-up", type=float, default=1.0, metavar="X",
+        help=f"run X times faster than real time ({SPEED_UP[0]:g} to {SPEED_UP[1]:g}; `pfd trial` runs on the simulated clock, as fast as it can)",
+    )  # fmt: skip
     sim.add_argument("--plot", metavar="FILE", help="save a plot of the run (PNG)")
     sim.add_argument("--record", metavar="DIR", help="record the run (MCAP, with the ground truth) in DIR, for Foxglove and `pfd replay`")
     sim.add_argument("--live", action="store_true", help='serve the live view to Foxglove on telemetry.live_host:live_port (needs pip install "pfd[viz]")')
@@ -120,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(render)
     render.add_argument("--course", default="slalom", metavar="NAME|PATH", help="built-in course or a course file")
     render.add_argument("--out", required=True, metavar="DIR", help="folder for the map's YAML and image")
-    render.add_argument("--resolution", type=float, default=0.05, metavar="M", help="cell size (m)")
+    render.add_argument("--resolution", type=float, default=0.05, metavar="M", help=f"cell size (m, {MAP_RESOLUTION[0]:g} to {MAP_RESOLUTION[1]:g})")
     render.add_argument("--format", choices=("pgm", "png"), default="pgm", help="image format")
     show = map_sub.add_parser("show", help="size, resolution and free / occupied fractions of a map")
     show.add_argument("file", metavar="FILE.yaml")
@@ -217,6 +229,17 @@ async def _sim_emulated(course, cfg: PfdConfig):  # type: ignore[no-untyped-def]
     return result
 
 
+def _say_if_late(stats: LoopStats, speed_up: float) -> None:
+    """A run whose loop could not keep its rate measured this machine's load as much as the algorithm: say so."""
+    if not (stats.overruns or stats.held_ticks):
+        return
+    print(
+        f"the loop could not keep its rate at --speed-up {speed_up:g}: {stats.overruns} of {stats.ticks} ticks late "
+        f"(up to {stats.max_lateness * 1000:.0f} ms), {stats.held_ticks} held while a step was still running. These figures "
+        "describe this machine's load as much as the algorithm: `pfd trial` runs the same on the simulated clock"
+    )
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from pfd.daemon.loop import ScaledClock
     from pfd.daemon.service import run_service
@@ -224,14 +247,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from pfd.pipeline import build_pipeline
     from pfd.sim_drivers.course import load_course
 
-    if args.speed_up <= 0:
-        raise ConfigError("--speed-up", "", "must be positive")
+    in_range(args.speed_up, "--speed-up", *SPEED_UP)
+    plot_out = file_to_write(args.plot, "--plot") if args.plot else None
     if args.devices == "emulated" and args.speed_up != 1.0:
         raise ConfigError("--speed-up", "", "emulated devices run in real time, as the drivers' timeouts do; drop --speed-up")
     cfg = _config(args)
     course = load_course(args.course)
     if args.devices == "emulated":
         result = asyncio.run(_sim_emulated(course, cfg))
+        _print_result(result)
     else:
         pipeline = build_pipeline(course, cfg, cfg.sim.seed)
         bench, devices = build_bench(course, cfg, cfg.sim.seed)
@@ -248,15 +272,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
                 telemetry.write_truth(out.t, world.robot_pose, world.person_position)
             return recorder.record_tick(out)
 
-        asyncio.run(run_service(devices, pipeline, cfg, clock, lambda t: bench.advance(t - bench.t), after_tick, telemetry=telemetry))
+        control = asyncio.run(run_service(devices, pipeline, cfg, clock, lambda t: bench.advance(t - bench.t), after_tick, telemetry=telemetry))
         result = recorder.result()
         if telemetry is not None and telemetry.files:
             print(f"recording: {', '.join(str(p) for p in telemetry.files)}")
-    _print_result(result)
-    if args.plot:
+        _print_result(result)
+        _say_if_late(control.stats, args.speed_up)
+    if plot_out is not None:
         from pfd.evaluation.plots import plot_trial
 
-        print(f"plot: {plot_trial(course, result, args.plot, f'pfd sim: {cfg.algorithm} on {course.name}, seed {cfg.sim.seed}')}")
+        print(f"plot: {plot_trial(course, result, plot_out, f'pfd sim: {cfg.algorithm} on {course.name}, seed {cfg.sim.seed}')}")
     return 0
 
 
@@ -272,6 +297,10 @@ def cmd_trial(args: argparse.Namespace) -> int:
     cfg = _config(args)
     course = load_course(args.course)
     build_pipeline(course, cfg, cfg.sim.seed)  # a map or start pose that does not fit fails here, before any trial
+    # Where the results go is checked before the trials run, not after.
+    json_out = file_to_write(args.json, "--json") if args.json else None
+    plots = folder_to_fill(args.plot_dir, "--plot-dir") if args.plot_dir else None
+    plot_files = [file_in(plots, f"{course.name}-seed{cfg.sim.seed + i}.png", "--plot-dir") for i in range(args.trials)] if plots else []
     bar = tqdm(total=args.trials, unit="trial", desc=f"{cfg.algorithm} on {course.name}", disable=args.no_progress or None, file=sys.stderr)
 
     def done(result: object) -> None:
@@ -281,15 +310,14 @@ def cmd_trial(args: argparse.Namespace) -> int:
     results = run_trials(course, cfg, args.trials, cfg.sim.seed, jobs=jobs, on_result=done)
     bar.close()
     print(format_table(cfg.algorithm, course, results, cfg.follower.follow_distance))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report(cfg.algorithm, course, results), indent=2) + "\n")
+    if json_out is not None:
+        json_out.write_text(json.dumps(report(cfg.algorithm, course, results), indent=2) + "\n")
         print(f"json: {args.json}")
-    if args.plot_dir:
+    if plots is not None:
         from pfd.evaluation.plots import plot_trial
 
-        for r in results:
-            plot_trial(course, r, Path(args.plot_dir) / f"{course.name}-seed{r.seed}.png", f"{cfg.algorithm} on {course.name}, seed {r.seed}")
+        for r, out in zip(results, plot_files):
+            plot_trial(course, r, out, f"{cfg.algorithm} on {course.name}, seed {r.seed}")
         print(f"plots: {args.plot_dir}")
     return 0
 
@@ -541,7 +569,7 @@ def cmd_diag(args: argparse.Namespace) -> int:
         else:
             from pfd.diag.s300 import diagnose_s300
 
-            report = diagnose_s300(cfg, count=max(1, args.count), plot=args.plot)
+            report = diagnose_s300(cfg, count=max(1, args.count), plot=file_to_write(args.plot, "--plot") if args.plot else None)
     except PfdError as exc:
         if not args.json:
             raise
@@ -571,18 +599,21 @@ def cmd_map(args: argparse.Namespace) -> int:
     if args.map_command == "render":
         from pfd.sim_drivers.course import load_course
 
-        if args.resolution <= 0:
-            raise ConfigError("--resolution", "", "must be positive")
+        in_range(args.resolution, "--resolution", *MAP_RESOLUTION, "m")
         cfg = _config(args)
         course = load_course(args.course)
+        folder = folder_to_fill(args.out, "--out")
+        yaml_out = file_in(folder, f"{course.name}.yaml", "--out")
+        file_in(folder, f"{course.name}.{args.format}", "--out")  # the image beside it
         occupancy = render_course(course, resolution=args.resolution, height=float(cfg.robot.laser_height))
-        path = save_map(occupancy, Path(args.out) / f"{course.name}.yaml", image=args.format)
+        path = save_map(occupancy, yaml_out, image=args.format)
         print(f"{path}: {occupancy.shape[1]} x {occupancy.shape[0]} cells at {args.resolution} m")
         return 0
+    png_out = file_to_write(args.png, "--png") if args.png else None
     occupancy = load_map(args.file)
     summary = map_summary(occupancy)
-    if args.png:
-        summary["png"] = str(map_png(occupancy, args.png))
+    if png_out is not None:
+        summary["png"] = str(map_png(occupancy, png_out))
     _print_report(summary, args.json)
     return 0
 

@@ -447,12 +447,12 @@ def validation_error(source: str, exc: ValidationError, error: type[ConfigError]
     elif kind == "missing":
         reason = "required key is missing"
     else:
-        reason = err["msg"]
+        reason = err["msg"].removeprefix("Value error, ") if kind == "value_error" else err["msg"]
         if not isinstance(err.get("input"), (dict, list)):
             reason += f" (got {err['input']!r})"
     key = _dotted_key(err["loc"])
     if not key and kind == "value_error":  # a check across sections names its key first: "robot.max_v: ..."
-        key, _, reason = reason.removeprefix("Value error, ").partition(": ")
+        key, _, reason = reason.partition(": ")
     return error(source, key, reason)
 
 

@@ -25,6 +25,11 @@ class CourseError(ConfigError):
     """A course file is malformed or describes an impossible course (e.g. a path through an obstacle)."""
 
 
+class OutputPathError(ConfigError):
+    """An output the user named cannot be written as asked (a folder where a file is meant, a missing
+    folder, a link planted where pfd writes): refused before anything is written."""
+
+
 class DataFormatError(PfdError):
     """A recorded data file (PCD capture, recording) cannot be decoded."""
 

@@ -87,11 +87,33 @@ def test_detect_on_the_real_capture(capsys):
 
 
 @pytest.mark.parametrize(
-    "argv", [["trial", "--trials", "0"], ["sim", "--speed-up", "0"], ["sim", "--devices", "emulated", "--speed-up", "2"]]
+    "argv",
+    [
+        ["trial", "--trials", "0"],
+        ["sim", "--devices", "emulated", "--speed-up", "2"],
+        # nan passes a check written as "<= 0"; 1e9 made the start-up delay one blocking call of 1e8 simulated
+        # seconds, which ignored SIGTERM; 1e-9 never got anywhere.
+        *(["sim", "--course", "short", "--speed-up", x] for x in ("0", "-1", "nan", "inf", "1e9", "1e-9", "40")),
+        *(["map", "render", "--course", "short", "--resolution", x] for x in ("nan", "inf", "0", "1e-6", "5")),
+    ],
 )
-def test_bad_arguments_exit_2(capsys, argv):
-    assert main(argv) == 2
-    assert capsys.readouterr().err.startswith("pfd: error:")
+def test_bad_arguments_exit_2(capsys, tmp_path, argv):
+    assert main([*argv, "--out", str(tmp_path)] if argv[0] == "map" else argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pfd: error:") and err.count("\n") == 1
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_sim_whose_loop_fell_behind_says_its_figures_are_not_the_algorithms(capsys):
+    from pfd.cli import _say_if_late
+    from pfd.daemon.loop import LoopStats
+
+    _say_if_late(LoopStats(ticks=300), 4.0)
+    assert capsys.readouterr().out == ""
+    late = LoopStats(ticks=300, overruns=41, held_ticks=7, max_lateness=0.0487)
+    _say_if_late(late, 8.0)
+    out = capsys.readouterr().out
+    assert "--speed-up 8: 41 of 300 ticks late (up to 49 ms), 7 held" in out and "`pfd trial`" in out
 
 
 def test_map_render_then_show(capsys, tmp_path):

@@ -76,7 +76,9 @@ def test_safe_stop_from_any_state_ends_when_the_reason_clears():
 def test_status_socket_serves_the_latest_snapshot(tmp_path):
     path = tmp_path / "run" / "status.sock"
     path.parent.mkdir()
-    path.write_text("left behind by a killed daemon")
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(str(path))
+    stale.close()  # left behind by a killed daemon: a socket nobody listens on
 
     async def main():
         server = StatusServer(path)
@@ -89,6 +91,43 @@ def test_status_socket_serves_the_latest_snapshot(tmp_path):
 
     assert asyncio.run(main()) == {"state": "following", "ticks": 4}
     assert not path.exists()  # removed on stop
+
+
+@pytest.mark.parametrize("what", ["file", "folder", "link"])
+def test_the_status_socket_never_replaces_anything_but_a_stale_socket(tmp_path, what):
+    """`pfd run --status-socket /etc/pfd/pfd.toml` once removed the configuration: only a socket that a
+    stopped daemon left is replaced; a file, a folder or a link (to a file) stays as it was, refused."""
+    target = tmp_path / "pfd.toml"
+    target.write_text("[robot]\n")
+    path = tmp_path / "status.sock"
+    if what == "file":
+        path = target
+    elif what == "folder":
+        path.mkdir()
+    else:
+        path.symlink_to(target)
+    with pytest.raises(ConfigError, match=rf"service.status_socket.*is a {what}, not a socket"):
+        asyncio.run(StatusServer(path).start())
+    assert target.read_text() == "[robot]\n"
+    assert path.is_dir() if what == "folder" else path.exists()
+
+
+def test_the_status_socket_of_a_running_daemon_is_not_taken_over(tmp_path):
+    path = tmp_path / "status.sock"
+
+    async def main():
+        first = StatusServer(path)
+        await first.start()
+        first.update(state="following")
+        try:
+            with pytest.raises(ConfigError, match="another pfd daemon serves its status"):
+                await StatusServer(path).start()
+            return await asyncio.to_thread(read_status, path)
+        finally:
+            await first.stop()
+
+    assert asyncio.run(main()) == {"state": "following"}
+    assert not path.exists()
 
 
 def test_no_daemon_on_the_status_socket_is_one_clear_line(tmp_path):

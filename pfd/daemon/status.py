@@ -17,6 +17,7 @@ import json
 import os
 import shutil
 import socket
+import stat
 import subprocess
 from collections.abc import Callable
 from pathlib import Path
@@ -51,17 +52,31 @@ class StatusServer:
         self.on_request: Callable[[str], dict[str, Any]] | None = None
         """Takes a request (follow, release) and says what became of it; None: requests are refused."""
         self._server: asyncio.AbstractServer | None = None
+        self._inode: int | None = None  # the socket this server bound, removed on stop only if still there
 
     async def start(self) -> None:
-        """Bind the socket (replacing one a killed daemon left behind)."""
+        """Bind the socket, replacing only a socket that a killed daemon left behind: anything else at the
+        path (a file, a folder, a link, a socket another daemon answers on) is refused, never removed."""
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            with contextlib.suppress(FileNotFoundError):
-                self.path.unlink()
+            self._clear_stale()
             self._server = await asyncio.start_unix_server(self._answer, path=str(self.path))
             os.chmod(self.path, SOCKET_MODE)
+            self._inode = os.lstat(self.path).st_ino
         except OSError as exc:
             raise ConfigError("configuration", "service.status_socket", f"cannot serve the status on {self.path}: {exc.strerror or exc}") from exc
+
+    def _clear_stale(self) -> None:
+        try:
+            mode = os.lstat(self.path).st_mode
+        except FileNotFoundError:
+            return
+        if not stat.S_ISSOCK(mode):
+            what = "a folder" if stat.S_ISDIR(mode) else "a link" if stat.S_ISLNK(mode) else "a file"
+            raise ConfigError("configuration", "service.status_socket", f"{self.path} is {what}, not a socket: pfd replaces only the socket a stopped daemon left there")
+        if _answers(self.path):
+            raise ConfigError("configuration", "service.status_socket", f"another pfd daemon serves its status on {self.path}")
+        self.path.unlink()
 
     def update(self, **fields: Any) -> None:
         """Replace some fields of the snapshot (the state, when it changes)."""
@@ -94,7 +109,21 @@ class StatusServer:
             await self._server.wait_closed()
             self._server = None
         with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+            st = os.lstat(self.path)
+            if self._inode is not None and st.st_ino == self._inode and stat.S_ISSOCK(st.st_mode):
+                self.path.unlink()
+        self._inode = None
+
+
+def _answers(path: Path) -> bool:
+    """Whether something accepts connections on the UNIX socket ``path`` (a live daemon, not a stale file)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
+        probe.settimeout(0.5)
+        try:
+            probe.connect(str(path))
+        except OSError:
+            return False
+    return True
 
 
 async def _request_line(reader: asyncio.StreamReader) -> str:

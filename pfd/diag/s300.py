@@ -12,7 +12,7 @@ from pfd.config import PfdConfig
 from pfd.drivers.sick_s300 import S300Laser, S300Scan
 
 
-def diagnose_s300(cfg: PfdConfig, *, count: int = 50, plot: str | None = None) -> dict[str, Any]:
+def diagnose_s300(cfg: PfdConfig, *, count: int = 50, plot: str | Path | None = None) -> dict[str, Any]:
     """Read ``count`` scans from the scanner described by ``cfg.s300``; raises a DeviceError on failure."""
     s = cfg.s300
     report: dict[str, Any] = {"ok": False, "port": s.port, "baud": s.baud}

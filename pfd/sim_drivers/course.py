@@ -15,6 +15,7 @@ renderer cannot draw) would make every trial on it meaningless. Every problem ra
 from __future__ import annotations
 
 import math
+import re
 import sys
 import zlib
 from bisect import bisect_right
@@ -25,7 +26,7 @@ from typing import Annotated, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from pfd.config import RobotConfig, validation_error
 from pfd.errors import CourseError
@@ -582,8 +583,13 @@ class _RobotModel(_Strict):
     pose: Annotated[list[float], Field(min_length=3, max_length=3)]
 
 
+COURSE_NAME = r"[A-Za-z0-9][A-Za-z0-9 ._-]{0,63}"
+"""A course's name names its plots and maps (`pfd trial --plot-dir`, `pfd map render --out`): a name,
+not a path (letters, digits, spaces, '.', '_' and '-', up to 64, starting with a letter or digit)."""
+
+
 class _CourseModel(_Strict):
-    name: str = Field(min_length=1)
+    name: str
     seed: int | None = Field(None, ge=0)
     obstacle: list[_ObstacleModel] = []
     wall: list[_WallModel] = []
@@ -592,6 +598,13 @@ class _CourseModel(_Strict):
     bystander: list[_WalkerModel] = []
     standing: list[_StandingModel] = []
     group: list[_GroupModel] = []
+
+    @field_validator("name")
+    @classmethod
+    def _a_name(cls, name: str) -> str:
+        if not re.fullmatch(COURSE_NAME, name):
+            raise ValueError("a course's name names its plot and map files: letters, digits, spaces, '.', '_' and '-' (up to 64, the first a letter or digit), not a path")
+        return name
 
 
 # --- Geometric checks ---------------------------------------------------------------------
