@@ -85,14 +85,18 @@ def test_depth_frame_from_person_pcd(cloud: PointCloud) -> None:
 
 
 def test_depth_frame_needs_matching_intrinsics_and_an_organised_cloud(cloud: PointCloud, tmp_path: Path) -> None:
-    with pytest.raises(DataFormatError, match="intrinsics"):
+    # Every message names the file.
+    with pytest.raises(DataFormatError, match=r"person\.pcd: .*intrinsics"):
         depth_frame_from_pcd(cloud, KINECT_V2_DEPTH)
     flat = _write(tmp_path / "flat.pcd", {"x": np.zeros(4, "f4"), "z": np.ones(4, "f4")}, 4, 1, "binary")
-    with pytest.raises(DataFormatError, match="organised"):
+    with pytest.raises(DataFormatError, match=r"flat\.pcd: .*organised"):
         depth_frame_from_pcd(read_pcd(flat))
     noz = _write(tmp_path / "noz.pcd", {"x": np.zeros(6, "f4")}, 3, 2, "binary")
-    with pytest.raises(DataFormatError, match="no z field"):
+    with pytest.raises(DataFormatError, match=r"noz\.pcd: .*no z field"):
         depth_frame_from_pcd(read_pcd(noz))
+    wide = _write(tmp_path / "wide.pcd", {"z": np.ones((6, 2), "f4")}, 3, 2, "binary")
+    with pytest.raises(DataFormatError, match=r"wide\.pcd: .*COUNT > 1"):
+        depth_frame_from_pcd(read_pcd(wide))
 
 
 def test_depth_frame_marks_zero_and_negative_depth_invalid(tmp_path: Path) -> None:
@@ -239,6 +243,9 @@ _GOOD = "VERSION 0.7\nFIELDS x y\nSIZE 4 4\nTYPE F F\nCOUNT 1 1\nWIDTH 1\nHEIGHT
         (("DATA ascii\n", ""), "no DATA line"),
         (("FIELDS x y", "FIELDS x x"), "duplicate field"),
         (("COUNT 1 1", "COUNT 1 -1"), "must not be negative"),
+        (("COUNT 1 1", "COUNT 1 0"), "COUNT must be at least 1"),
+        # 4 GB of points announced: refused from the header, before anything is allocated.
+        (("WIDTH 1\nHEIGHT 1\nPOINTS 1", "WIDTH 100000\nHEIGHT 5400\nPOINTS 540000000"), "more than a PCD capture"),
         (("1 2\n", "1 two\n"), "not a float32"),
     ],
 )
@@ -264,3 +271,23 @@ def test_corrupt_compressed_payload() -> None:
         parse_pcd(head + struct.pack("<II", len(junk), 400) + junk)
     with pytest.raises(DataFormatError, match="uncompressed bytes"):
         parse_pcd(head + struct.pack("<II", len(junk), 404) + junk)
+
+
+def test_a_compressed_file_claiming_more_than_lzf_can_decode_is_refused_before_decompressing(monkeypatch) -> None:
+    """160 bytes whose header announced 4 GB crashed the decompressor under an address-space limit."""
+    head = _header({"x": np.zeros(1, "f4"), "y": np.zeros(1, "f4"), "z": np.zeros(1, "f4")}, 640, 480, "binary_compressed")
+    junk = b"\x1f" * 100
+    size = 640 * 480 * 12
+    monkeypatch.setattr(lzf, "decompress", lambda *a: pytest.fail("decompressed a lie"))
+    with pytest.raises(DataFormatError, match=f"100 compressed bytes cannot decode to the {size}"):
+        parse_pcd(head + struct.pack("<II", len(junk), size) + junk, "lie.pcd")
+
+
+def test_only_a_regular_file_of_a_sane_size_is_read(tmp_path: Path, monkeypatch) -> None:
+    with pytest.raises(DataFormatError, match="/dev/zero: not a regular file"):
+        read_pcd("/dev/zero")  # once read until MemoryError
+    big = tmp_path / "big.pcd"
+    with open(big, "wb") as f:
+        f.truncate(300 << 20)  # sparse: no disk used
+    with pytest.raises(DataFormatError, match="more than the 256 MiB"):
+        read_pcd(big)

@@ -124,7 +124,7 @@ def list_captures(path: str | Path, calibration: Calibration | None = None) -> l
             return read_manifest(p / MANIFEST_NAME, calibration)
         return _folder(p, calibration)
     if not p.is_file():
-        raise DataFormatError(f"{p}: no such file or folder")
+        raise DataFormatError(f"{p}: not a file or folder of captures" if p.exists() else f"{p}: no such file or folder")
     suffix = p.suffix.lower()
     if suffix == ".json":
         return read_manifest(p, calibration)

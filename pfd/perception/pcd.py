@@ -8,6 +8,8 @@ naming the file and what is wrong with it.
 
 from __future__ import annotations
 
+import os
+import stat
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +37,13 @@ _TYPES: dict[tuple[str, int], str] = {
 _ENCODINGS = ("ascii", "binary", "binary_compressed")
 _PADDING = "_"  # PCL's name for padding fields; they carry no data and are dropped
 _MAX_HEADER_LINES = 64
+MAX_PCD_BYTES = 256 << 20
+"""The largest PCD file read, and the most a compressed one may decode to (bytes): a depth camera's frame
+with every field PCL records is a few MiB. A header's sizes are checked against it before anything is
+allocated, so a small file claiming gigabytes is refused, not decompressed."""
+LZF_MAX_RATIO = 104
+"""LZF emits at most 264 bytes for each 3 of a back-reference (and a literal for each literal): no stream
+decodes to more than about 88 times its size. A header that says more is lying."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,6 +57,7 @@ class PointCloud:
     width: int
     height: int
     viewpoint: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+    source: str = "<pcd>"  # the file it came from, named in errors
 
     @property
     def organised(self) -> bool:
@@ -76,9 +86,17 @@ def read_pcd(path: str | Path) -> PointCloud:
     """Read a PCD file (ascii, binary or binary_compressed)."""
     p = Path(path)
     try:
-        data = p.read_bytes()
+        with open(p, "rb") as f:
+            st = os.fstat(f.fileno())
+            if not stat.S_ISREG(st.st_mode):
+                raise DataFormatError(f"{p}: not a regular file (a PCD capture is a file)")
+            if st.st_size > MAX_PCD_BYTES:
+                raise DataFormatError(f"{p}: {st.st_size} bytes, more than the {MAX_PCD_BYTES >> 20} MiB a PCD capture may be")
+            data = f.read(MAX_PCD_BYTES + 1)
     except OSError as exc:
         raise DataFormatError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    if len(data) > MAX_PCD_BYTES:
+        raise DataFormatError(f"{p}: more than the {MAX_PCD_BYTES >> 20} MiB a PCD capture may be")
     return parse_pcd(data, str(p))
 
 
@@ -97,7 +115,7 @@ def parse_pcd(data: bytes, source: str = "<pcd>") -> PointCloud:
     for name, count, column in zip(header.names, header.counts, columns):
         if name != _PADDING:
             fields[name] = column.reshape(shape + ((count,) if count > 1 else ()))
-    return PointCloud(fields, header.width, header.height, header.viewpoint)
+    return PointCloud(fields, header.width, header.height, header.viewpoint, source)
 
 
 def depth_frame_from_pcd(
@@ -107,16 +125,17 @@ def depth_frame_from_pcd(
 
     The OpenNI clouds PCL records are back-projected from a depth image, so z *is* that image.
     """
+    src = cloud.source
     if not cloud.organised:
-        raise DataFormatError("the point cloud is not organised (height 1), so it is not a depth image")
+        raise DataFormatError(f"{src}: the point cloud is not organised (height 1), so it is not a depth image")
     if "z" not in cloud.fields:
-        raise DataFormatError(f"the point cloud has no z field (fields: {', '.join(cloud.fields)})")
+        raise DataFormatError(f"{src}: the point cloud has no z field (fields: {', '.join(cloud.fields)})")
     z = cloud.fields["z"]
     if z.ndim != 2:
-        raise DataFormatError("the z field has COUNT > 1; expected one depth value per point")
+        raise DataFormatError(f"{src}: the z field has COUNT > 1; expected one depth value per point")
     if (cloud.width, cloud.height) != (intrinsics.width, intrinsics.height):
         raise DataFormatError(
-            f"the cloud is {cloud.width}x{cloud.height} but the intrinsics are for "
+            f"{src}: the cloud is {cloud.width}x{cloud.height} but the intrinsics are for "
             f"{intrinsics.width}x{intrinsics.height}"
         )
     depth = z.astype(np.float32)
@@ -169,6 +188,8 @@ def _parse_header(data: bytes, source: str) -> _Header:
             raise DataFormatError(f"{source}: bad header: {n} FIELDS but {len(values)} {key} entries")
     if n == 0:
         raise DataFormatError(f"{source}: bad header: FIELDS is empty")
+    if any(c < 1 for c in counts):
+        raise DataFormatError(f"{source}: bad header: every COUNT must be at least 1, got {' '.join(map(str, counts))!r}")
     named = [name for name in names if name != _PADDING]
     if len(set(named)) != len(named):
         raise DataFormatError(f"{source}: bad header: duplicate field names in {' '.join(names)!r}")
@@ -182,6 +203,9 @@ def _parse_header(data: bytes, source: str) -> _Header:
     points = _single(source, "POINTS", integers("POINTS", entries.get("POINTS", [str(width * height)])))[0]
     if points != width * height:
         raise DataFormatError(f"{source}: bad header: POINTS {points} is not WIDTH x HEIGHT = {width * height}")
+    point_bytes = sum(dt.itemsize * c for dt, c in zip(dtypes, counts))
+    if points * point_bytes > MAX_PCD_BYTES:
+        raise DataFormatError(f"{source}: bad header: {points} points of {point_bytes} bytes, more than a PCD capture's {MAX_PCD_BYTES >> 20} MiB")
     try:
         viewpoint = tuple(float(v) for v in entries.get("VIEWPOINT", ["0", "0", "0", "1", "0", "0", "0"]))
     except ValueError:
@@ -255,6 +279,11 @@ def _decode_compressed(payload: memoryview, header: _Header, source: str) -> lis
     if uncompressed_size != expected:
         raise DataFormatError(
             f"{source}: the file says {uncompressed_size} uncompressed bytes but its header implies {expected}"
+        )
+    if expected > min(MAX_PCD_BYTES, LZF_MAX_RATIO * compressed_size + 1):
+        raise DataFormatError(
+            f"{source}: {compressed_size} compressed bytes cannot decode to the {expected} its header announces"
+            f" (at most {LZF_MAX_RATIO} times as many, and {MAX_PCD_BYTES >> 20} MiB)"
         )
     if len(payload) - 8 < compressed_size:
         raise DataFormatError(
