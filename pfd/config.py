@@ -8,6 +8,8 @@ degrees in the file (as people write them) and exposed in radians by properties.
 from __future__ import annotations
 
 import math
+import os
+import stat
 import sys
 from pathlib import Path
 from typing import Any, Literal
@@ -456,21 +458,61 @@ def validation_error(source: str, exc: ValidationError, error: type[ConfigError]
     return error(source, key, reason)
 
 
-def parse_toml(path: Path) -> dict[str, Any]:
-    """Read a TOML file into a dict, turning read and syntax errors into ConfigError."""
+MAX_TOML_BYTES = 1 << 20
+"""The largest configuration or course file read (bytes): a real one is a few KiB."""
+
+
+def read_text_file(path: Path, error: type[ConfigError] = ConfigError, limit: int = MAX_TOML_BYTES) -> str:
+    """A UTF-8 text file of at most ``limit`` bytes; anything else (missing, a device, too large, not
+    UTF-8) is ``error`` in one line naming the file."""
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise error(str(path), "", "not a regular file")
+            data = f.read(limit + 1)
     except FileNotFoundError:
-        raise ConfigError(str(path), "", "file not found") from None
+        raise error(str(path), "", "file not found") from None
     except OSError as exc:
-        raise ConfigError(str(path), "", f"cannot read: {exc.strerror}") from None
+        raise error(str(path), "", f"cannot read: {exc.strerror or exc}") from None
+    if len(data) > limit:
+        raise error(str(path), "", f"larger than {limit >> 10} KiB: not a pfd file")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(str(path), "", f"not UTF-8 text (byte {exc.start})") from None
+
+
+def parse_toml_text(text: str, source: str, error: type[ConfigError] = ConfigError) -> dict[str, Any]:
+    """TOML text into a dict; a syntax error, or nesting deeper than Python's parser can follow, is ``error``."""
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), "", f"invalid TOML: {exc}") from None
+        raise error(source, "", f"invalid TOML: {exc}") from None
+    except RecursionError:
+        raise error(source, "", "invalid TOML: nested too deeply") from None
+
+
+def parse_toml(path: Path) -> dict[str, Any]:
+    """Read a TOML file into a dict, turning read and syntax errors into ConfigError."""
+    return parse_toml_text(read_text_file(path), str(path))
+
+
+def _refuse_nul(data: Any, source: str, key: str = "") -> None:
+    """No string of a configuration holds a NUL byte: it would cut a path short, or fail deep in the OS."""
+    if isinstance(data, str):
+        if "\0" in data:
+            raise ConfigError(source, key, "a NUL byte in a string")
+    elif isinstance(data, dict):
+        for k, v in data.items():
+            _refuse_nul(v, source, f"{key}.{k}" if key else str(k))
+    elif isinstance(data, list):
+        for i, v in enumerate(data):
+            _refuse_nul(v, source, f"{key}[{i}]")
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<config>") -> PfdConfig:
     """Validate a dict (as read from TOML) into a PfdConfig."""
+    _refuse_nul(data, source)
     try:
         return PfdConfig.model_validate(data)
     except ValidationError as exc:

@@ -69,3 +69,27 @@ def test_a_faster_robot_is_accepted_with_a_wider_slowing_band(tmp_path):
     f = tmp_path / "fast.toml"
     f.write_text("[robot]\nmax_v = 1.5\n[safety]\nslow_distance = 1.5\n")
     assert load_config(f).robot.max_v == 1.5
+
+
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [
+        (b"\xff\xfe[robot]\n", "not UTF-8 text"),
+        (("a = " + "[" * 5000 + "]" * 5000 + "\n").encode(), "nested too deeply"),  # once a RecursionError
+        (b'[navigation]\nmap = "maps/a\\u0000b.yaml"\n', "navigation.map: a NUL byte"),  # once accepted, then "embedded null byte"
+        (b'[telemetry]\ndirectory = "/var/lib/pfd\\u0000"\n', "telemetry.directory: a NUL byte"),
+        (b'[robulab]\nhost = "10.0.0.2\\u0000"\n', "robulab.host: a NUL byte"),
+        (b"# " + b"x" * (1 << 20) + b"\n", "larger than 1024 KiB"),
+    ],
+)
+def test_unreadable_configurations_are_one_line(tmp_path, content, reason):
+    path = tmp_path / "pfd.toml"
+    path.write_bytes(content)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert reason in str(err.value) and str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_device_is_not_read_as_a_configuration():
+    with pytest.raises(ConfigError, match="/dev/zero: not a regular file"):
+        load_config("/dev/zero")

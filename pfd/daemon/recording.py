@@ -16,7 +16,6 @@ import base64
 import json
 import math
 import struct
-import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -30,7 +29,7 @@ from mcap.records import Channel, Footer, Header, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC
 
-from pfd.config import PfdConfig, config_from_dict
+from pfd.config import PfdConfig, config_from_dict, parse_toml_text
 from pfd.daemon.foxglove_schemas import LOG_LEVELS
 from pfd.daemon.telemetry import FILE_PATTERN, METADATA_NAME
 from pfd.daemon.telemetry_messages import (
@@ -52,11 +51,6 @@ from pfd.drivers.interfaces import (
 from pfd.errors import DataFormatError
 from pfd.geometry import FloatArray, Pose2D
 from pfd.pipeline import TickInputs
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
 
 _DAMAGED = (McapError, struct.error, ValueError, RuntimeError, zstandard.ZstdError)
 """What reading a cut or damaged record raises (RuntimeError: lz4; ValueError: a CRC mismatch)."""
@@ -252,7 +246,8 @@ class Recording:
 
     def config(self) -> PfdConfig:
         """The configuration the run was recorded with."""
-        return config_from_dict(tomllib.loads(self.config_toml), f"{self.files[0]} (recorded configuration)")
+        source = f"{self.files[0]} (recorded configuration)"
+        return config_from_dict(parse_toml_text(self.config_toml, source), source)
 
     def _decoded(self, topics: set[str], outcome: _Outcome | None = None) -> Iterator[tuple[Path, str, dict[str, Any]]]:
         for path in self.files:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import re
-import sys
 import zlib
 from bisect import bisect_right
 from dataclasses import dataclass, field
@@ -28,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from pfd.config import RobotConfig, validation_error
+from pfd.config import RobotConfig, parse_toml_text, read_text_file, validation_error
 from pfd.errors import CourseError
 from pfd.geometry import (
     FloatArray,
@@ -49,11 +48,6 @@ from pfd.sim_drivers.people import (
     random_height,
     shoulder_width,
 )
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
 
 PERSON_PATH_MARGIN = 0.05
 """The person's path must keep half the robot's width plus this margin from every obstacle and wall (m),
@@ -768,25 +762,14 @@ def builtin_courses() -> list[str]:
     return sorted(e.name.removesuffix(".toml") for e in _builtin_dir().iterdir() if e.name.endswith(".toml"))
 
 
-def _parse(text: str, source: str) -> dict[str, Any]:
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise CourseError(source, "", f"invalid TOML: {exc}") from None
-
-
 def load_course(name_or_path: str | Path, *, robot_width: float = RobotConfig().width) -> Course:
     """Load a built-in course by name (see :func:`builtin_courses`) or a course file by path."""
     path = Path(name_or_path)
     if path.is_file():
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise CourseError(str(path), "", f"cannot read: {exc}") from None
-        return course_from_dict(_parse(text, str(path)), str(path), robot_width)
+        return course_from_dict(parse_toml_text(read_text_file(path, CourseError), str(path), CourseError), str(path), robot_width)
     name = str(name_or_path)
     if name in builtin_courses():
         source = f"builtin:{name}"
         text = _builtin_dir().joinpath(f"{name}.toml").read_text(encoding="utf-8")
-        return course_from_dict(_parse(text, source), source, robot_width)
+        return course_from_dict(parse_toml_text(text, source, CourseError), source, robot_width)
     raise CourseError(name, "", f"no such file or built-in course (built-in: {', '.join(builtin_courses())})")
