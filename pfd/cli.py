@@ -594,7 +594,7 @@ def cmd_diag(args: argparse.Namespace) -> int:
 
 def cmd_map(args: argparse.Namespace) -> int:
     from pfd.navigation.map_tools import map_png, map_summary
-    from pfd.navigation.occupancy_map import load_map, render_course, save_map
+    from pfd.navigation.occupancy_map import MAX_MAP_CELLS, course_map_shape, load_map, render_course, save_map
 
     if args.map_command == "render":
         from pfd.sim_drivers.course import load_course
@@ -602,6 +602,9 @@ def cmd_map(args: argparse.Namespace) -> int:
         in_range(args.resolution, "--resolution", *MAP_RESOLUTION, "m")
         cfg = _config(args)
         course = load_course(args.course)
+        rows, cols = course_map_shape(course, args.resolution)
+        if rows * cols > MAX_MAP_CELLS:
+            raise ConfigError("--resolution", "", f"{args.resolution:g} m cells make a {cols} x {rows} map of {course.name}: more than {MAX_MAP_CELLS} cells; use larger ones")
         folder = folder_to_fill(args.out, "--out")
         yaml_out = file_in(folder, f"{course.name}.yaml", "--out")
         file_in(folder, f"{course.name}.{args.format}", "--out")  # the image beside it

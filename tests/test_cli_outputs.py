@@ -69,3 +69,13 @@ def test_a_course_named_like_a_path_writes_nothing_outside_the_folder(capsys, tm
     out = tmp_path / "a" / "b"
     _refused(capsys, ["map", "render", "--course", str(course), "--out", str(out)], "not a path")
     assert _listing(tmp_path) == ["course.toml"]
+
+
+def test_a_map_too_fine_for_its_course_is_refused_before_anything_is_made(capsys, tmp_path):
+    course = tmp_path / "hall.toml"
+    course.write_text(
+        'name = "hall"\n[[wall]]\npoints = [[-99.0, -99.0], [99.0, -99.0], [99.0, 99.0]]\n'
+        "[person]\npath = [[0.0, 0.0], [3.0, 0.0]]\nspeed = 1.0\nstart_after = 2.5\n[robot]\npose = [-1.2, 0.0, 0.0]\n"
+    )
+    _refused(capsys, ["map", "render", "--course", str(course), "--out", str(tmp_path / "maps"), "--resolution", "0.01"], "20010 x 20010 map")
+    assert _listing(tmp_path) == ["hall.toml"]

@@ -155,6 +155,12 @@ BAD_CASES = [
     ),
     ("point with 3 coordinates", ("[[1.0, 0.5], [1.4, 0.5],", "[[1.0, 0.5, 0.0], [1.4, 0.5],"), "obstacle[0].polygon[0]", "at most 2"),
     ("one-point person path", ("path = [[0.0, 0.0], [3.0, 0.0], [4.0, 1.5]]", "path = [[0.0, 0.0]]"), "person.path", "at least 2"),
+    ("empty person path", ("path = [[0.0, 0.0], [3.0, 0.0], [4.0, 1.5]]", "path = []"), "person.path", "at least 2"),  # once a ValueError deep in a trial
+    # A course fits in a 200 m square: 1e6 m asked a trial for 381 MiB and a map for a 1.1 GB image.
+    ("a path 1000 km long", ("[3.0, 0.0], [4.0, 1.5]]", "[3.0, 0.0], [1e6, 1.5]]"), "person.path[2][0]", "less than or equal to 100"),
+    ("a path to 1e300", ("[3.0, 0.0], [4.0, 1.5]]", "[3.0, 0.0], [4.0, 1e300]]"), "person.path[2][1]", "less than or equal to 100"),
+    ("an obstacle 100 km away", ("[[1.0, 0.5], [1.4, 0.5],", "[[1e5, 0.5], [1.4, 0.5],"), "obstacle[0].polygon[0][0]", "less than or equal to 100"),
+    ("a robot far away", ("pose = [-1.2, 0.0, 0.0]", "pose = [-1.2, -500.0, 0.0]"), "robot.pose", "within 100 m"),
     ("one-point wall", (WALL, "points = [[-2.0, -3.0]]"), "wall[0].points", "at least 2"),
     ("one-point bystander path", ("path = [[5.0, 3.0], [5.0, -2.0]]", "path = [[5.0, 3.0]]"), "bystander[0].path", "at least 2"),
     ("repeated path point", ("[3.0, 0.0], [4.0, 1.5]]", "[3.0, 0.0], [3.0, 0.0], [4.0, 1.5]]"), "person.path", "coincide"),

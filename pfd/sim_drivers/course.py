@@ -513,7 +513,12 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
-_Point = Annotated[list[float], Field(min_length=2, max_length=2)]
+COURSE_REACH = 100.0
+"""Every coordinate of a course lies within this distance (m) of its origin along each axis: a course fits
+in a 200 m square, whose map and simulated sensors stay a few MiB (1e6 m once asked for gigabytes)."""
+
+_Coordinate = Annotated[float, Field(ge=-COURSE_REACH, le=COURSE_REACH)]
+_Point = Annotated[list[_Coordinate], Field(min_length=2, max_length=2)]
 
 
 class _ObstacleModel(_Strict):
@@ -547,7 +552,7 @@ class _PauseModel(_Strict):
 
 
 class _WalkerModel(_PersonModel):
-    path: list[_Point]
+    path: Annotated[list[_Point], Field(min_length=2)]
     speed: float = Field(gt=0, le=5)
     start_after: float = Field(0.0, ge=0, le=3600)
     wander: float = Field(0.0, ge=0, le=MAX_WANDER)
@@ -575,6 +580,13 @@ class _GroupModel(_Strict):
 
 class _RobotModel(_Strict):
     pose: Annotated[list[float], Field(min_length=3, max_length=3)]
+
+    @field_validator("pose")
+    @classmethod
+    def _on_the_course(cls, pose: list[float]) -> list[float]:
+        if not all(abs(c) <= COURSE_REACH for c in pose[:2]):
+            raise ValueError(f"the robot must start within {COURSE_REACH:g} m of the course's origin along each axis")
+        return pose
 
 
 COURSE_NAME = r"[A-Za-z0-9][A-Za-z0-9 ._-]{0,63}"
