@@ -19,6 +19,7 @@ from pfd import __version__
 from pfd.allocator import keep_arrays_in_heap
 from pfd.cli_numbers import in_range
 from pfd.output_paths import file_in, file_to_write, folder_to_fill
+from pfd.terminal_text import printable
 from pfd.config import PfdConfig, load_config, render_toml, with_overrides
 from pfd.errors import ConfigError, DataFormatError, PfdError
 from pfd.log import configure_logging
@@ -278,6 +279,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
             print(f"recording: {', '.join(str(p) for p in telemetry.files)}")
         _print_result(result)
         _say_if_late(control.stats, args.speed_up)
+        if control.interrupted_by:
+            sig = control.interrupted_by[0]
+            print(f"stopped by {sig.name} before the course was done: the figures cover the part that ran")
+            return 128 + int(sig)
     if plot_out is not None:
         from pfd.evaluation.plots import plot_trial
 
@@ -675,22 +680,34 @@ def cmd_status(args: argparse.Namespace) -> int:
         last = state_from_journal()
         if last is None:
             raise
-        print(f"pfd: {exc}; the journal's last state ({last.get('timestamp', '?')}): {last.get('state')}" + (f": {last['reason']}" if last.get("reason") else ""))
+        print(printable(f"pfd: {exc}; the journal's last state ({last.get('timestamp', '?')}): {last.get('state')}" + (f": {last['reason']}" if last.get("reason") else "")))
         return 3
     if args.json:
         print(json.dumps(snapshot))
         return 0
-    line = f"pfd {snapshot.get('state', '?')}" + (f": {snapshot['reason']}" if snapshot.get("reason") else "")
-    print(line)
-    engagement = snapshot.get("engagement") or {}
-    if engagement:
-        signature = engagement.get("signature") or {}
-        body = f", {signature['height_m']:.2f} m tall, {signature['shoulder_width_m']:.2f} m across the shoulders" if signature.get("frames") else ""
-        print(f"  target: {engagement.get('state')}" + (f" (engaged by {engagement['how']}{body})" if engagement.get("how") else ""))
+    print(_status_lines(snapshot))
+    return 0
+
+
+def _status_lines(snapshot: dict[str, object]) -> str:
+    """`pfd status` for people: the daemon's answer, every string of it made printable (no escape sequence
+    from the socket reaches the terminal), numbers shown only where they are numbers."""
+    reason = snapshot.get("reason")
+    lines = [f"pfd {printable(snapshot.get('state', '?'))}" + (f": {printable(reason)}" if reason else "")]
+    engagement = snapshot.get("engagement")
+    if isinstance(engagement, dict) and engagement:
+        signature = engagement.get("signature")
+        body = ""
+        if isinstance(signature, dict) and signature.get("frames"):
+            height, width = signature.get("height_m"), signature.get("shoulder_width_m")
+            if isinstance(height, (int, float)) and isinstance(width, (int, float)):
+                body = f", {height:.2f} m tall, {width:.2f} m across the shoulders"
+        how = engagement.get("how")
+        lines.append(f"  target: {printable(engagement.get('state'))}" + (f" (engaged by {printable(how)}{body})" if how else ""))
     for key in ("algorithm", "dry_run", "mode", "stop_reason", "person", "track_id", "loss_events", "ticks", "held_ticks", "overruns", "failures", "max_lateness_s", "recording"):
         if snapshot.get(key) not in (None, ""):
-            print(f"  {key}: {snapshot[key]}")
-    return 0
+            lines.append(f"  {key}: {printable(snapshot[key])}")
+    return "\n".join(lines)
 
 
 def cmd_request(args: argparse.Namespace) -> int:
@@ -721,10 +738,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except (ConfigError, DataFormatError) as exc:
-        print(f"pfd: error: {exc}", file=sys.stderr)
+        print(f"pfd: error: {printable(exc)}", file=sys.stderr)
         return 2
     except PfdError as exc:
-        print(f"pfd: error: {exc}", file=sys.stderr)
+        print(f"pfd: error: {printable(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130

@@ -1,7 +1,9 @@
 """The `pfd` command line: config show/check, trial, sim, detect; exit codes and one-line errors."""
 
 import json
+import os
 import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -47,7 +49,7 @@ def test_bad_config_refuses_to_start_without_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pfd.cli", "trial", "--config", str(bad)], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
-    assert proc.stderr.strip().splitlines() == [f"pfd: error: {bad}: follower.u1: Input should be greater than 0 (got -0.5)"]
+    assert proc.stderr.strip().splitlines() == [f"pfd: error: {bad}: follower.u1: Input should be greater than or equal to 0.05 (got -0.5)"]
 
 
 def test_bad_course_file_is_one_line_exit_2(capsys, tmp_path):
@@ -132,3 +134,24 @@ def test_a_malformed_map_is_one_line_and_exit_2(capsys, tmp_path):
     assert main(["map", "show", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("pfd: error:") and "bad.yaml" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_sim_stopped_by_a_signal_says_so_and_exits_128_plus_the_signal(capsys, monkeypatch, sig, code):
+    """Once it exited 0 and printed the metrics as if the course had been done."""
+    from pfd.evaluation.trials import TrialRecorder
+
+    record = TrialRecorder.record_tick
+    ticks = []
+
+    def interrupting(self, out):
+        ticks.append(out.t)
+        if len(ticks) == 30:
+            os.kill(os.getpid(), sig)
+        return record(self, out)
+
+    monkeypatch.setattr(TrialRecorder, "record_tick", interrupting)
+    assert main(["sim", "--course", "short", "--speed-up", "10"]) == code
+    out = capsys.readouterr().out
+    assert f"stopped by {sig.name} before the course was done" in out
+    assert len(ticks) < 60  # it stopped at once

@@ -225,6 +225,34 @@ def _corrupt(stream: bytes, rate: float, rng: random.Random) -> tuple[bytes, set
     return bytes(data), hit
 
 
+def _read_despite_damage(stream: bytes, start: int) -> tuple[int, int] | None:
+    """(scan number, length) a damaged telegram at ``start`` is read as, if it still is a valid one: found
+    (its sync, coordination flag and size plausible), its CRC matching at a length its header allows (the
+    shortest), and a distance block; else None."""
+    if stream[start : start + 6] != bytes(6) or stream[start + 20 : start + 22] != b"\xbb\xbb":
+        return None
+    for n in sorted(n for _, n in S300Parser()._plan(bytes(stream[start + 6 : start + 12]))):
+        if start + n <= len(stream) and ref_crc(stream[start + 4 : start + n - 2]) == int.from_bytes(stream[start + n - 2 : start + n], "little"):
+            return int.from_bytes(stream[start + 14 : start + 18], "little"), n
+    return None
+
+
+def _scans_read(stream: bytes, spans: list[tuple[int, int]], touched: set[int]) -> list[int]:
+    """The scan numbers a correct reader gets from ``stream``: every untouched telegram, and the touched ones
+    still valid (:func:`_read_despite_damage`), a valid one read longer than its own swallowing what it covers."""
+    out: list[int] = []
+    covered = 0
+    for k, (a, _) in enumerate(spans):
+        if a < covered:
+            continue
+        if k not in touched:
+            out.append(1000 + k)
+        elif (read := _read_despite_damage(stream, a)) is not None:
+            out.append(read[0])
+            covered = a + read[1]
+    return out
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_one_percent_corruption_loses_only_touched_telegrams(seed: int) -> None:
@@ -240,15 +268,13 @@ def test_one_percent_corruption_loses_only_touched_telegrams(seed: int) -> None:
         pos += len(telegram)
     stream, hit = _corrupt(b"".join(parts), 0.01, rng)
     touched = {k for k, (a, b) in enumerate(spans) if any(a <= i < b for i in hit)}
-    # CRC-16 lets one corruption in 65536 through: a telegram whose damage left its header alone and its CRC
-    # matching is a valid telegram to any reader (over a run of this test, some 2 % of the time).
-    undetectable = {
-        k for k in touched
-        if not any(spans[k][0] <= i < spans[k][0] + 24 for i in hit)  # the 24 header bytes
-        and ref_crc(stream[spans[k][0] + 4 : spans[k][1] - 2]) == int.from_bytes(stream[spans[k][1] - 2 : spans[k][1]], "little")
-    }
+    # CRC-16 lets one corruption in 65536 through, at each length a header's size field allows (the variants
+    # of the protocol put the CRC 4, 8 or 14 bytes after the values): a damaged telegram whose CRC still
+    # matches is a valid telegram to any reader, read as the scan its header now says. Over a run of this
+    # test that happens some 5 % of the time (seed 215701 matched at a shorter length than its own, seed
+    # 3430485236 with its scan number hit); everything else touched is lost, nothing untouched is.
     out, p = parse(*(stream[i : i + 64] for i in range(0, len(stream), 64)))
-    expected = [1000 + k for k in range(150) if k not in touched or k in undetectable]
+    expected = _scans_read(stream, spans, touched)
     assert [t.scan_number for t in out] == expected
     assert len(expected) > 50  # the test means something
     assert p.counters.telegrams == len(expected)

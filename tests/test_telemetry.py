@@ -8,6 +8,7 @@ import math
 import os
 import re
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -481,3 +482,19 @@ def test_events_and_ground_truth_read_back(tmp_path: Path) -> None:
     assert first.t == 0.5 and first.robot == Pose2D(1.0, 2.0, 0.5) and np.array_equal(first.person, [3.0, 4.0])
     assert second.person is None
     assert rec.tick_count == 0 and not rec.truncated
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o000])
+def test_recordings_are_private_to_their_owner_and_group_whatever_the_umask(sim_ticks: list[Tick], tmp_path: Path, umask: int) -> None:
+    """Recordings hold depth images of people: 0640 files in 0750 folders, not 0644 in 0755 as a run
+    outside systemd once made them. A folder that already exists keeps the mode its owner gave it."""
+    existing = stat.S_IMODE(tmp_path.stat().st_mode)
+    old = os.umask(umask)
+    try:
+        target = tmp_path / "runs" / "today"
+        writer = _record(_cfg(target, rotate_mb=0.1), sim_ticks[:60])
+    finally:
+        os.umask(old)
+    assert writer.files and all(stat.S_IMODE(p.stat().st_mode) == 0o640 for p in writer.files)
+    assert stat.S_IMODE(target.stat().st_mode) == stat.S_IMODE((tmp_path / "runs").stat().st_mode) == 0o750
+    assert stat.S_IMODE(tmp_path.stat().st_mode) == existing  # it existed: left as it was

@@ -45,6 +45,11 @@ class LiveView:
         self._channels: dict[str, Any] = {}
         self.port = int(self._server.port)
         log.info("live view", url=f"ws://{tel.live_host}:{self.port}", note="open it in Foxglove: Open connection, Foxglove WebSocket")
+        if tel.live_allow_remote:
+            log.warning(
+                "live view reachable from other computers, without authentication, with depth images of people",
+                host=tel.live_host, port=self.port, key="telemetry.live_allow_remote",
+            )  # fmt: skip
 
     def _channel(self, topic: str) -> Any:
         channel = self._channels.get(topic)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import signal
 import time
 from collections import deque
 from collections.abc import Callable
@@ -208,6 +209,8 @@ class ControlLoop:
         self.fresh = False
         """Whether the last tick's outputs came from a step of its own (False: the previous step's, held)."""
         self._step: tuple[TickInputs, asyncio.Future[TickOutputs]] | None = None
+        self.interrupted_by: list[signal.Signals] = []
+        """Signals (SIGINT, SIGTERM) that stopped the loop before its job was done; empty when it finished."""
         self._slow_steps = Episodes("pipeline step slower than the tick; sending the last commands again", "pipeline steps on time again")
         self._overruns = Episodes("loop overrun", "loop on time again")
 

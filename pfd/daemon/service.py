@@ -165,12 +165,15 @@ async def run_service(
     loop = asyncio.get_running_loop()
     signals = (signal.SIGINT, signal.SIGTERM) if handle_signals else ()
 
-    def on_signal() -> None:
+    received: list[signal.Signals] = []
+
+    def on_signal(sig: signal.Signals) -> None:
+        received.append(sig)
         stop.set()
         _safely(stop_motion, devices)  # zero now, not at the next tick
 
     for sig in signals:
-        loop.add_signal_handler(sig, on_signal)
+        loop.add_signal_handler(sig, on_signal, sig)
     machine = StateMachine(clock.now())
     narrator = TickNarrator(status_every_s)
     record = _Quiet("recording")
@@ -199,6 +202,7 @@ async def run_service(
     control = ControlLoop(
         devices, pipeline, cfg.loop.rate_hz, clock, before_tick, finish_tick, overrun_stop_s=cfg.loop.overrun_stop_s, motion=motion
     )
+    control.interrupted_by = received  # the signals that stopped the run, if any
     started: list[Device] = []
     try:
         if status is not None:

@@ -155,12 +155,17 @@ def read_status(path: str | Path, timeout: float = 2.0, request: str = "") -> di
         raise StatusUnavailableError(f"no pfd daemon answers on {path} ({exc.__class__.__name__})") from None
     except PermissionError:
         raise StatusUnavailableError(f"not allowed to read {path}: run as root or a member of the pfd group") from None
+    except OSError as exc:  # a path longer than a UNIX socket's address, not a socket, ...
+        raise StatusUnavailableError(f"cannot reach a daemon on {path}: {exc.strerror or exc}") from None
     finally:
         sock.close()
     try:
-        return json.loads(data)
-    except json.JSONDecodeError:
-        raise StatusUnavailableError(f"{path}: the daemon's answer is not a status line") from None
+        answer = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        answer = None
+    if not isinstance(answer, dict):
+        raise StatusUnavailableError(f"{path}: the daemon's answer is not a status line")
+    return answer
 
 
 JournalReader = Callable[[list[str]], str]

@@ -110,6 +110,23 @@ class _NoFiles:
         pass
 
 
+RECORDING_MODE = 0o640
+FOLDER_MODE = 0o750
+"""Recordings hold depth images of people: readable by their owner and group (pfd's, on the robot) only,
+whatever the umask of whoever started the run."""
+
+
+def _make_private_folder(directory: Path) -> None:
+    """``directory`` and the parents pfd creates for it, 0750; an existing one is left as its owner set it."""
+    missing = [d for d in (directory, *directory.parents) if not d.exists()]
+    for d in reversed(missing):
+        try:
+            d.mkdir(mode=FOLDER_MODE)
+        except FileExistsError:  # made meanwhile by someone else: theirs
+            continue
+        os.chmod(d, FOLDER_MODE)  # mkdir's mode goes through the umask
+
+
 class _Files:
     """The files of one recording: named, opened, flushed, rotated and closed on the writer thread."""
 
@@ -133,9 +150,11 @@ class _Files:
             path = self.directory / f"pfd-{self._stamp}-{self._name_index:03d}.mcap"
             self._name_index += 1
             try:
-                f = open(path, "xb")  # noqa: SIM115 - closed by close_current
+                # 0640 whatever the umask: a recording holds depth images of people.
+                f = os.fdopen(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, RECORDING_MODE), "wb")
             except FileExistsError:  # a run started in the same second: keep its files
                 continue
+            os.fchmod(f.fileno(), RECORDING_MODE)
             break
         writer = Writer(f, chunk_size=self._chunk_size, compression=self._compression)
         writer.start(library=f"pfd {__version__}")
@@ -238,7 +257,7 @@ class TelemetryWriter:
         self._live = live
         try:
             if isinstance(self._files, _Files):
-                directory.mkdir(parents=True, exist_ok=True)
+                _make_private_folder(directory)
                 self._files.open_next()
         except OSError as exc:
             raise ConfigError(str(directory), "telemetry.directory", f"cannot write recordings there ({exc.strerror or exc})") from None
