@@ -47,6 +47,9 @@ def _add_world(p: argparse.ArgumentParser) -> None:
 SPEED_UP = (0.1, 10.0)
 """`pfd sim --speed-up`: from slow motion to as fast as a loop of a few milliseconds a tick may keep 30 Hz."""
 
+CAMERA_HEIGHT = (0.1, 5.0)
+"""`pfd detect --camera-height` (m): from a camera on the floor to one on a tall mast."""
+
 MAP_RESOLUTION = (0.01, 1.0)
 """`pfd map render --resolution` (m): from 1 cm to 1 m cells."""
 
@@ -203,8 +206,7 @@ def _print_result(result: object) -> None:
     assert isinstance(result, TrialResult)
     print(
         f"completion {result.completion_ratio * 100:.2f} %  loss-of-track {result.loss_of_track_events}  "
-        f"length ratio {result.length_ratio * 100:.1f} %  path error mean {result.path_error_mean_m * 100:.2f} cm "
-        f"max {result.path_error_max_m * 100:.2f} cm  collisions {result.collisions}  "
+        f"length ratio {result.length_ratio * 100:.1f} %  {result.path_error_text()}  collisions {result.collisions}  "
         f"simulated {result.sim_time_s:.1f} s in {result.wall_time_s:.1f} s"
     )
 
@@ -337,8 +339,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
     from pfd.perception.floor import Floor
 
     cfg = _config(args)
-    if args.camera_height is not None and not (math.isfinite(args.camera_height) and args.camera_height > 0):
-        raise ConfigError("--camera-height", "", f"{args.camera_height} is not a height above the floor: it must be a positive number of metres")
+    if args.camera_height is not None:
+        in_range(args.camera_height, "--camera-height", *CAMERA_HEIGHT, "m")
     tilt = None if args.tilt_deg is None else tilt_from_deg(args.tilt_deg, "--tilt-deg")
     calibration = None if args.intrinsics is None else read_calibration(args.intrinsics)
     captures = [c for path in args.paths for c in list_captures(path, calibration)]  # every input checked before any is used
@@ -662,7 +664,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         r = report.result
         print(
             f"completion {r.completion_ratio * 100:.2f} %  length ratio {r.length_ratio * 100:.1f} %  "
-            f"path error mean {r.path_error_mean_m * 100:.2f} cm max {r.path_error_max_m * 100:.2f} cm (from the recorded ground truth)"
+            f"{r.path_error_text()} (from the recorded ground truth)"
         )
     return 0
 

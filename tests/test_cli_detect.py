@@ -216,8 +216,7 @@ def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path: Path, make, names: s
         (["--tilt-deg", "90"], "--tilt-deg: 90 deg is not a camera tilt"),
         (["--tilt-deg", "-91.5"], "--tilt-deg: -91.5 deg is not a camera tilt"),
         (["--tilt-deg", "nan"], "--tilt-deg: nan deg is not a camera tilt"),
-        (["--camera-height", "0"], "--camera-height: 0.0 is not a height"),
-        (["--camera-height", "inf"], "--camera-height: inf is not a height"),
+        *((["--camera-height", h], f"--camera-height: must be from 0.1 to 5 m, got {h}") for h in ("0", "-5", "inf", "nan", "1e+09")),
     ],
 )
 def test_bad_priors_on_the_command_line_exit_2(capsys, argv: list[str], reason: str) -> None:

@@ -363,3 +363,12 @@ def test_map_png_draws_the_map(tmp_path):
     colours = {tuple(int(v) for v in c) for c in np.unique(rgb, axis=0)}
     assert (0, 0, 0) in colours and (255, 255, 255) in colours
     assert any(abs(r - 199) <= 2 and abs(b - 224) <= 2 for r, _, b in colours)  # the unknown blue-gray
+
+
+@pytest.mark.parametrize(("written", "value"), [("5e-2", 0.05), ("5.0e-2", 0.05), ("1E-1", 0.1), ("'0.05'", 0.05), ("+.05", 0.05)])
+def test_numbers_written_with_an_exponent_are_numbers(tmp_path, written, value):
+    """PyYAML (YAML 1.1) reads 5e-2 as a string; map_server's yaml-cpp, and YAML 1.2, read 0.05: so does pfd."""
+    (tmp_path / "room.pgm").write_bytes(_pgm(PIXELS))
+    (tmp_path / "room.yaml").write_text(_yaml(resolution=written, origin="[-1e0, 2.5E+0, 0]"))
+    m = load_map(tmp_path / "room.yaml")
+    assert m.resolution == value and m.origin[:2] == (-1.0, 2.5)

@@ -25,3 +25,24 @@ def test_report_json_shape(cfg, short_course):
     assert doc["summary"]["completion_ratio"]["std"] == 0.0
     table = format_table("path-following", short_course, [r])
     assert "Path-completion success ratio [%]" in table and "Path error" in table
+
+
+def test_a_trial_whose_robot_never_joined_the_path_has_no_path_error_not_zero(cfg, short_course):
+    """A failed trial once reported 0.00 cm, which pulled a table's averages down; now its path error is
+    not measured: left out of the figures, said under the table, and null in the JSON (which has no NaN)."""
+    import math
+
+    import numpy as np
+
+    from pfd.evaluation.trials import trial_result
+
+    start = short_course.robot_pose.position
+    never = trial_result(short_course, cfg, 1, np.array([start, start]), short_course.person.path, loss_of_track_events=0, collisions=0, sim_time_s=5.0, wall_time_s=0.1)
+    followed = run_trial(short_course, cfg, seed=0)
+    assert math.isnan(never.path_error_mean_m) and math.isnan(never.path_error_max_m) and "not measured" in never.path_error_text()
+    table = format_table("path-following", short_course, [followed, never])
+    mean_row = next(line for line in table.splitlines() if line.startswith("Path error, mean per trial"))
+    assert float(mean_row.split()[-4]) == round(followed.path_error_mean_m * 100, 2)  # the failed trial is not a 0 in it
+    assert "1 of 2 trials never joined the person's path" in table
+    doc = json.loads(json.dumps(report("path-following", short_course, [followed, never]), allow_nan=False))
+    assert doc["trials"][1]["path_error_mean_m"] is None

@@ -119,7 +119,10 @@ class Summary:
 
     @classmethod
     def of(cls, values: ArrayLike) -> Summary:
+        """Over the values measured: NaN is a trial where the metric has no sample (a robot that never
+        joined the path has no path error), left out rather than counted as 0."""
         v = np.asarray(values, dtype=float)
+        v = v[~np.isnan(v)]
         if v.size == 0:
             return cls(float("nan"), float("nan"), float("nan"), float("nan"))
         return cls(float(v.mean()), float(v.max()), float(v.min()), float(v.std(ddof=1)) if v.size > 1 else 0.0)

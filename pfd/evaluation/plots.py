@@ -50,7 +50,7 @@ def plot_trial(course: Course, result: TrialResult, path: str | Path, title: str
     ax.set_ylabel("y [m]")
     metrics = (
         f"completion {result.completion_ratio * 100:.2f} %, length ratio {result.length_ratio * 100:.1f} %, "
-        f"path error mean {result.path_error_mean_m * 100:.1f} cm / max {result.path_error_max_m * 100:.1f} cm, "
+        f"{result.path_error_text(1)}, "
         f"loss-of-track {result.loss_of_track_events}, collisions {result.collisions}"
     )
     ax.set_title((title + "\n" if title else "") + metrics, fontsize=8)

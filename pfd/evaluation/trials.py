@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -77,6 +78,12 @@ class TrialResult:
     @property
     def adaptive(self) -> bool:
         return not math.isnan(self.localization_error_mean_m)
+
+    def path_error_text(self, digits: int = 2) -> str:
+        """The path error as people read it: "mean M cm max X cm", or why there is none."""
+        if math.isnan(self.path_error_mean_m):
+            return "path error not measured (the robot never joined the person's path)"
+        return f"path error mean {self.path_error_mean_m * 100:.{digits}f} cm max {self.path_error_max_m * 100:.{digits}f} cm"
 
     def as_json(self) -> dict[str, float | int]:
         d = asdict(self)
@@ -198,8 +205,8 @@ def trial_result(
         completion_ratio=completion_ratio(ground, robot[-1], float(cfg.follower.follow_distance)),
         loss_of_track_events=loss_of_track_events,
         length_ratio=length_ratio(robot, person),
-        path_error_mean_m=float(errors.mean()) if len(errors) else 0.0,
-        path_error_max_m=float(errors.max()) if len(errors) else 0.0,
+        path_error_mean_m=float(errors.mean()) if len(errors) else math.nan,  # never on the path: not measured
+        path_error_max_m=float(errors.max()) if len(errors) else math.nan,
         collisions=collisions,
         sim_time_s=sim_time_s,
         wall_time_s=wall_time_s,
@@ -278,13 +285,25 @@ def summarize(results: list[TrialResult]) -> dict[str, dict[str, float]]:
 
 
 def report(algorithm: str, course: Course, results: list[TrialResult]) -> dict[str, object]:
-    """The JSON document of a set of trials."""
-    return {
-        "algorithm": algorithm,
-        "course": course.name,
-        "trials": [r.as_json() for r in results],
-        "summary": summarize(results),
-    }
+    """The JSON document of a set of trials; a metric not measured (NaN) is null, as JSON has no NaN."""
+    return _nan_as_null(
+        {
+            "algorithm": algorithm,
+            "course": course.name,
+            "trials": [r.as_json() for r in results],
+            "summary": summarize(results),
+        }
+    )
+
+
+def _nan_as_null(value: Any) -> Any:
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _nan_as_null(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_nan_as_null(v) for v in value]
+    return value
 
 
 def format_table(algorithm: str, course: Course, results: list[TrialResult], follow_distance: float | None = None) -> str:
@@ -318,6 +337,9 @@ def format_table(algorithm: str, course: Course, results: list[TrialResult], fol
             f"reference: a robot that heads straight for the person whenever they are more than {follow_distance:.2f} m away "
             f"travels {ratio * 100:.1f} % of the marked path (no obstacles in its way)"
         )
+    unjoined = sum(1 for r in results if math.isnan(r.path_error_mean_m))
+    if unjoined:
+        lines.append(f"path error: {unjoined} of {len(results)} trials never joined the person's path (no sample), left out of its figures")
     sim = sum(r.sim_time_s for r in results)
     wall = sum(r.wall_time_s for r in results)
     lines.append(f"simulated {sim:.0f} s in {wall:.1f} s of trial time ({sim / wall if wall else 0:.1f}x real time)")

@@ -12,6 +12,7 @@ with a map file is one :class:`~pfd.errors.DataFormatError` line naming the file
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -165,7 +166,14 @@ def _required(path: Path, data: dict[str, Any], key: str) -> Any:
     return data[key]
 
 
+_YAML12_NUMBER = re.compile(r"[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?")
+"""A number as YAML 1.2 (and yaml-cpp, which map_server uses) reads it. PyYAML follows YAML 1.1, whose
+floats need a dot: it reads ``5e-2`` as a string, though map_server reads it as 0.05."""
+
+
 def _number(path: Path, key: str, value: Any) -> float:
+    if isinstance(value, str) and _YAML12_NUMBER.fullmatch(value.strip()):
+        value = float(value)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise _error(path, key, f"expected a finite number, got {value!r}")
     return float(value)
