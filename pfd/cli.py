@@ -255,7 +255,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.devices == "emulated" and args.speed_up != 1.0:
         raise ConfigError("--speed-up", "", "emulated devices run in real time, as the drivers' timeouts do; drop --speed-up")
     cfg = _config(args)
-    course = load_course(args.course)
+    course = load_course(args.course, robot_width=float(cfg.robot.width))
     if args.devices == "emulated":
         result = asyncio.run(_sim_emulated(course, cfg))
         _print_result(result)
@@ -302,7 +302,7 @@ def cmd_trial(args: argparse.Namespace) -> int:
     if args.trials < 1:
         raise ConfigError("--trials", "", "must be at least 1")
     cfg = _config(args)
-    course = load_course(args.course)
+    course = load_course(args.course, robot_width=float(cfg.robot.width))
     build_pipeline(course, cfg, cfg.sim.seed)  # a map or start pose that does not fit fails here, before any trial
     # Where the results go is checked before the trials run, not after.
     json_out = file_to_write(args.json, "--json") if args.json else None
@@ -608,7 +608,7 @@ def cmd_map(args: argparse.Namespace) -> int:
 
         in_range(args.resolution, "--resolution", *MAP_RESOLUTION, "m")
         cfg = _config(args)
-        course = load_course(args.course)
+        course = load_course(args.course, robot_width=float(cfg.robot.width))
         rows, cols = course_map_shape(course, args.resolution)
         if rows * cols > MAX_MAP_CELLS:
             raise ConfigError("--resolution", "", f"{args.resolution:g} m cells make a {cols} x {rows} map of {course.name}: more than {MAX_MAP_CELLS} cells; use larger ones")

@@ -171,3 +171,12 @@ def test_a_person_standing_inside_an_inflated_obstacle_is_approached_to_a_free_p
     assert result.collisions == 0
     assert polyline_polygon_distance(end[None, :], np.array(box)) >= robot_radius(cfg)  # the footprint clear of the box
     assert math.hypot(*(end - [5.0, 0.0])) <= cfg.follower.follow_distance + 0.3  # and it came to the person
+
+
+def test_a_course_that_leaves_the_given_map_is_refused(adaptive, tmp_path, slalom):
+    """Once accepted, then the log filled with "outside the map" at every re-plan."""
+    small = save_map(render_course(load_course("short"), resolution=0.05), tmp_path / "room.yaml")
+    cfg = with_overrides(adaptive, navigation={"map": str(small)})
+    with pytest.raises(ConfigError, match=r"builtin:slalom: person.path leaves the map at \(.*\): the map does not cover the course"):
+        navigation_map(cfg, slalom)
+    assert navigation_map(cfg, load_course("short")).shape  # its own course fits

@@ -79,3 +79,12 @@ def test_a_map_too_fine_for_its_course_is_refused_before_anything_is_made(capsys
     )
     _refused(capsys, ["map", "render", "--course", str(course), "--out", str(tmp_path / "maps"), "--resolution", "0.01"], "20010 x 20010 map")
     assert _listing(tmp_path) == ["hall.toml"]
+
+
+def test_a_course_too_narrow_for_the_configured_robot_is_refused(capsys, tmp_path):
+    """The course's clearance was checked against the default 0.4 m robot whatever robot.width said."""
+    cfg = tmp_path / "wide.toml"
+    cfg.write_text("[robot]\nwidth = 2.0\n")
+    for argv in (["trial", "--trials", "1", "--no-progress"], ["sim"], ["map", "render", "--out", str(tmp_path / "maps")]):
+        _refused(capsys, [*argv, "--course", "short", "-c", str(cfg)], "clearance")
+    assert _listing(tmp_path) == ["wide.toml"]

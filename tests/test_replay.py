@@ -69,3 +69,13 @@ def test_pfd_replay_refuses_a_file_that_is_not_a_recording(tmp_path, capsys):
     assert main(["replay", str(bogus)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"pfd: error: {bogus}: not an MCAP recording")
+
+
+def test_pfd_replay_refuses_a_course_other_than_the_recordings(cfg, short_course, tmp_path, capsys):
+    """`--course slalom` on a recording of `short` once computed metrics against the wrong path, without a word."""
+    _record(short_course, cfg, tmp_path, 2.0)
+    capsys.readouterr()
+    assert main(["replay", str(tmp_path), "--course", "slalom"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "recorded on the course 'short', not 'slalom'" in err
+    assert main(["replay", str(tmp_path), "--course", "short"]) == 0  # the same course, named again: fine

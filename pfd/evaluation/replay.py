@@ -20,6 +20,7 @@ from pfd.config import PfdConfig
 from pfd.daemon.recording import RecordedTick, read_recording
 from pfd.drivers.interfaces import DepthFrame
 from pfd.evaluation.trials import TrialResult, trial_result
+from pfd.errors import DataFormatError, PfdError
 from pfd.geometry import FloatArray
 from pfd.pipeline import build_pipeline
 from pfd.sim_drivers.course import Course, load_course
@@ -58,16 +59,30 @@ def _difference(tick: RecordedTick, v: float, omega: float, pan_rate: float) -> 
     return max(abs(v - out["v"]), abs(omega - out["omega"]), abs(pan_rate - out["pan_rate"]))
 
 
+def _course_name(recorded: str) -> str | None:
+    """The name of the course a recording names (a built-in's name or a course file), None if it cannot be read."""
+    try:
+        return load_course(recorded).name
+    except PfdError:
+        return None
+
+
 def replay(source: str | Path, cfg: PfdConfig | None = None, course: Course | None = None) -> ReplayReport:
     """Re-run the pipeline on the recording at ``source`` (a file or a directory of rotated files)."""
     started = time.perf_counter()
     recording = read_recording(source)
     cfg = cfg if cfg is not None else recording.config()
     meta = recording.metadata
-    if course is None and meta.get("course"):
-        course = load_course(meta["course"])
+    recorded = meta.get("course")
+    if course is None and recorded:
+        course = load_course(recorded)
+    elif course is not None and recorded and _course_name(recorded) not in (None, course.name):
+        raise DataFormatError(f"{source}: recorded on the course {_course_name(recorded)!r}, not {course.name!r}: its metrics would be against the wrong path")
+    seed = meta.get("seed", "0")
+    if not seed.isdigit():
+        raise DataFormatError(f"{source}: the recording's seed {seed!r} is not a number")
     detections = _RecordedDetections()
-    pipeline = build_pipeline(course, cfg, int(meta.get("seed", "0")))
+    pipeline = build_pipeline(course, cfg, int(seed))
     pipeline.detector = detections
     ticks = same = 0
     worst = 0.0

@@ -40,12 +40,24 @@ def navigation_map(cfg: PfdConfig, course: Course | None = None) -> OccupancyMap
     if cfg.navigation.map:
         occupancy = load_map(cfg.navigation.map)
         check_map(occupancy, cfg, cfg.navigation.map)
+        if course is not None:
+            _course_on_map(course, occupancy, cfg.navigation.map)
         return occupancy
     if course is None:
         raise ConfigError("configuration", "navigation.map", "the adaptive algorithm needs a pre-built map (a ROS map_server YAML)")
     occupancy = render_course(course, height=float(cfg.robot.laser_height))
     check_map(occupancy, cfg, f"map rendered from {course.source}")
     return occupancy
+
+
+def _course_on_map(course: Course, occupancy: OccupancyMap, source: str) -> None:
+    """A simulated course run on a given map must lie on it: a person walking off the map would be planned
+    for nowhere (and warned about at every re-plan)."""
+    for key, walker in (("person.path", course.person), *((f"bystander[{i}].path", b) for i, b in enumerate(course.bystanders))):
+        outside = ~occupancy.inside(occupancy.world_to_cell(walker.path))
+        if outside.any():
+            x, y = walker.path[int(np.argmax(outside))]
+            raise ConfigError(source, "", f"{course.source}: {key} leaves the map at ({x:.2f}, {y:.2f}): the map does not cover the course")
 
 
 def start_pose(cfg: PfdConfig, occupancy: OccupancyMap, course: Course | None = None) -> Pose2D:
