@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ipaddress
+
 import re
 import shutil
 import subprocess
@@ -152,6 +154,25 @@ def test_hardening_leaves_the_serial_and_usb_devices_reachable(unit: Unit) -> No
     for module in ("usbserial", "cdc_acm"):
         assert f"modprobe@{module}.service" in words(unit, "Unit", "Wants")
         assert f"modprobe@{module}.service" in words(unit, "Unit", "After")
+
+
+def _bytes(size: str) -> int:
+    units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
+    return int(size[:-1]) * units[size[-1]] if size[-1] in units else int(size)
+
+
+def test_memory_tasks_proc_and_addresses_are_bounded(unit: Unit) -> None:
+    """A leak or a runaway input is stopped by the kernel; /proc shows pfd itself only; IP traffic reaches
+    this computer and the subnet of the configured base, nothing wider."""
+    assert 256 << 20 <= _bytes(one(unit, "Service", "MemoryHigh")) < _bytes(one(unit, "Service", "MemoryMax")) <= 2 << 30
+    assert 16 <= int(one(unit, "Service", "TasksMax")) <= 256
+    assert one(unit, "Service", "ProcSubset") == "pid" and one(unit, "Service", "ProtectProc") == "invisible"
+    assert one(unit, "Service", "IPAddressDeny") == "any"
+    allowed = words(unit, "Service", "IPAddressAllow")
+    base = ipaddress.ip_address(load_config(None).robulab.host)
+    nets = [ipaddress.ip_network(a) for a in allowed if a != "localhost"]
+    assert "localhost" in allowed and any(base in n for n in nets)
+    assert all(n.prefixlen >= 24 for n in nets)  # the robot's own subnet, not every private range
 
 
 def test_writable_directories_match_the_configuration_defaults(unit: Unit) -> None:
