@@ -7,7 +7,7 @@ equations 2 and 4 write ``tan`` where the angle is meant; here they are ``atan2`
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -219,23 +219,20 @@ def point_in_polygon(points: ArrayLike, polygon: ArrayLike) -> NDArray[np.bool_]
     return np.count_nonzero(crosses & (x < xint), axis=1) % 2 == 1
 
 
-def segments_intersect(p1: ArrayLike, p2: ArrayLike, q1: ArrayLike, q2: ArrayLike) -> bool:
-    """Whether the closed segments p1-p2 and q1-q2 intersect."""
+def segments_intersect(p1: ArrayLike, p2: ArrayLike, q1: ArrayLike, q2: ArrayLike) -> Any:
+    """Whether the closed segments p1-p2 and q1-q2 intersect: a bool, or a bool array when q1 and q2 are
+    (N, 2) arrays of segments (one p against many, as a polygon's edges are checked)."""
     p1, p2, q1, q2 = (np.asarray(v, dtype=float) for v in (p1, p2, q1, q2))
 
-    def orient(a: FloatArray, b: FloatArray, c: FloatArray) -> float:
-        return float((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+    def orient(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
+        return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
 
-    def on_segment(a: FloatArray, b: FloatArray, c: FloatArray) -> bool:
-        return bool(min(a[0], b[0]) - 1e-12 <= c[0] <= max(a[0], b[0]) + 1e-12 and min(a[1], b[1]) - 1e-12 <= c[1] <= max(a[1], b[1]) + 1e-12)
+    def on_segment(a: FloatArray, b: FloatArray, c: FloatArray) -> NDArray[np.bool_]:
+        return np.all((np.minimum(a, b) - 1e-12 <= c) & (c <= np.maximum(a, b) + 1e-12), axis=-1)
 
     d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
     d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
-    if ((d1 > 0) != (d2 > 0)) and ((d3 > 0) != (d4 > 0)) and d1 != 0 and d2 != 0 and d3 != 0 and d4 != 0:
-        return True
-    return (
-        (d1 == 0 and on_segment(q1, q2, p1))
-        or (d2 == 0 and on_segment(q1, q2, p2))
-        or (d3 == 0 and on_segment(p1, p2, q1))
-        or (d4 == 0 and on_segment(p1, p2, q2))
-    )
+    proper = ((d1 > 0) != (d2 > 0)) & ((d3 > 0) != (d4 > 0)) & (d1 != 0) & (d2 != 0) & (d3 != 0) & (d4 != 0)
+    touch = ((d1 == 0) & on_segment(q1, q2, p1)) | ((d2 == 0) & on_segment(q1, q2, p2)) | ((d3 == 0) & on_segment(p1, p2, q1)) | ((d4 == 0) & on_segment(p1, p2, q2))
+    hit = proper | touch
+    return bool(hit) if np.ndim(hit) == 0 else hit

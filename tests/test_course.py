@@ -477,3 +477,31 @@ def test_a_course_file_gives_pauses_and_changes_of_pace(tmp_path: Path) -> None:
     person = load_course(str(write(tmp_path, text))).person
     assert person.pauses == ((2.0, 4.0),) and person.paces == ((3.0, 1.2),)
     assert person.end_time == pytest.approx(1.0 + 3.0 / 0.5 + 4.0 + (person.length - 3.0) / 1.2)
+
+
+def test_a_polygon_of_thousands_of_vertices_is_judged_at_once() -> None:
+    """The check for crossing edges was quadratic: an obstacle of 4,000 vertices took over two minutes.
+    A convex outline needs none (it turns one way, once round); other large outlines are refused as
+    not convex, or as winding round more than once, without the search. Counted in work, not timed: the
+    crossing search is not run at all for them."""
+    import math
+
+    from pfd.sim_drivers import course as course_module
+    from pfd.sim_drivers.course import polygon_problem
+
+    calls: list[int] = []
+    search = course_module._first_crossing
+    course_module._first_crossing = lambda p: calls.append(len(p)) or search(p)  # type: ignore[assignment]
+    try:
+        a = np.linspace(0.0, 2.0 * math.pi, 4000, endpoint=False)
+        assert polygon_problem(np.c_[np.cos(a), np.sin(a)]) is None
+        r = np.where(np.arange(4000) % 2, 0.5, 1.0)
+        assert "not convex" in polygon_problem(np.c_[r * np.cos(a), r * np.sin(a)])
+        twice = np.linspace(0.0, 4.0 * math.pi, 4000, endpoint=False)
+        assert "winds round 2 times" in polygon_problem(np.c_[np.cos(twice), np.sin(twice)])
+        assert calls == []  # large outlines: no quadratic search
+        k = np.arange(5)
+        pentagram = np.c_[np.cos(4 * np.pi * k / 5), np.sin(4 * np.pi * k / 5)]  # turns one way, but twice round
+        assert "edges 0 and 2 cross" in polygon_problem(pentagram) and calls == [5]
+    finally:
+        course_module._first_crossing = search

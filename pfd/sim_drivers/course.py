@@ -105,20 +105,43 @@ def polygon_problem(polygon: ArrayLike) -> str | None:
     edges = np.roll(p, -1, axis=0) - p
     for i in np.flatnonzero(np.hypot(edges[:, 0], edges[:, 1]) == 0):
         return f"vertices {i} and {(i + 1) % n} coincide"
-    for i in range(n):
-        for j in range(i + 2, n):
-            if i == 0 and j == n - 1:
-                continue  # adjacent through the closing edge
-            if segments_intersect(p[i], p[(i + 1) % n], p[j], p[(j + 1) % n]):
-                return f"edges {i} and {j} cross (self-intersecting polygon); split it into convex parts"
     cross = edges[:, 0] * np.roll(edges[:, 1], -1) - edges[:, 1] * np.roll(edges[:, 0], -1)
     dot = np.einsum("ij,ij->i", edges, np.roll(edges, -1, axis=0))
+    # Turning the same way at every vertex and once round in all is a convex, simple outline: no pair of
+    # edges needs checking (that search is quadratic: 4,000 vertices once took two minutes).
+    turning = float(np.sum(np.arctan2(cross, dot)))
+    one_way = not (np.any(cross > 0) and np.any(cross < 0))
+    simple_convex = one_way and abs(abs(turning) - 2 * math.pi) < 1e-6
+    if not simple_convex and n <= CROSSING_SEARCH_MAX:
+        crossing = _first_crossing(p)
+        if crossing is not None:
+            return f"edges {crossing[0]} and {crossing[1]} cross (self-intersecting polygon); split it into convex parts"
     if np.any((cross == 0) & (dot < 0)):
         return "the outline folds back on itself (self-intersecting polygon)"
-    if np.any(cross > 0) and np.any(cross < 0):
+    if not one_way:
         return "the polygon is not convex (the renderer needs convex obstacles); split it into convex parts"
+    if not simple_convex:
+        return f"the outline winds round {abs(turning) / (2 * math.pi):.0f} times (self-intersecting polygon); split it into convex parts"
     if abs(_signed_area(p)) < 1e-9:
         return "the polygon has no area"
+    return None
+
+
+CROSSING_SEARCH_MAX = 256
+"""An outline that is not convex is refused; up to this many vertices the message names two edges that
+cross, if any (the search is quadratic)."""
+
+
+def _first_crossing(p: FloatArray) -> tuple[int, int] | None:
+    """The first pair (i, j), i < j, of non-adjacent edges of the closed outline ``p`` that touch or cross,
+    each edge tested against all later ones at once."""
+    n = len(p)
+    a, b = p, np.roll(p, -1, axis=0)
+    for i in range(n - 2):
+        j = np.arange(i + 2, n if i > 0 else n - 1)  # edge 0 and edge n-1 meet at vertex 0
+        hits = np.flatnonzero(segments_intersect(a[i], b[i], a[j], b[j])) if len(j) else ()
+        if len(hits):
+            return i, int(j[hits[0]])
     return None
 
 
