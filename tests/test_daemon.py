@@ -87,14 +87,16 @@ def test_sigterm_stops_the_base_and_parks_the_pan(cfg, short_course):
     assert abs(bench.world.pan_angle) < 1e-6
 
 
-def test_pfd_sim_exits_0_on_sigterm_and_reports():
+def test_pfd_sim_stopped_by_sigterm_reports_what_ran_and_exits_143():
+    """Stopped before the course was done, the run says so and exits 128 + SIGTERM (it once exited 0,
+    its figures printed as if it had finished)."""
     proc = subprocess.Popen([sys.executable, "-m", "pfd.cli", "--log-json", "sim", "--course", "slalom"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(5.0)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
-    assert proc.returncode == 0, err
+    assert proc.returncode == 128 + signal.SIGTERM, err
     assert '"event": "daemon stopped"' in err and '"event": "person acquired"' in err
-    assert "completion" in out
+    assert "completion" in out and "stopped by SIGTERM before the course was done" in out
 
 
 class FailingPipeline(FollowPipeline):

@@ -15,12 +15,13 @@ from __future__ import annotations
 import base64
 import json
 import math
+import os
 import struct
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 import zstandard
@@ -86,6 +87,31 @@ class RecordedEvent(NamedTuple):
     fields: dict[str, Any]
 
 
+class _Bounded:
+    """A recording file whose reads never ask for more than is left of it: a damaged length field asks
+    for gigabytes, and a plain read allocates what it is asked for before it finds the file shorter."""
+
+    def __init__(self, f: BinaryIO) -> None:
+        self._f = f
+        self.size = os.fstat(f.fileno()).st_size
+
+    def read(self, n: int | None = -1) -> bytes:
+        left = max(self.size - self._f.tell(), 0)
+        return self._f.read(left if n is None or n < 0 else min(n, left))
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self._f.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+
+def _records(f: BinaryIO, validate_crcs: bool = False) -> Iterator[Any]:
+    """The MCAP records of an open file, read within its size (no record, string or array longer)."""
+    bounded = _Bounded(f)
+    return StreamReader(bounded, validate_crcs=validate_crcs, record_size_limit=bounded.size).records  # type: ignore[arg-type]
+
+
 def _not_mcap(path: Path, reason: str) -> DataFormatError:
     return DataFormatError(f"{path}: not an MCAP recording ({reason})")
 
@@ -105,7 +131,7 @@ def _read_metadata(path: Path) -> dict[str, str]:
         if not MCAP0_MAGIC.startswith(magic):
             raise _not_mcap(path, "no MCAP magic at the start")
         f.seek(0)
-        records = StreamReader(f).records
+        records = _records(f)
         try:
             header = next(records)
         except (*_DAMAGED, StopIteration):
@@ -131,7 +157,7 @@ def _messages(path: Path, topics: set[str], outcome: _Outcome) -> Iterator[tuple
     channels: dict[int, str] = {}
     with open(path, "rb") as f:
         try:
-            for record in StreamReader(f, validate_crcs=True).records:
+            for record in _records(f, validate_crcs=True):
                 if isinstance(record, Message):
                     topic = channels.get(record.channel_id, "")
                     if topic in topics:
@@ -242,7 +268,10 @@ class Recording:
 
     @property
     def config_toml(self) -> str:
-        return self._file_metadata[0]["config"]
+        text = self._file_metadata[0].get("config")
+        if text is None:
+            raise DataFormatError(f"{self.files[0]}: the recording's metadata holds no configuration (a damaged record?)")
+        return text
 
     def config(self) -> PfdConfig:
         """The configuration the run was recorded with."""

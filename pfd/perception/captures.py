@@ -20,6 +20,8 @@ Pure file reading: nothing here knows about the detector.
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -165,21 +167,23 @@ def read_depth_png(path: str | Path, calibration: Calibration) -> DepthFrame:
     An 8-bit or colour PNG is refused rather than scaled: its values are not depths in any unit.
     """
     p = Path(path)
+    intr = calibration.intrinsics
     try:
         with Image.open(p) as image:
             kind, mode, size = image.format, image.mode, image.size
-            raw = np.asarray(image) if kind == "PNG" and mode in PNG_DEPTH_MODES else None
+            if kind != "PNG":
+                raise DataFormatError(f"{p}: a {kind} image, not a PNG")
+            # The header's size is checked before a pixel is decoded: a small file may announce gigapixels.
+            if size != (intr.width, intr.height):
+                raise DataFormatError(f"{p}: the image is {size[0]}x{size[1]} but its intrinsics are for {intr.width}x{intr.height}")
+            raw = np.asarray(image) if mode in PNG_DEPTH_MODES else None
     except FileNotFoundError:
         raise DataFormatError(f"{p}: no such file") from None
-    except (OSError, UnidentifiedImageError, ValueError) as exc:
+    except (OSError, UnidentifiedImageError, ValueError, EOFError, zlib.error, struct.error, Image.DecompressionBombError, SyntaxError) as exc:
+        # Pillow reports a broken PNG chunk as a SyntaxError, and a too-large one as a DecompressionBombError.
         raise DataFormatError(f"{p}: cannot read it as a PNG image ({exc})") from None
-    if kind != "PNG":
-        raise DataFormatError(f"{p}: a {kind} image, not a PNG")
     if raw is None or (mode == "I" and raw.size and (int(raw.min()) < 0 or int(raw.max()) > 0xFFFF)):
         raise DataFormatError(f"{p}: a {_png_kind(mode)} PNG (mode {mode}); depth PNGs are 16-bit greyscale, one depth step per value")
-    intr = calibration.intrinsics
-    if size != (intr.width, intr.height):
-        raise DataFormatError(f"{p}: the image is {size[0]}x{size[1]} but its intrinsics are for {intr.width}x{intr.height}")
     return DepthFrame(0.0, depth_to_metres(raw, calibration.depth_unit), intr, source="png")
 
 
