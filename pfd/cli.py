@@ -641,6 +641,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     report = replay(args.file, load_config(args.config) if args.config else None, load_course(args.course) if args.course else None)
     if report.truncated:
         print(f"pfd: warning: {args.file} ends early (its writer was stopped abruptly); replaying the {report.ticks} ticks it holds", file=sys.stderr)
+    if report.skipped_chunks:
+        print(f"pfd: warning: {args.file}: {report.skipped_chunks} damaged chunk(s) passed over; replaying the {report.ticks} ticks before and after them", file=sys.stderr)
     summary = {
         "ticks": report.ticks,
         "duration_s": round(report.duration_s, 3),
@@ -648,6 +650,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         "max_command_difference": report.max_difference,
         "loss_of_track_events": report.loss_of_track_events,
         "truncated": report.truncated,
+        "skipped_chunks": report.skipped_chunks,
     }
     if report.result is not None:
         r = report.result

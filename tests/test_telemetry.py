@@ -19,7 +19,7 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
-from mcap.reader import make_reader
+from mcap.reader import SeekingReader, make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
@@ -240,7 +240,11 @@ def test_depth_images_are_subsampled_and_calibrated_for_foxglove(sim_ticks: list
         messages = [(c.topic, json.loads(m.data)) for _, c, m in make_reader(f).iter_messages(topics=["/pfd/depth", "/pfd/depth/calibration"])]
     frames = {inp.frame.sequence: inp.frame for inp, _ in sim_ticks[:40] if inp.frame is not None}
     images = [m for topic, m in messages if topic == "/pfd/depth"]
-    (calibration,) = [m for topic, m in messages if topic == "/pfd/depth/calibration"]  # the intrinsics never change
+    # The intrinsics never change; they are repeated with each key tick (telemetry_messages.KEY_TICK_S), so a
+    # reader that starts after a damaged chunk, or a viewer that seeks, has them: 40 frames at 30 Hz, two.
+    calibrations = [m for topic, m in messages if topic == "/pfd/depth/calibration"]
+    assert len(calibrations) == 2 and all({**c, "timestamp": None} == {**calibrations[0], "timestamp": None} for c in calibrations)
+    calibration = calibrations[0]
     assert len(images) == 3  # 40 frames at 30 Hz, images at 2 Hz
     frame = frames[images[0]["sequence"]]
     k = frame.intrinsics.scaled(4)
@@ -498,3 +502,27 @@ def test_recordings_are_private_to_their_owner_and_group_whatever_the_umask(sim_
     assert writer.files and all(stat.S_IMODE(p.stat().st_mode) == 0o640 for p in writer.files)
     assert stat.S_IMODE(target.stat().st_mode) == stat.S_IMODE((tmp_path / "runs").stat().st_mode) == 0o750
     assert stat.S_IMODE(tmp_path.stat().st_mode) == existing  # it existed: left as it was
+
+
+def test_a_damaged_chunk_is_passed_over_and_the_rest_of_the_file_read(sim_ticks: list[Tick], tmp_path: Path) -> None:
+    """One bad block in the first chunk once lost the whole rest of the file (and blamed an abrupt stop):
+    the summary's chunk index leads past it, and the reader says what it passed over."""
+    writer = _record(_cfg(tmp_path, rotate_mb=1.0), sim_ticks)
+    path = writer.files[0]
+    whole = read_recording(path)
+    all_ticks = [t.inputs.t for t in whole.ticks()]
+    with open(path, "rb") as f:
+        summary = SeekingReader(f).get_summary()
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 3 and whole.skipped_chunks == 0 and not whole.truncated
+    first = chunks[0]
+    data = bytearray(path.read_bytes())
+    middle = first.chunk_start_offset + first.chunk_length // 2
+    data[middle : middle + 16] = bytes(16)  # a block of zeros inside the first chunk's compressed records
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    rec = read_recording(damaged)
+    ticks = [t.inputs.t for t in rec.ticks()]
+    assert rec.skipped_chunks == 1 and not rec.truncated
+    assert 0 < len(ticks) < len(all_ticks) and ticks == all_ticks[len(all_ticks) - len(ticks) :]  # the rest, in order
+    assert rec.tick_count == len(ticks)

@@ -17,7 +17,7 @@ import json
 import math
 import os
 import struct
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -26,8 +26,9 @@ from typing import Any, BinaryIO, NamedTuple
 import numpy as np
 import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Header, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import MCAP0_MAGIC
 
 from pfd.config import PfdConfig, config_from_dict, parse_toml_text
@@ -150,12 +151,20 @@ def _read_metadata(path: Path) -> dict[str, str]:
 @dataclass
 class _Outcome:
     truncated: bool = False
+    skipped_chunks: int = 0  # damaged chunks passed over, the rest of the file read
 
 
 def _messages(path: Path, topics: set[str], outcome: _Outcome) -> Iterator[tuple[str, bytes]]:
-    """(topic, data) of the messages on ``topics`` in file order, up to the end or the first damaged record."""
-    channels: dict[int, str] = {}
+    """(topic, data) of the messages on ``topics`` in file order. A file with its summary intact is read
+    chunk by chunk from the summary's index, a damaged chunk passed over (counted in ``outcome``); one
+    without (its writer was killed) is read up to its end or its first damaged record."""
     with open(path, "rb") as f:
+        summary = _summary(f)
+        if summary is not None and summary.chunk_indexes:
+            yield from _indexed_messages(f, summary, topics, outcome)
+            return
+        f.seek(0)
+        channels: dict[int, str] = {}
         try:
             for record in _records(f, validate_crcs=True):
                 if isinstance(record, Message):
@@ -168,6 +177,36 @@ def _messages(path: Path, topics: set[str], outcome: _Outcome) -> Iterator[tuple
                     return
         except _DAMAGED:
             outcome.truncated = True
+
+
+GAP = ""
+"""The topic :func:`_messages` yields (with no data) where it passed over a damaged chunk."""
+
+
+def _summary(f: BinaryIO) -> Any:
+    """The file's summary section (channels, chunk index), or None when it is missing or damaged."""
+    try:
+        return SeekingReader(_Bounded(f), validate_crcs=True).get_summary()  # type: ignore[arg-type]
+    except (*_DAMAGED, EOFError, OSError):
+        return None
+
+
+def _indexed_messages(f: BinaryIO, summary: Any, topics: set[str], outcome: _Outcome) -> Iterator[tuple[str, bytes]]:
+    channels = {c.id: c.topic for c in summary.channels.values()}
+    for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        try:
+            f.seek(index.chunk_start_offset)
+            chunk = next(StreamReader(_Bounded(f), skip_magic=True, emit_chunks=True, validate_crcs=True, record_size_limit=index.chunk_length).records)  # type: ignore[arg-type]
+            if not isinstance(chunk, Chunk):
+                raise ValueError("no chunk where the index points")
+            records = breakup_chunk(chunk, validate_crc=True)
+        except (*_DAMAGED, StopIteration):
+            outcome.skipped_chunks += 1
+            yield GAP, b""
+            continue
+        for record in records:
+            if isinstance(record, Message) and channels.get(record.channel_id, "") in topics:
+                yield channels[record.channel_id], record.data
 
 
 def _scan_ranges(values: list[float | None]) -> FloatArray:
@@ -192,8 +231,10 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 class _Rebuilder:
     """Rebuilds one file's readings in the order they were written; ticks refer to the latest ones."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, resuming: bool = False) -> None:
         self.path = path
+        self.resuming = resuming
+        """After a damaged chunk: readings not yet complete are waited for, ticks until then passed over."""
         self._angles: FloatArray | None = None
         self._scan: LaserScan | None = None
         self._frame: DepthFrame | None = None
@@ -208,6 +249,9 @@ class _Rebuilder:
             if "angles" in m:
                 self._angles = _readonly(np.array(m["angles"], dtype=float))
             if self._angles is None or len(self._angles) != len(ranges):
+                if self.resuming:
+                    self._scan = None  # its angles were in the chunk passed over: wait for a scan that repeats them
+                    return
                 raise DataFormatError(f"{self.path}: scan {m['sequence']} has no beam angles to go with its ranges")
             angles = self._angles
         self._scan = LaserScan(m["t"], angles, ranges, m["range_max"], m["sequence"], m["fault"])
@@ -227,7 +271,12 @@ class _Rebuilder:
         image = _readonly(raw.astype(np.float32))
         self._frame = DepthFrame(frame.t, image, frame.intrinsics.scaled(stride), frame.sequence, frame.source, frame.decimation * stride)
 
-    def tick(self, m: dict[str, Any]) -> RecordedTick:
+    def tick(self, m: dict[str, Any]) -> RecordedTick | None:
+        """The tick ``m`` with the readings it refers to; None while resuming and they are not all held."""
+        if self.resuming:
+            if not all(self._holds(m[kind], reading) for kind, reading in (("scan", self._scan), ("frame", self._frame))):
+                return None
+            self.resuming = False
         o, p, b = m["odometry"], m["pan"], m["base"]
         inputs = TickInputs(
             t=m["t"],
@@ -245,11 +294,15 @@ class _Rebuilder:
         detections = None if people is None else _with_bodies(np.array(people, dtype=float).reshape(-1, 2), self._bodies)
         return RecordedTick(inputs, out, detections)
 
+    @staticmethod
+    def _holds(ref: dict[str, Any] | None, reading: Any) -> bool:
+        return ref is None or (reading is not None and (reading.sequence, reading.t) == (ref["sequence"], ref["t"]))
+
     def _referred(self, m: dict[str, Any], kind: str, reading: Any) -> Any:
         ref = m[kind]
         if ref is None:
             return None
-        if reading is None or (reading.sequence, reading.t) != (ref["sequence"], ref["t"]):
+        if not self._holds(ref, reading):
             raise DataFormatError(f"{self.path}: the tick at t={m['t']} refers to {kind} {ref['sequence']}, which the file does not hold")
         return reading
 
@@ -281,7 +334,16 @@ class Recording:
     def _decoded(self, topics: set[str], outcome: _Outcome | None = None) -> Iterator[tuple[Path, str, dict[str, Any]]]:
         for path in self.files:
             for topic, data in _messages(path, topics, outcome if outcome is not None else _Outcome()):
-                yield path, topic, json.loads(data)
+                if topic == GAP:
+                    yield path, GAP, {}
+                    continue
+                try:
+                    message = json.loads(data)
+                except ValueError:  # UnicodeDecodeError too
+                    raise DataFormatError(f"{path}: a {topic} message that is not JSON") from None
+                if not isinstance(message, dict):
+                    raise DataFormatError(f"{path}: a {topic} message that is not a JSON object")
+                yield path, topic, message
 
     def ticks(self) -> Iterator[RecordedTick]:
         """Every readable tick, in order."""
@@ -289,33 +351,45 @@ class Recording:
         for path, topic, m in self._decoded({TOPIC_SCAN, TOPIC_DETECTIONS, TOPIC_DEPTH, TOPIC_TICK}):
             if rebuilder is None or rebuilder.path != path:
                 rebuilder = _Rebuilder(path)  # every file starts with the readings its first tick refers to
-            if topic == TOPIC_TICK:
-                yield rebuilder.tick(m)
-            elif topic == TOPIC_SCAN:
-                rebuilder.scan(m)
-            elif topic == TOPIC_DETECTIONS:
-                rebuilder.detections(m)
-            else:
-                rebuilder.depth(m)
+            if topic == GAP:
+                rebuilder = _Rebuilder(path, resuming=True)  # from the next tick that repeats its readings
+                continue
+            r = rebuilder
+            handle = {TOPIC_TICK: r.tick, TOPIC_SCAN: r.scan, TOPIC_DETECTIONS: r.detections, TOPIC_DEPTH: r.depth}[topic]
+            tick = self._parsed(path, topic, m, handle)
+            if topic == TOPIC_TICK and tick is not None:
+                yield tick
 
     def truth(self) -> list[TruthSample]:
         """Ground truth of a simulated run (empty for a run on the robot)."""
         return [
-            TruthSample(m["t"], Pose2D(**m["robot"]), None if m["person"] is None else np.array(m["person"], dtype=float))
-            for _, _, m in self._decoded({TOPIC_TRUTH})
-        ]
+            self._parsed(path, TOPIC_TRUTH, m, lambda m: TruthSample(m["t"], Pose2D(**m["robot"]), None if m["person"] is None else np.array(m["person"], dtype=float)))
+            for path, topic, m in self._decoded({TOPIC_TRUTH}) if topic != GAP
+        ]  # fmt: skip
 
     def events(self) -> list[RecordedEvent]:
         """The daemon's events: state changes, faults, recoveries."""
-        return [RecordedEvent(m["t"], _LEVEL_NAMES[m["level"]], m["message"], m["fields"]) for _, _, m in self._decoded({TOPIC_EVENTS})]
+        return [
+            self._parsed(path, TOPIC_EVENTS, m, lambda m: RecordedEvent(m["t"], _LEVEL_NAMES[m["level"]], m["message"], m["fields"]))
+            for path, topic, m in self._decoded({TOPIC_EVENTS}) if topic != GAP
+        ]  # fmt: skip
+
+    @staticmethod
+    def _parsed(path: Path, topic: str, m: dict[str, Any], make: Callable[[dict[str, Any]], Any]) -> Any:
+        try:
+            return make(m)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:  # well-formed, but not what pfd writes
+            raise DataFormatError(f"{path}: a {topic} message pfd did not write ({type(exc).__name__}: {exc})") from None
 
     @cached_property
-    def _survey(self) -> tuple[int, bool]:
+    def _survey(self) -> tuple[int, bool, int]:
         outcome = _Outcome()
         count = 0
         for path in self.files:
-            count += sum(1 for _ in _messages(path, {TOPIC_TICK}, outcome))
-        return count, outcome.truncated
+            count += sum(1 for topic, _ in _messages(path, {TOPIC_TICK}, outcome) if topic != GAP)
+        if outcome.skipped_chunks:  # the ticks just after a gap wait for their readings: count what is read
+            count = sum(1 for _ in self.ticks())
+        return count, outcome.truncated, outcome.skipped_chunks
 
     @property
     def tick_count(self) -> int:
@@ -326,6 +400,11 @@ class Recording:
     def truncated(self) -> bool:
         """True when a file ends early (its writer was killed) or has a damaged record; what precedes it is read."""
         return self._survey[1]
+
+    @property
+    def skipped_chunks(self) -> int:
+        """Damaged chunks of complete files passed over (what came before and after them is read)."""
+        return self._survey[2]
 
 
 def _run_files(directory: Path) -> tuple[list[Path], list[dict[str, str]]]:

@@ -114,6 +114,12 @@ def _ref(reading: LaserScan | DepthFrame | None) -> dict[str, Any] | None:
     return None if reading is None else {"sequence": int(reading.sequence), "t": float(reading.t)}
 
 
+KEY_TICK_S = 1.0
+"""At least this often (s of loop time) a tick repeats everything a reader needs to rebuild the ticks after
+it (its scan with the beam angles, its frame's identity and detections, the calibration): a reader that
+passes over a damaged chunk starts again at the next such tick, not at the next file."""
+
+
 class Epoch:
     """Maps loop time to log time: the wall clock at the first message plus the loop time since."""
 
@@ -146,6 +152,7 @@ class Encoder:
         self._image_period = 1.0 / tel.depth_rate_hz if tel.depth_rate_hz > 0 else None
         self._stride = tel.depth_stride
         self.resend = True  # the next tick repeats its scan and frame: a new file, or ticks were lost
+        self._last_full_t = -math.inf
         self._scan_key: tuple[int, float] | None = None
         self._angles: np.ndarray | None = None
         self._angles_uniform = True
@@ -161,7 +168,9 @@ class Encoder:
 
     def tick(self, inp: TickInputs, out: TickOutputs) -> list[Message]:
         ns = self._ns(inp.t)
-        full, self.resend = self.resend, False
+        full, self.resend = self.resend or inp.t - self._last_full_t >= KEY_TICK_S, False
+        if full:
+            self._last_full_t = inp.t
         if full:
             self._calibration = None
             self._person = None

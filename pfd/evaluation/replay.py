@@ -42,6 +42,7 @@ class ReplayReport:
     loss_of_track_events: int
     result: TrialResult | None  # the metrics, when the recording holds the ground truth of a simulated run
     wall_time_s: float
+    skipped_chunks: int = 0  # damaged chunks passed over, the ticks before and after them replayed
 
 
 class _RecordedDetections:
@@ -103,10 +104,11 @@ def replay(source: str | Path, cfg: PfdConfig | None = None, course: Course | No
         robot = np.array([[s.robot.x, s.robot.y] for s in truth])
         person = np.array([s.person if s.person is not None else [np.nan, np.nan] for s in truth])
         result = trial_result(
-            course, cfg, int(meta.get("seed", "0")), robot, person[np.all(np.isfinite(person), axis=1)],
+            course, cfg, int(seed), robot, person[np.all(np.isfinite(person), axis=1)],
             loss_of_track_events=pipeline.tracker.loss_events, collisions=0, sim_time_s=duration,
             wall_time_s=time.perf_counter() - started,
         )  # fmt: skip
     return ReplayReport(
-        str(source), ticks, duration, same, worst, recording.truncated, pipeline.tracker.loss_events, result, time.perf_counter() - started
-    )
+        str(source), ticks, duration, same, worst, recording.truncated, pipeline.tracker.loss_events, result, time.perf_counter() - started,
+        recording.skipped_chunks,
+    )  # fmt: skip
