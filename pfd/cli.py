@@ -428,9 +428,9 @@ def _diag_config(args: argparse.Namespace) -> PfdConfig:
     if args.port:
         section["port"] = args.port
     if args.device == "biclops":
-        if args.baud:
+        if args.baud is not None:
             section["power_on_baud"] = args.baud
-        if args.counts_per_rev:
+        if args.counts_per_rev is not None:
             section["pan_counts_per_rev"] = args.counts_per_rev
         elif args.emulate and not cfg.biclops.pan_counts_per_rev:
             from pfd.evaluation.emulated_world import EMULATED_COUNTS_PER_REV
@@ -438,7 +438,7 @@ def _diag_config(args: argparse.Namespace) -> PfdConfig:
             section["pan_counts_per_rev"] = EMULATED_COUNTS_PER_REV
         if not args.scan_baud:
             section["baud_search"] = [section.get("power_on_baud", cfg.biclops.power_on_baud)]
-    elif args.baud:
+    elif args.baud is not None:
         section["baud"] = args.baud
         if args.baud not in cfg.s300.allowed_bauds:
             raise ConfigError("--baud", "", f"{args.baud} is not one of s300.allowed_bauds {cfg.s300.allowed_bauds}")

@@ -97,6 +97,9 @@ def test_detect_on_the_real_capture(capsys):
         # seconds, which ignored SIGTERM; 1e-9 never got anywhere.
         *(["sim", "--course", "short", "--speed-up", x] for x in ("0", "-1", "nan", "inf", "1e9", "1e-9", "40")),
         *(["map", "render", "--course", "short", "--resolution", x] for x in ("nan", "inf", "0", "1e-6", "5")),
+        # A baud of 0 was taken for "not given"; negative ones and 2^63 counts failed deep in the codec.
+        *(["diag", "biclops", "--emulate", *a] for a in (["--baud", "0"], ["--baud", "-9600"], ["--counts-per-rev", "9223372036854775808"])),
+        ["diag", "s300", "--emulate", "--baud", "0"],
     ],
 )
 def test_bad_arguments_exit_2(capsys, tmp_path, argv):
