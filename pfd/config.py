@@ -534,11 +534,12 @@ MAX_TOML_BYTES = 1 << 20
 
 
 def read_text_file(path: Path, error: type[ConfigError] = ConfigError, limit: int = MAX_TOML_BYTES) -> str:
-    """A UTF-8 text file of at most ``limit`` bytes; anything else (missing, a device, too large, not
-    UTF-8) is ``error`` in one line naming the file."""
+    """A UTF-8 text file (or a pipe) of at most ``limit`` bytes; anything else (missing, a device, too
+    large, not UTF-8) is ``error`` in one line naming the file."""
     try:
         with open(path, "rb") as f:
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            mode = os.fstat(f.fileno()).st_mode
+            if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):  # a file, or a pipe (pfd config check /dev/stdin)
                 raise error(str(path), "", "not a regular file")
             data = f.read(limit + 1)
     except FileNotFoundError:
