@@ -79,3 +79,60 @@ def test_pfd_replay_refuses_a_course_other_than_the_recordings(cfg, short_course
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "recorded on the course 'short', not 'slalom'" in err
     assert main(["replay", str(tmp_path), "--course", "short"]) == 0  # the same course, named again: fine
+
+
+def _rewritten(source, target, metadata=None, message=None):
+    """``source`` written again with its pfd metadata replaced by ``metadata(old)`` and each message's data
+    by ``message(topic, data)``: a well-formed recording that says something pfd never wrote."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from pfd.daemon.telemetry import METADATA_NAME
+
+    with open(source, "rb") as f:
+        reader = make_reader(f)
+        meta = next(m for m in reader.iter_metadata() if m.name == METADATA_NAME).metadata
+        entries = list(reader.iter_messages())
+    with open(target, "wb") as out:
+        w = Writer(out)
+        w.start()
+        w.add_metadata(METADATA_NAME, metadata(dict(meta)) if metadata else dict(meta))
+        schemas, channels = {}, {}
+        for schema, channel, msg in entries:
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
+            data = message(channel.topic, msg.data) if message else msg.data
+            w.add_message(channels[channel.id], msg.log_time, data, msg.publish_time)
+        w.finish()
+    return target
+
+
+@pytest.mark.parametrize(
+    ("metadata", "message", "says"),
+    [
+        (lambda m: {k: v for k, v in m.items() if k != "config"}, None, "holds no configuration"),
+        (lambda m: {**m, "config": "[follower\nk0 = "}, None, "recorded configuration): invalid TOML"),
+        (lambda m: {**m, "config": "[follower]\nk0 = -3\n"}, None, "follower.k0"),
+        (lambda m: {**m, "seed": "seven"}, None, "seed 'seven' is not a number"),
+        (None, lambda topic, data: b"{not json" if topic == "/pfd/tick" else data, "a /pfd/tick message that is not JSON"),
+        (None, lambda topic, data: b"[1, 2]" if topic == "/pfd/scan" else data, "a /pfd/scan message that is not a JSON object"),
+        (None, lambda topic, data: data.replace(b'"odometry"', b'"odometer"') if topic == "/pfd/tick" else data, "a /pfd/tick message pfd did not write (KeyError"),
+        (None, lambda topic, data: data.replace(b'"ranges":[', b'"ranges":"x",[') if topic == "/pfd/scan" else data, "not JSON"),
+        (None, lambda topic, data: data.replace(b'"range_max":', b'"range_max":"far","x":') if topic == "/pfd/scan" else data, "a /pfd/scan message pfd did not write"),
+        (None, lambda topic, data: data.replace(b'"pan_rate":', b'"pan_rate":"fast","y":') if topic == "/pfd/tick" else data, "a /pfd/tick message pfd did not write"),
+        (None, lambda topic, data: data.replace(b'"x":', b'"x":"here","z":', 1) if topic == "/pfd/tick" else data, "a /pfd/tick message pfd did not write"),
+    ],
+)
+def test_a_well_formed_recording_that_pfd_did_not_write_is_one_line(cfg, short_course, tmp_path, capsys, metadata, message, says):
+    """Corrupted metadata has no checksum, so its configuration text reaches the parser; well-formed records
+    can still be wrong (a missing key, a mistyped field, a message that is not JSON): one line, exit 2."""
+    (tmp_path / "run").mkdir()
+    _record(short_course, cfg, tmp_path / "run", 1.0)
+    (original,) = (tmp_path / "run").glob("*.mcap")
+    bad = _rewritten(original, tmp_path / "bad.mcap", metadata, message)
+    capsys.readouterr()
+    assert main(["replay", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and says in err and str(bad) in err and "Traceback" not in err, err

@@ -254,11 +254,12 @@ class _Rebuilder:
                     return
                 raise DataFormatError(f"{self.path}: scan {m['sequence']} has no beam angles to go with its ranges")
             angles = self._angles
-        self._scan = LaserScan(m["t"], angles, ranges, m["range_max"], m["sequence"], m["fault"])
+        self._scan = LaserScan(float(m["t"]), angles, ranges, float(m["range_max"]), int(m["sequence"]), str(m["fault"]))
 
     def detections(self, m: dict[str, Any]) -> None:
         empty = _readonly(np.zeros((0, 0), dtype=np.float32))
-        self._frame = DepthFrame(m["t"], empty, CameraIntrinsics(**m["intrinsics"]), m["sequence"], m["source"], m["decimation"])
+        intrinsics = CameraIntrinsics(**{k: float(v) if k not in ("width", "height") else int(v) for k, v in m["intrinsics"].items()})
+        self._frame = DepthFrame(float(m["t"]), empty, intrinsics, int(m["sequence"]), str(m["source"]), int(m["decimation"]))
         self._people = m["people"]
         self._bodies = m.get("bodies")
 
@@ -278,18 +279,19 @@ class _Rebuilder:
                 return None
             self.resuming = False
         o, p, b = m["odometry"], m["pan"], m["base"]
+        num = float
         inputs = TickInputs(
-            t=m["t"],
-            odometry=None if o is None else Odometry(o["t"], Pose2D(o["x"], o["y"], o["theta"]), o["v"], o["omega"]),
-            pan=None if p is None else PanState(p["t"], p["angle"], p["rate"], p["homed"]),
+            t=num(m["t"]),
+            odometry=None if o is None else Odometry(num(o["t"]), Pose2D(num(o["x"]), num(o["y"]), num(o["theta"])), num(o["v"]), num(o["omega"])),
+            pan=None if p is None else PanState(num(p["t"]), num(p["angle"]), num(p["rate"]), bool(p["homed"])),
             scan=self._referred(m, "scan", self._scan),
             request=m.get("request", ""),
             frame=self._referred(m, "frame", self._frame),
             base=None
             if b is None
-            else BaseStatus(b["t"], b["enabled"], b["estop"], math.nan if b["battery_v"] is None else b["battery_v"], b["error"]),
+            else BaseStatus(num(b["t"]), bool(b["enabled"]), bool(b["estop"]), math.nan if b["battery_v"] is None else num(b["battery_v"]), str(b["error"])),
         )
-        out = m["out"]
+        out = {**m["out"], **{k: num(m["out"][k]) for k in ("v", "omega", "pan_rate")}}  # what a replay compares with
         people = self._people if out["frame_processed"] else None
         detections = None if people is None else _with_bodies(np.array(people, dtype=float).reshape(-1, 2), self._bodies)
         return RecordedTick(inputs, out, detections)
