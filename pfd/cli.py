@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from pfd import __version__
 from pfd.allocator import keep_arrays_in_heap
 from pfd.cli_numbers import in_range
-from pfd.output_paths import file_in, file_to_write, folder_to_fill
+from pfd.output_paths import file_in, file_to_write, folder_to_fill, writing
 from pfd.terminal_text import printable
 from pfd.config import PfdConfig, load_config, render_toml, with_overrides
 from pfd.errors import ConfigError, DataFormatError, PfdError
@@ -288,7 +288,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if plot_out is not None:
         from pfd.evaluation.plots import plot_trial
 
-        print(f"plot: {plot_trial(course, result, plot_out, f'pfd sim: {cfg.algorithm} on {course.name}, seed {cfg.sim.seed}')}")
+        with writing(plot_out, "--plot"):
+            print(f"plot: {plot_trial(course, result, plot_out, f'pfd sim: {cfg.algorithm} on {course.name}, seed {cfg.sim.seed}')}")
     return 0
 
 
@@ -301,6 +302,8 @@ def cmd_trial(args: argparse.Namespace) -> int:
 
     if args.trials < 1:
         raise ConfigError("--trials", "", "must be at least 1")
+    if args.jobs < 0:
+        raise ConfigError("--jobs", "", f"must be 0 (one per core) or more, got {args.jobs}")
     cfg = _config(args)
     course = load_course(args.course, robot_width=float(cfg.robot.width))
     build_pipeline(course, cfg, cfg.sim.seed)  # a map or start pose that does not fit fails here, before any trial
@@ -318,13 +321,15 @@ def cmd_trial(args: argparse.Namespace) -> int:
     bar.close()
     print(format_table(cfg.algorithm, course, results, cfg.follower.follow_distance))
     if json_out is not None:
-        json_out.write_text(json.dumps(report(cfg.algorithm, course, results), indent=2) + "\n")
+        with writing(json_out, "--json"):
+            json_out.write_text(json.dumps(report(cfg.algorithm, course, results), indent=2) + "\n")
         print(f"json: {args.json}")
     if plots is not None:
         from pfd.evaluation.plots import plot_trial
 
         for r, out in zip(results, plot_files):
-            plot_trial(course, r, out, f"{cfg.algorithm} on {course.name}, seed {r.seed}")
+            with writing(out, "--plot-dir"):
+                plot_trial(course, r, out, f"{cfg.algorithm} on {course.name}, seed {r.seed}")
         print(f"plots: {args.plot_dir}")
     return 0
 
@@ -576,7 +581,7 @@ def cmd_diag(args: argparse.Namespace) -> int:
         else:
             from pfd.diag.s300 import diagnose_s300
 
-            report = diagnose_s300(cfg, count=max(1, args.count), plot=file_to_write(args.plot, "--plot") if args.plot else None)
+            report = diagnose_s300(cfg, count=int(in_range(args.count, "--count", 1, 100_000)), plot=file_to_write(args.plot, "--plot") if args.plot else None)
     except PfdError as exc:
         if not args.json:
             raise
@@ -616,14 +621,16 @@ def cmd_map(args: argparse.Namespace) -> int:
         yaml_out = file_in(folder, f"{course.name}.yaml", "--out")
         file_in(folder, f"{course.name}.{args.format}", "--out")  # the image beside it
         occupancy = render_course(course, resolution=args.resolution, height=float(cfg.robot.laser_height))
-        path = save_map(occupancy, yaml_out, image=args.format)
+        with writing(yaml_out, "--out"):
+            path = save_map(occupancy, yaml_out, image=args.format)
         print(f"{path}: {occupancy.shape[1]} x {occupancy.shape[0]} cells at {args.resolution} m")
         return 0
     png_out = file_to_write(args.png, "--png") if args.png else None
     occupancy = load_map(args.file)
     summary = map_summary(occupancy)
     if png_out is not None:
-        summary["png"] = str(map_png(occupancy, png_out))
+        with writing(png_out, "--png"):
+            summary["png"] = str(map_png(occupancy, png_out))
     _print_report(summary, args.json)
     return 0
 

@@ -534,13 +534,13 @@ MAX_TOML_BYTES = 1 << 20
 
 
 def read_text_file(path: Path, error: type[ConfigError] = ConfigError, limit: int = MAX_TOML_BYTES) -> str:
-    """A UTF-8 text file (or a pipe) of at most ``limit`` bytes; anything else (missing, a device, too
-    large, not UTF-8) is ``error`` in one line naming the file."""
+    """A UTF-8 text file of at most ``limit`` bytes; anything else (missing, a device, a pipe, too large,
+    not UTF-8) is ``error`` in one line naming the file."""
     try:
+        # Looked at before it is opened: a device reads for ever, and opening a pipe waits for a writer.
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            raise error(str(path), "", "not a regular file")
         with open(path, "rb") as f:
-            mode = os.fstat(f.fileno()).st_mode
-            if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):  # a file, or a pipe (pfd config check /dev/stdin)
-                raise error(str(path), "", "not a regular file")
             data = f.read(limit + 1)
     except FileNotFoundError:
         raise error(str(path), "", "file not found") from None

@@ -8,8 +8,10 @@ is never written through a link found there (planted by someone else, it could p
 
 from __future__ import annotations
 
+import contextlib
 import os
 import stat
+from collections.abc import Iterator
 from pathlib import Path
 
 from pfd.errors import OutputPathError
@@ -22,6 +24,8 @@ def file_to_write(path: str | Path, option: str) -> Path:
         raise OutputPathError(option, "", f"{out} is a folder; name a file")
     if not out.parent.is_dir():
         raise OutputPathError(option, "", f"folder {out.parent} does not exist (pfd creates nothing outside the place named)")
+    if not os.access(out.parent, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        raise OutputPathError(option, "", f"{out} cannot be written here (permission)")
     return out
 
 
@@ -34,6 +38,8 @@ def folder_to_fill(path: str | Path, option: str) -> Path:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputPathError(option, "", f"cannot create folder {out}: {exc.strerror or exc}") from exc
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise OutputPathError(option, "", f"folder {out} cannot be written (permission)")
     return out
 
 
@@ -51,3 +57,13 @@ def file_in(folder: Path, name: str, option: str) -> Path:
     if not stat.S_ISREG(mode):
         raise OutputPathError(option, "", f"{out} exists and is not a file")
     return out
+
+
+@contextlib.contextmanager
+def writing(path: Path, option: str) -> Iterator[None]:
+    """Around the write of an output checked above: what the checks could not foresee (a file system that
+    refuses files, a full disk) is one line naming the option and the file."""
+    try:
+        yield
+    except OSError as exc:
+        raise OutputPathError(option, "", f"cannot write {path}: {exc.strerror or exc}") from None

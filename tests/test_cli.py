@@ -100,6 +100,8 @@ def test_detect_on_the_real_capture(capsys):
         # A baud of 0 was taken for "not given"; negative ones and 2^63 counts failed deep in the codec.
         *(["diag", "biclops", "--emulate", *a] for a in (["--baud", "0"], ["--baud", "-9600"], ["--counts-per-rev", "9223372036854775808"])),
         ["diag", "s300", "--emulate", "--baud", "0"],
+        ["diag", "s300", "--emulate", "--count", "-5"],  # once taken as 1
+        ["trial", "--course", "short", "--trials", "1", "--jobs", "-2"],  # once taken as "one per core"
     ],
 )
 def test_bad_arguments_exit_2(capsys, tmp_path, argv):

@@ -116,9 +116,15 @@ def test_unreadable_configurations_are_one_line(tmp_path, content, reason):
     assert reason in str(err.value) and str(path) in str(err.value) and "\n" not in str(err.value)
 
 
-def test_a_device_is_not_read_as_a_configuration():
+def test_a_device_or_a_pipe_is_not_read_as_a_configuration(tmp_path):
+    """/dev/zero read until memory ran out; opening a named pipe waits for a writer for ever."""
+    import os
+
     with pytest.raises(ConfigError, match="/dev/zero: not a regular file"):
         load_config("/dev/zero")
+    os.mkfifo(tmp_path / "pipe")
+    with pytest.raises(ConfigError, match="pipe: not a regular file"):
+        load_config(tmp_path / "pipe")
 
 
 def test_a_remote_live_view_needs_saying_so(tmp_path):
