@@ -482,6 +482,10 @@ class PfdConfig(Section):
     def _limits_agree(self) -> PfdConfig:
         if self.follower.u1 > self.robot.max_v:
             raise ValueError(f"follower.u1: {self.follower.u1:g} m/s is above robot.max_v {self.robot.max_v:g} m/s, the base's limit")
+        seen = self.detector.max_range
+        for key, value in (("tracking.engage_max_range", self.tracking.engage_max_range), ("tracking.acquire_max_range", self.tracking.acquire_max_range), ("follower.follow_distance", self.follower.follow_distance)):
+            if value >= seen:
+                raise ValueError(f"{key}: {value:g} m is not within the detector's range (detector.max_range {seen:g} m): nobody would be seen there")
         if self.pan.limit_deg > self.biclops.pan_hard_limit_deg:
             raise ValueError(f"pan.limit_deg: {self.pan.limit_deg:g} deg is beyond the pan unit's hard stops (biclops.pan_hard_limit_deg {self.biclops.pan_hard_limit_deg:g})")
         return self

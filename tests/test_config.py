@@ -61,6 +61,8 @@ def test_example_file_is_valid_and_complete():
         ("[follower]\nu1 = 1.5\n", "follower.u1", "above robot.max_v"),
         ("[pan]\nlimit_deg = 170.0\n[biclops]\npan_hard_limit_deg = 120.0\n", "pan.limit_deg", "beyond the pan unit's hard stops"),
         ("[navigation]\nz_hit = 0.0\nz_rand = 0.0\n", "navigation", "both 0"),
+        ("[detector]\nmax_range = 2.0\n", "tracking.engage_max_range", "not within the detector's range"),
+        ("[follower]\nfollow_distance = 4.8\n", "follower.follow_distance", "not within the detector's range"),
         # An unauthenticated WebSocket with depth images of people on every interface.
         ('[telemetry]\nlive_host = "0.0.0.0"\n', "telemetry", "live_host: 0.0.0.0 is reachable from other computers"),
         ('[telemetry]\nlive_host = "robot.lab"\n', "telemetry", "set live_allow_remote = true"),
