@@ -118,6 +118,7 @@ def _rewritten(source, target, metadata=None, message=None):
         (lambda m: {**m, "seed": "seven"}, None, "seed 'seven' is not a number"),
         (None, lambda topic, data: b"{not json" if topic == "/pfd/tick" else data, "a /pfd/tick message that is not JSON"),
         (None, lambda topic, data: b"[1, 2]" if topic == "/pfd/scan" else data, "a /pfd/scan message that is not a JSON object"),
+        (None, lambda topic, data: data.replace(b'"range_max":', b'"range_max":NaN,"w":') if topic == "/pfd/scan" else data, "pfd writes no NaN or Infinity"),
         (None, lambda topic, data: data.replace(b'"odometry"', b'"odometer"') if topic == "/pfd/tick" else data, "a /pfd/tick message pfd did not write (KeyError"),
         (None, lambda topic, data: data.replace(b'"ranges":[', b'"ranges":"x",[') if topic == "/pfd/scan" else data, "not JSON"),
         (None, lambda topic, data: data.replace(b'"range_max":', b'"range_max":"far","x":') if topic == "/pfd/scan" else data, "a /pfd/scan message pfd did not write"),

@@ -179,6 +179,11 @@ def _messages(path: Path, topics: set[str], outcome: _Outcome) -> Iterator[tuple
             outcome.truncated = True
 
 
+def _no_constant(name: str) -> Any:
+    """NaN and Infinity are not JSON (pfd writes null where a number is missing): a message with them is refused."""
+    raise ValueError(f"{name} is not JSON")
+
+
 GAP = ""
 """The topic :func:`_messages` yields (with no data) where it passed over a damaged chunk."""
 
@@ -340,9 +345,9 @@ class Recording:
                     yield path, GAP, {}
                     continue
                 try:
-                    message = json.loads(data)
+                    message = json.loads(data, parse_constant=_no_constant)
                 except ValueError:  # UnicodeDecodeError too
-                    raise DataFormatError(f"{path}: a {topic} message that is not JSON") from None
+                    raise DataFormatError(f"{path}: a {topic} message that is not JSON (pfd writes no NaN or Infinity)") from None
                 if not isinstance(message, dict):
                     raise DataFormatError(f"{path}: a {topic} message that is not a JSON object")
                 yield path, topic, message
