@@ -221,7 +221,7 @@ async def _sim_emulated(course, cfg: PfdConfig):  # type: ignore[no-untyped-def]
     try:
         await bench.start()
         pipeline = build_pipeline(course, bench.cfg, cfg.sim.seed)
-        await run_service(bench.devices, pipeline, bench.cfg, bench.clock, after_tick=bench.running)
+        control = await run_service(bench.devices, pipeline, bench.cfg, bench.clock, after_tick=bench.running)
     finally:
         await bench.stop()
     result = bench.result(pipeline.tracker.loss_events, pipeline.stall_events)
@@ -229,7 +229,7 @@ async def _sim_emulated(course, cfg: PfdConfig):  # type: ignore[no-untyped-def]
         raise PfdError("the run ended before the course was completed")
     if bench.cpu_fraction is not None:
         print(f"daemon process: {bench.cpu_fraction * 100:.1f} % of one core (drivers, pipeline and loop; the world runs apart)")
-    return result
+    return result, control.stats
 
 
 def _say_if_late(stats: LoopStats, speed_up: float) -> None:
@@ -257,8 +257,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     cfg = _config(args)
     course = load_course(args.course, robot_width=float(cfg.robot.width))
     if args.devices == "emulated":
-        result = asyncio.run(_sim_emulated(course, cfg))
+        result, stats = asyncio.run(_sim_emulated(course, cfg))
         _print_result(result)
+        _say_if_late(stats, 1.0)
     else:
         pipeline = build_pipeline(course, cfg, cfg.sim.seed)
         bench, devices = build_bench(course, cfg, cfg.sim.seed)

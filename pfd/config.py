@@ -12,6 +12,7 @@ import math
 import os
 import stat
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -537,9 +538,9 @@ MAX_TOML_BYTES = 1 << 20
 """The largest configuration or course file read (bytes): a real one is a few KiB."""
 
 
-def read_text_file(path: Path, error: type[ConfigError] = ConfigError, limit: int = MAX_TOML_BYTES) -> str:
+def read_text_file(path: Path, error: Callable[[str, str, str], Exception] = ConfigError, limit: int = MAX_TOML_BYTES) -> str:
     """A UTF-8 text file of at most ``limit`` bytes; anything else (missing, a device, a pipe, too large,
-    not UTF-8) is ``error`` in one line naming the file."""
+    not UTF-8) is ``error(source, key, reason)`` in one line naming the file."""
     try:
         # Looked at before it is opened: a device reads for ever, and opening a pipe waits for a writer.
         if not stat.S_ISREG(os.stat(path).st_mode):

@@ -372,3 +372,18 @@ def test_numbers_written_with_an_exponent_are_numbers(tmp_path, written, value):
     (tmp_path / "room.yaml").write_text(_yaml(resolution=written, origin="[-1e0, 2.5E+0, 0]"))
     m = load_map(tmp_path / "room.yaml")
     assert m.resolution == value and m.origin[:2] == (-1.0, 2.5)
+
+
+def test_a_device_or_a_pipe_is_not_read_as_a_map(tmp_path):
+    """`pfd map show /dev/zero` read for ever; a pipe named as the YAML or as its image waited for a writer."""
+    import os
+
+    with pytest.raises(DataFormatError, match=r"/dev/zero: not a regular file"):
+        load_map("/dev/zero")
+    os.mkfifo(tmp_path / "pipe.yaml")
+    with pytest.raises(DataFormatError, match=r"pipe\.yaml: not a regular file"):
+        load_map(tmp_path / "pipe.yaml")
+    os.mkfifo(tmp_path / "pipe.pgm")
+    (tmp_path / "room.yaml").write_text(_yaml(image="pipe.pgm"))
+    with pytest.raises(DataFormatError, match=r"room\.yaml: image: .*pipe\.pgm: not a regular file"):
+        load_map(tmp_path / "room.yaml")

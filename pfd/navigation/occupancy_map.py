@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 from PIL import Image
 from scipy.ndimage import distance_transform_edt
 
+from pfd.config import read_text_file
 from pfd.errors import DataFormatError
 from pfd.geometry import FloatArray, point_in_polygon
 from pfd.sim_drivers.course import Course
@@ -142,12 +143,9 @@ def _error(source: Path, key: str, reason: str) -> DataFormatError:
 
 
 def _read_yaml(path: Path) -> dict[str, Any]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise _error(path, "", "no such map file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise _error(path, "", f"cannot read: {exc}") from None
+    if not path.exists():
+        raise _error(path, "", "no such map file")
+    text = read_text_file(path, lambda _source, key, reason: _error(path, key, reason))  # a regular file of sane size
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -203,6 +201,8 @@ def _negate(path: Path, value: Any) -> bool:
 
 def _read_image(path: Path, image: Path) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
     """The image's gray level and alpha (None when opaque by format) as fractions of full scale, top row first."""
+    if image.exists() and not image.is_file():
+        raise _error(path, "image", f"{image}: not a regular file")  # a device or a pipe would be read for ever
     try:
         with Image.open(image) as im:
             im.load()
