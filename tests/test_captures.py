@@ -381,3 +381,20 @@ def test_a_capture_built_by_hand_needs_intrinsics_for_a_png(tmp_path: Path) -> N
     path = write_png(tmp_path / "d.png", np.ones((48, 64)))
     with pytest.raises(DataFormatError, match="no intrinsics"):
         Capture("d", path).frame()
+
+
+def test_an_intrinsics_or_manifest_file_that_is_a_device_or_nested_too_deep_is_one_line(tmp_path: Path) -> None:
+    """`--intrinsics /dev/zero` read for ever; JSON nested 100,000 deep raised a RecursionError."""
+    import os
+
+    from pfd.perception.pcd import read_pcd
+
+    with pytest.raises(DataFormatError, match="/dev/zero: not a regular file"):
+        read_calibration("/dev/zero")
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(DataFormatError, match=r"deep\.json: cannot read it as JSON \(nested too deeply\)"):
+        read_calibration(deep)
+    os.mkfifo(tmp_path / "pipe.pcd")
+    with pytest.raises(DataFormatError, match=r"pipe\.pcd: not a regular file"):
+        read_pcd(tmp_path / "pipe.pcd")

@@ -30,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from pfd.config import KinectConfig
+from pfd.config import KinectConfig, read_text_file
 from pfd.drivers.interfaces import (
     KINECT_V1_REGISTERED,
     KINECT_V2_DEPTH,
@@ -405,12 +405,13 @@ def read_intrinsics(path: Path) -> CameraIntrinsics | None:
 
 def read_json_file(path: Path) -> Any:
     """A JSON file's content; a DataFormatError naming the file when it is missing or not JSON."""
+    if not path.exists():
+        raise DataFormatError(f"{path}: no such file")
+    text = read_text_file(path, lambda _source, _key, reason: DataFormatError(f"{path}: {reason}"))  # a regular file of sane size
     try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataFormatError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise DataFormatError(f"{path}: cannot read it as JSON ({exc})") from None
+        return json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise DataFormatError(f"{path}: cannot read it as JSON ({'nested too deeply' if isinstance(exc, RecursionError) else exc})") from None
 
 
 def json_number(data: dict[str, Any], key: str, source: str, default: float | None = None) -> float:
