@@ -38,7 +38,15 @@ class Section(BaseModel):
 BAUD_RANGE = (300, 4_000_000)
 """Serial rates pfd accepts (baud): what USB-serial adapters can be set to."""
 Baud = Annotated[int, Field(ge=BAUD_RANGE[0], le=BAUD_RANGE[1])]
-Metres = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+Coordinate = Annotated[float, Field(ge=-1000.0, le=1000.0)]  # of a pose on a map: m, or rad for its yaw
+
+
+def _in_order(section: Section, low: str, high: str, strict: bool = True) -> None:
+    """Refuse a section whose key ``low`` is not below (``strict``) or at most ``high``: two keys that
+    contradict each other."""
+    a, b = getattr(section, low), getattr(section, high)
+    if (a >= b) if strict else (a > b):
+        raise ValueError(f"{low} {a:g} must {'be below' if strict else 'not exceed'} {high} {b:g}")
 
 
 def _float(default: float, description: str, **bounds: float) -> Any:
@@ -129,8 +137,7 @@ class SafetyConfig(Section):
 
     @model_validator(mode="after")
     def _slows_before_it_stops(self) -> SafetyConfig:
-        if self.stop_distance >= self.slow_distance:
-            raise ValueError(f"stop_distance {self.stop_distance:g} must be below slow_distance {self.slow_distance:g}")
+        _in_order(self, "stop_distance", "slow_distance")
         return self
 
 
@@ -157,8 +164,7 @@ class TrackingConfig(Section):
 
     @model_validator(mode="after")
     def _engagement_zone(self) -> TrackingConfig:
-        if self.engage_min_range >= self.engage_max_range:
-            raise ValueError(f"engage_min_range {self.engage_min_range:g} must be below engage_max_range {self.engage_max_range:g}")
+        _in_order(self, "engage_min_range", "engage_max_range")
         return self
 
 
@@ -363,10 +369,10 @@ class NavigationConfig(Section):
 
     map: str = Field("", description="ROS map_server YAML of the pre-built map (empty: render the simulated course)")
     map_resolution: float = _float(0.0, "the map must have this resolution (m per cell; 0: any)", ge=0, le=1)
-    map_origin: list[Metres] = Field(
+    map_origin: list[Coordinate] = Field(
         [], description="the map must have this origin, x y yaw as in its YAML (m, m, rad; empty: any)", max_length=3
     )
-    initial_pose: list[Metres] = Field(
+    initial_pose: list[Coordinate] = Field(
         [], description="where the robot starts on the map, x y theta (m, m, rad; empty: the simulated course's start)", max_length=3
     )
     inflation_margin: float = _float(
@@ -453,8 +459,7 @@ class ServiceConfig(Section):
 
     @model_validator(mode="after")
     def _retries_grow(self) -> ServiceConfig:
-        if self.start_retry_min_s > self.start_retry_max_s:
-            raise ValueError(f"start_retry_min_s {self.start_retry_min_s:g} must not exceed start_retry_max_s {self.start_retry_max_s:g}")
+        _in_order(self, "start_retry_min_s", "start_retry_max_s", strict=False)
         return self
 
 

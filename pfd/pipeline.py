@@ -162,8 +162,8 @@ class FollowPipeline:
         self._detour_until = -math.inf
         self._creeping_since: float | None = None  # since when the robot creeps while following (stall)
         self.stall_events = 0
-        self._stall_counted = False
         """Times the robot, meant to follow, crept for over STALL_S (each stall counted once)."""
+        self._stall_counted = False  # the last tick was a stall already counted
         self._replanned = False
         self._laser_pose = _laser_pose(cfg)
         self._floor_prior = Floor.from_mount(float(cfg.robot.camera_height), cfg.robot.camera_tilt)

@@ -177,12 +177,12 @@ class PathFollower:
         if i == 0:
             self.replace(np.zeros((0, 2)))
             return
-        seg = self._cum[i] - self._cum[i - 1]
-        a = (s - self._cum[i - 1]) / seg if seg > 0 else 0.0
-        cut = self._points[i - 1] + a * (self._points[i] - self._points[i - 1])
-        keep = [self._points[:i]] + ([cut[None, :]] if s - self._cum[i - 1] > _DUPLICATE else [])
-        self._points = np.vstack(keep)
-        self._cum = np.concatenate([self._cum[:i], [s]]) if len(keep) > 1 else self._cum[:i].copy()
+        points, cum = self._points[:i], self._cum[:i]
+        if s - cum[-1] > _DUPLICATE:  # end exactly at s, on the segment that crosses it
+            a = (s - cum[-1]) / (self._cum[i] - cum[-1])
+            points = np.vstack([points, points[-1] + a * (self._points[i] - points[-1])])
+            cum = np.append(cum, s)
+        self._points, self._cum = points.copy(), cum.copy()
 
     def replace(self, points: ArrayLike) -> None:
         """Replace the buffer (a new plan); progress restarts at its beginning."""

@@ -277,6 +277,18 @@ class _Rebuilder:
         image = _readonly(raw.astype(np.float32))
         self._frame = DepthFrame(frame.t, image, frame.intrinsics.scaled(stride), frame.sequence, frame.source, frame.decimation * stride)
 
+    def take(self, topic: str, m: dict[str, Any]) -> RecordedTick | None:
+        """Feed one message; the tick it is, once rebuilt (None for the readings ticks refer to)."""
+        if topic == TOPIC_TICK:
+            return self.tick(m)
+        if topic == TOPIC_SCAN:
+            self.scan(m)
+        elif topic == TOPIC_DETECTIONS:
+            self.detections(m)
+        else:
+            self.depth(m)
+        return None
+
     def tick(self, m: dict[str, Any]) -> RecordedTick | None:
         """The tick ``m`` with the readings it refers to; None while resuming and they are not all held."""
         if self.resuming:
@@ -361,10 +373,8 @@ class Recording:
             if topic == GAP:
                 rebuilder = _Rebuilder(path, resuming=True)  # from the next tick that repeats its readings
                 continue
-            r = rebuilder
-            handle = {TOPIC_TICK: r.tick, TOPIC_SCAN: r.scan, TOPIC_DETECTIONS: r.detections, TOPIC_DEPTH: r.depth}[topic]
-            tick = self._parsed(path, topic, m, handle)
-            if topic == TOPIC_TICK and tick is not None:
+            tick = self._parsed(path, topic, m, lambda m, r=rebuilder, topic=topic: r.take(topic, m))
+            if tick is not None:
                 yield tick
 
     def truth(self) -> list[TruthSample]:

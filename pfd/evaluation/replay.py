@@ -77,8 +77,8 @@ def replay(source: str | Path, cfg: PfdConfig | None = None, course: Course | No
     recorded = meta.get("course")
     if course is None and recorded:
         course = load_course(recorded)
-    elif course is not None and recorded and _course_name(recorded) not in (None, course.name):
-        raise DataFormatError(f"{source}: recorded on the course {_course_name(recorded)!r}, not {course.name!r}: its metrics would be against the wrong path")
+    elif course is not None and recorded and (name := _course_name(recorded)) not in (None, course.name):
+        raise DataFormatError(f"{source}: recorded on the course {name!r}, not {course.name!r}: its metrics would be against the wrong path")
     seed = meta.get("seed", "0")
     if not seed.isdigit():
         raise DataFormatError(f"{source}: the recording's seed {seed!r} is not a number")

@@ -86,13 +86,13 @@ def read_pcd(path: str | Path) -> PointCloud:
     """Read a PCD file (ascii, binary or binary_compressed)."""
     p = Path(path)
     try:
-        if not stat.S_ISREG(os.stat(p).st_mode):  # looked at first: opening a pipe waits for a writer
+        st = os.stat(p)  # looked at before it is opened: opening a pipe waits for a writer
+        if not stat.S_ISREG(st.st_mode):
             raise DataFormatError(f"{p}: not a regular file (a PCD capture is a file)")
+        if st.st_size > MAX_PCD_BYTES:
+            raise DataFormatError(f"{p}: {st.st_size} bytes, more than the {MAX_PCD_BYTES >> 20} MiB a PCD capture may be")
         with open(p, "rb") as f:
-            st = os.fstat(f.fileno())
-            if st.st_size > MAX_PCD_BYTES:
-                raise DataFormatError(f"{p}: {st.st_size} bytes, more than the {MAX_PCD_BYTES >> 20} MiB a PCD capture may be")
-            data = f.read(MAX_PCD_BYTES + 1)
+            data = f.read(MAX_PCD_BYTES + 1)  # and no more, should it have grown since
     except OSError as exc:
         raise DataFormatError(f"{p}: cannot read: {exc.strerror or exc}") from None
     if len(data) > MAX_PCD_BYTES:
