@@ -13,6 +13,7 @@ import math
 import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from pfd import __version__
@@ -21,7 +22,8 @@ from pfd.cli_numbers import in_range
 from pfd.output_paths import file_in, file_to_write, folder_to_fill, writing
 from pfd.terminal_text import printable
 from pfd.config import PfdConfig, load_config, render_toml, with_overrides
-from pfd.errors import ConfigError, DataFormatError, PfdError
+from pfd.errors import ConfigError, DataFormatError, MissingExtraError, PfdError
+from pfd.extras import require
 from pfd.log import configure_logging
 
 if TYPE_CHECKING:
@@ -40,7 +42,7 @@ def _add_world(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--course", default="slalom", metavar="NAME|PATH", help=f"built-in course ({', '.join(builtin_courses())}) or a course file")
     p.add_argument("--algorithm", choices=ALGORITHMS, default=None, help="person-following strategy (default: from the config)")
-    p.add_argument("--seed", type=int, default=None, help="seed of the (first) run (default: from the config)")
+    p.add_argument("--seed", type=int, default=None, metavar="N", help="seed of the (first) run (default: from the config)")
     p.add_argument("--render-stride", type=int, default=None, metavar="S", help="render every S-th depth pixel (default: from the config)")
 
 
@@ -232,6 +234,15 @@ async def _sim_emulated(course, cfg: PfdConfig):  # type: ignore[no-untyped-def]
     return result, control.stats
 
 
+def _plot_file(path: str | None, option: str) -> Path | None:
+    """Where ``option`` saves a plot, checked before the run, with matplotlib there to draw it."""
+    if not path:
+        return None
+    out = file_to_write(path, option)
+    require("matplotlib", option)
+    return out
+
+
 def _say_if_late(stats: LoopStats, speed_up: float) -> None:
     """A run whose loop could not keep its rate measured this machine's load as much as the algorithm: say so."""
     if not (stats.overruns or stats.held_ticks):
@@ -251,7 +262,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from pfd.sim_drivers.course import load_course
 
     in_range(args.speed_up, "--speed-up", *SPEED_UP)
-    plot_out = file_to_write(args.plot, "--plot") if args.plot else None
+    plot_out = _plot_file(args.plot, "--plot")
     if args.devices == "emulated" and args.speed_up != 1.0:
         raise ConfigError("--speed-up", "", "emulated devices run in real time, as the drivers' timeouts do; drop --speed-up")
     cfg = _config(args)
@@ -295,8 +306,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_trial(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
+    tqdm = require("tqdm", "pfd trial").tqdm
     from pfd.evaluation.trials import format_table, report, run_trials
     from pfd.pipeline import build_pipeline
     from pfd.sim_drivers.course import load_course
@@ -310,6 +320,8 @@ def cmd_trial(args: argparse.Namespace) -> int:
     build_pipeline(course, cfg, cfg.sim.seed)  # a map or start pose that does not fit fails here, before any trial
     # Where the results go is checked before the trials run, not after.
     json_out = file_to_write(args.json, "--json") if args.json else None
+    if args.plot_dir:
+        require("matplotlib", "--plot-dir")
     plots = folder_to_fill(args.plot_dir, "--plot-dir") if args.plot_dir else None
     plot_files = [file_in(plots, f"{course.name}-seed{cfg.sim.seed + i}.png", "--plot-dir") for i in range(args.trials)] if plots else []
     bar = tqdm(total=args.trials, unit="trial", desc=f"{cfg.algorithm} on {course.name}", disable=args.no_progress or None, file=sys.stderr)
@@ -582,7 +594,7 @@ def cmd_diag(args: argparse.Namespace) -> int:
         else:
             from pfd.diag.s300 import diagnose_s300
 
-            report = diagnose_s300(cfg, count=int(in_range(args.count, "--count", 1, 100_000)), plot=file_to_write(args.plot, "--plot") if args.plot else None)
+            report = diagnose_s300(cfg, count=int(in_range(args.count, "--count", 1, 100_000)), plot=_plot_file(args.plot, "--plot"))
     except PfdError as exc:
         if not args.json:
             raise
@@ -626,7 +638,7 @@ def cmd_map(args: argparse.Namespace) -> int:
             path = save_map(occupancy, yaml_out, image=args.format)
         print(f"{path}: {occupancy.shape[1]} x {occupancy.shape[0]} cells at {args.resolution} m")
         return 0
-    png_out = file_to_write(args.png, "--png") if args.png else None
+    png_out = _plot_file(args.png, "--png")
     occupancy = load_map(args.file)
     summary = map_summary(occupancy)
     if png_out is not None:
@@ -750,7 +762,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     keep_arrays_in_heap()
     try:
         return COMMANDS[args.command](args)
-    except (ConfigError, DataFormatError) as exc:
+    except (ConfigError, DataFormatError, MissingExtraError) as exc:
         print(f"pfd: error: {printable(exc)}", file=sys.stderr)
         return 2
     except PfdError as exc:

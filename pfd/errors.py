@@ -30,6 +30,11 @@ class OutputPathError(ConfigError):
     folder, a link planted where pfd writes): refused before anything is written."""
 
 
+class MissingExtraError(PfdError):
+    """A command or option needs a package of one of pfd's extras that is not installed; the message
+    names the ``pip install`` that brings it."""
+
+
 class DataFormatError(PfdError):
     """A recorded data file (PCD capture, recording) cannot be decoded."""
 

@@ -2,6 +2,7 @@
 capture), systemd's notifications on a datagram socket, `pfd status`, and SIGTERM ending it cleanly."""
 
 import asyncio
+import dataclasses
 import json
 import os
 import signal
@@ -11,12 +12,14 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pfd.config import PfdConfig, render_toml, with_overrides
 from pfd.daemon.recording import read_recording
 from pfd.daemon.status import StatusUnavailableError, read_status
 from pfd.evaluation.emulated import FAST_HOMING, EmulatedWorld
+from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
 from pfd.sim_drivers.course import load_course
 
 CAPTURE = Path(__file__).parent / "data" / "person.pcd"
@@ -86,6 +89,37 @@ def test_pfd_run_tells_systemd_serves_its_status_and_stops_on_sigterm(emulated_r
     events = [json.loads(line)["event"] for line in err.splitlines() if line.startswith("{")]
     assert "daemon running" in events and events[-1] == "daemon stopped"
     assert not Path(cfg.service.status_socket).exists()
+
+
+@pytest.mark.realtime
+def test_pfd_run_dry_run_works_with_none_of_the_extras_installed(emulated_robot, tmp_path):
+    """What `pip install pfd` brings is enough for the daemon: its extras' packages cannot even be imported here."""
+    config, cfg = emulated_robot
+    # The capture replayed as .npy frames: a binary_compressed PCD is the captures extra's to decode.
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    frame = depth_frame_from_pcd(read_pcd(CAPTURE), t=0.0)
+    np.save(frames / "0000.npy", frame.depth_m)
+    (frames / "intrinsics.json").write_text(json.dumps(dataclasses.asdict(frame.intrinsics)))
+    config.write_text(render_toml(with_overrides(cfg, kinect={"replay_path": str(frames)})))
+    extras = ("matplotlib", "tqdm", "lzf", "usb", "pylibfreenect2")
+    blocked = f"import sys; sys.modules.update(dict.fromkeys({extras!r})); from pfd.cli import main; sys.exit(main())"
+    systemd = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    systemd.bind(str(tmp_path / "notify"))
+    env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify")}
+    argv = [sys.executable, "-c", blocked, "--log-json", "run", "--dry-run", "--config", str(config)]
+    daemon = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        started = _messages(systemd, "READY=1", 40.0)
+        assert any("READY=1" in m for m in started), (started, daemon.poll(), daemon.stderr.read() if daemon.poll() is not None else "")
+        daemon.send_signal(signal.SIGTERM)
+        _, err = daemon.communicate(timeout=15)
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+    assert daemon.returncode == 0, err[-2000:]
+    events = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
+    assert any(e["event"] == "daemon running" and e.get("dry_run") for e in events), events[:5]
 
 
 def test_pfd_run_with_a_bad_map_stops_at_start_with_one_line_and_status_2(tmp_path):

@@ -7,11 +7,11 @@ import math
 from typing import Any
 
 import numpy as np
-import usb.core
 
 from pfd.config import PfdConfig
 from pfd.drivers.kinect import KinectCamera, KinectFrame
-from pfd.errors import DeviceTimeoutError
+from pfd.errors import DeviceTimeoutError, MissingExtraError
+from pfd.extras import require
 from pfd.log import get_logger
 from pfd.perception.close_range import nearest_blob
 from pfd.perception.detector import detect
@@ -55,10 +55,14 @@ def list_usb_kinects() -> list[dict[str, Any]]:
 def scan_usb() -> tuple[list[dict[str, Any]], str]:
     """:func:`list_usb_kinects` and the note explaining an empty list that says nothing about the bus."""
     try:
-        found = list(usb.core.find(find_all=True, idVendor=MICROSOFT) or [])
-    except usb.core.NoBackendError:
+        usb = require("usb.core", "listing the USB bus")
+    except MissingExtraError as exc:
+        return [], f"{exc}, so the USB bus was not listed"
+    try:
+        found = list(usb.find(find_all=True, idVendor=MICROSOFT) or [])
+    except usb.NoBackendError:
         return [], "no libusb backend for pyusb (apt install libusb-1.0-0), so the USB bus was not listed"
-    except (usb.core.USBError, OSError) as exc:
+    except (usb.USBError, OSError) as exc:
         return [], f"listing the USB bus failed ({exc})"
     devices = [_describe(dev) for dev in found if int(dev.idProduct) in KINECT_PARTS]
     return sorted(devices, key=lambda d: (d["bus"], d["address"])), ""
@@ -90,9 +94,10 @@ def _describe(dev: Any) -> dict[str, Any]:
 
 def _can_open(dev: Any, model: str) -> tuple[bool | None, str]:
     """Read a string descriptor, which needs the device opened: (True, ""), (False, udev hint), (None, why unknown)."""
+    usb = require("usb.core", "opening a USB device")  # listed by scan_usb, so there
     try:
         dev.serial_number  # noqa: B018 - the read is the test
-    except usb.core.USBError as exc:
+    except usb.USBError as exc:
         if exc.errno in (errno.EACCES, errno.EPERM):
             return False, _permission_hint(model)
         return None, f"could not open it ({exc})"

@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from pfd.navigation.occupancy_map import OCCUPIED, UNKNOWN, OccupancyMap
 
@@ -39,6 +38,8 @@ def map_summary(m: OccupancyMap) -> dict[str, Any]:
 
 def map_png(m: OccupancyMap, path: str | Path, title: str = "") -> Path:
     """Save a picture of the map in world coordinates (free white, occupied black, unknown blue-gray)."""
+    from matplotlib.figure import Figure  # the plot extra: ``pfd map show`` without --png needs no matplotlib
+
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     shade = 1.0 - np.clip(m.grid, 0, OCCUPIED) / OCCUPIED

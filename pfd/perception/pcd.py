@@ -15,12 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import lzf
 import numpy as np
 from numpy.typing import NDArray
 
 from pfd.drivers.interfaces import KINECT_V1_REGISTERED, CameraIntrinsics, DepthFrame
 from pfd.errors import DataFormatError
+from pfd.extras import require
 
 _TYPES: dict[tuple[str, int], str] = {
     ("F", 4): "<f4",
@@ -295,7 +295,7 @@ def _decode_compressed(payload: memoryview, header: _Header, source: str) -> lis
         raw = b""
     else:
         try:
-            raw = lzf.decompress(chunk, expected)
+            raw = require("lzf", f"{source}: a binary_compressed PCD").decompress(chunk, expected)
         except ValueError:
             raw = None
         if raw is None or len(raw) != expected:
