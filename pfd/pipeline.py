@@ -388,7 +388,7 @@ class FollowPipeline:
         if len(self._sightings) < 2:
             return None
         t1, p1 = self._sightings[-1]
-        for t0, p0 in self._sightings:
+        for t0, p0 in self._sightings:  # noqa: B007 - p0 is read after the loop, where it stopped
             if t1 - t0 <= WALKED_WINDOW_S:
                 break
         if t1 - t0 < 0.5 * WALKED_WINDOW_S:

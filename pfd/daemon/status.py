@@ -151,7 +151,7 @@ def read_status(path: str | Path, timeout: float = 2.0, request: str = "") -> di
             data += chunk
     except FileNotFoundError:
         raise StatusUnavailableError(f"pfd is not running (no status socket at {path})") from None
-    except (ConnectionRefusedError, socket.timeout) as exc:
+    except (ConnectionRefusedError, TimeoutError) as exc:
         raise StatusUnavailableError(f"no pfd daemon answers on {path} ({exc.__class__.__name__})") from None
     except PermissionError:
         raise StatusUnavailableError(f"not allowed to read {path}: run as root or a member of the pfd group") from None

@@ -184,7 +184,7 @@ class BiclopsPanUnit(PanUnit):
                 if self._clock() >= next_check:
                     self.device.check_faults()
                     next_check = self._clock() + FAULT_CHECK_PERIOD_S
-            except Exception as exc:  # noqa: BLE001 - the worker must outlive any fault and leave the pan at rest
+            except Exception as exc:  # the worker must outlive any fault and leave the pan at rest
                 self._fault(exc)
                 up = False
                 self._stopping.wait(backoff)
@@ -235,7 +235,7 @@ class BiclopsPanUnit(PanUnit):
         try:
             if dev.is_open:
                 dev.halt()
-        except Exception as halt_exc:  # noqa: BLE001 - whatever happens, carry on recovering
+        except Exception as halt_exc:  # whatever happens, carry on recovering
             if first:
                 log.warning(
                     "biclops_halt_failed",

@@ -143,7 +143,7 @@ class BaseLimits:
 _D = TypeVar("_D", bound="Device")
 
 
-class Device(abc.ABC):
+class Device(abc.ABC):  # noqa: B024 - the base of the interfaces below, which declare the abstract methods
     """Lifecycle shared by every device: start and stop are idempotent."""
 
     async def start(self) -> None:  # noqa: B027 - optional hook

@@ -327,7 +327,7 @@ class KinectCamera(DepthCamera):
             except EndOfReplay:
                 self._finish()
                 break
-            except Exception as exc:  # noqa: BLE001 - whatever the binding raises, the worker recovers
+            except Exception as exc:  # whatever the binding raises, the worker recovers
                 if not self._stopping.is_set():
                     self._lost(exc)
                 continue
@@ -343,7 +343,7 @@ class KinectCamera(DepthCamera):
         source = self._new_source()
         try:
             source.open()
-        except Exception as exc:  # noqa: BLE001 - not back yet (or a new fault): try again later
+        except Exception as exc:  # not back yet (or a new fault): try again later
             self._note(exc)
             source.close()
             return False

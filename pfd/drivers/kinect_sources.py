@@ -144,7 +144,7 @@ def make_pipeline(lib: ModuleType, choice: str, *, display: bool, env: str = "")
             continue
         try:
             return name, cls()
-        except Exception as exc:  # noqa: BLE001 - the binding raises whatever the C++ side threw
+        except Exception as exc:  # the binding raises whatever the C++ side threw
             problems.append(f"{name} failed to start ({exc})")
     compiled = ", ".join(n for n in AUTO_ORDER if hasattr(lib, PIPELINES[n])) or "none"
     headless = "; OpenGL needs a display, so on a headless robot use cl, cuda or cpu" if "gl" in order else ""
@@ -277,7 +277,7 @@ def _close_device(device: Any) -> None:
     for step in (device.stop, device.close):
         try:
             step()
-        except Exception as exc:  # noqa: BLE001 - a vanished device may fail to stop; it is released anyway
+        except Exception as exc:  # a vanished device may fail to stop; it is released anyway
             log.debug("kinect_close_step_failed", step=step.__name__, error=str(exc))
 
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
 from typing import Literal, NamedTuple
 
-from pfd.drivers.pure_tables import Action as Action  # noqa: I001 - re-exported: the codec speaks in these
+from pfd.drivers.pure_tables import Action as Action  # re-exported: the codec speaks in these
 from pfd.drivers.pure_tables import Result as Result
 from pfd.errors import DeviceError, DeviceInitError
 

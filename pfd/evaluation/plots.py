@@ -10,11 +10,11 @@ import numpy as np
 
 matplotlib.use("Agg")  # headless: trials run on robots and CI machines without a display
 
-import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.patches import Polygon  # noqa: E402
+import matplotlib.pyplot as plt
+from matplotlib.patches import Polygon
 
-from pfd.evaluation.trials import TrialResult  # noqa: E402
-from pfd.sim_drivers.course import Course  # noqa: E402
+from pfd.evaluation.trials import TrialResult
+from pfd.sim_drivers.course import Course
 
 
 def plot_trial(course: Course, result: TrialResult, path: str | Path, title: str = "") -> Path:

@@ -440,7 +440,7 @@ class _Freenect2:
             raise TypeError("Argument 'pipeline' has incorrect type (expected PacketPipeline)")
         serials = self._fake.visible_serials()
         if isinstance(name, bool) or not isinstance(name, (int, str, bytes)):
-            raise ValueError("device name must be of str, bytes or integer type")  # noqa: TRY004 - as the binding does
+            raise ValueError("device name must be of str, bytes or integer type")  # as the binding does
         if isinstance(name, int):
             serial = serials[name] if 0 <= name < len(serials) else None
         else:
