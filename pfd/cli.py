@@ -187,7 +187,7 @@ def _config(args: argparse.Namespace) -> PfdConfig:
     if sim:
         overrides["sim"] = sim
     if getattr(args, "algorithm", None):
-        overrides["algorithm"] = args.algorithm  # type: ignore[assignment]
+        overrides["algorithm"] = args.algorithm
     return with_overrides(cfg, **overrides) if overrides else cfg
 
 
@@ -211,7 +211,7 @@ def _print_result(result: object) -> None:
     )
 
 
-async def _sim_emulated(course, cfg: PfdConfig):  # type: ignore[no-untyped-def]
+async def _sim_emulated(course, cfg: PfdConfig):
     """The daemon with every real driver against the emulators of a world in its own process; the run's metrics."""
     from pfd.daemon.service import run_service
     from pfd.evaluation.emulated import EmulatedBench
@@ -451,7 +451,7 @@ def _diag_config(args: argparse.Namespace) -> PfdConfig:
     return with_overrides(cfg, **{args.device: section}) if section else cfg
 
 
-def _emulator(args: argparse.Namespace, cfg: PfdConfig):  # type: ignore[no-untyped-def]
+def _emulator(args: argparse.Namespace, cfg: PfdConfig):
     """The device's emulator, not yet started, with the port it serves."""
     if args.device == "biclops":
         from pfd.evaluation.emulated_world import biclops_emulator
@@ -481,7 +481,7 @@ def _print_report(report: dict, as_json: bool) -> None:
         print(f"{key.replace('_', ' ')}: {value}")
 
 
-def _start_emulator(args: argparse.Namespace, cfg: PfdConfig, emulator=None):  # type: ignore[no-untyped-def]
+def _start_emulator(args: argparse.Namespace, cfg: PfdConfig, emulator=None):
     """Start the device's emulator (``emulator``, or the device's usual one); the configuration pointed at it."""
     emulator = emulator if emulator is not None else _emulator(args, cfg)
     emulator.start()
@@ -492,7 +492,7 @@ def _start_emulator(args: argparse.Namespace, cfg: PfdConfig, emulator=None):  #
     return emulator, cfg
 
 
-def _bringup_emulator(step: str, cfg: PfdConfig):  # type: ignore[no-untyped-def]
+def _bringup_emulator(step: str, cfg: PfdConfig):
     """For the laser and the camera, an emulated scene set up as the step asks: someone on the robot's left."""
     if step == "laser":
         from pfd.sim_drivers.s300_emulator import PtyS300Emulator

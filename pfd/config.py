@@ -14,7 +14,7 @@ import stat
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -50,7 +50,7 @@ def _in_order(section: Section, low: str, high: str, strict: bool = True) -> Non
 
 
 def _float(default: float, description: str, **bounds: float) -> Any:
-    return Field(default, description=description, **bounds)
+    return Field(default, description=description, **cast("dict[str, Any]", bounds))  # ge, gt, le or lt
 
 
 class FollowerConfig(Section):
@@ -640,8 +640,9 @@ def render_toml(cfg: PfdConfig, annotate: bool = True) -> str:
         if not isinstance(section, Section):
             continue
         lines.append("")
-        if annotate and type(section).__doc__:
-            lines.append(f"# {type(section).__doc__.strip().splitlines()[0]}")
+        doc = type(section).__doc__
+        if annotate and doc:
+            lines.append(f"# {doc.strip().splitlines()[0]}")
         lines.append(f"[{name}]")
         for key, field in type(section).model_fields.items():
             entry = tomli_w.dumps({key: getattr(section, key)}).strip()

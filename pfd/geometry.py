@@ -6,6 +6,7 @@ equations 2 and 4 write ``tan`` where the angle is meant; here they are ``atan2`
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -72,7 +73,7 @@ def bearing(point: ArrayLike) -> FloatArray | float:
     return float(b) if np.ndim(b) == 0 else b
 
 
-def kinect_to_robot(person_fk: ArrayLike, pan: float, kinect_fm: ArrayLike) -> FloatArray:
+def kinect_to_robot(person_fk: ArrayLike, pan: float, kinect_fm: Sequence[float] | FloatArray) -> FloatArray:
     """Equation 3: Person(Fm) = Person(Fk) rotated by the pan angle theta_k(Fm), plus Pk(Fm)."""
     return Pose2D(float(kinect_fm[0]), float(kinect_fm[1]), pan).apply(person_fk)
 
@@ -82,12 +83,12 @@ def robot_to_world(person_fm: ArrayLike, robot_f0: Pose2D) -> FloatArray:
     return robot_f0.apply(person_fm)
 
 
-def kinect_to_world(person_fk: ArrayLike, pan: float, kinect_fm: ArrayLike, robot_f0: Pose2D) -> FloatArray:
+def kinect_to_world(person_fk: ArrayLike, pan: float, kinect_fm: Sequence[float] | FloatArray, robot_f0: Pose2D) -> FloatArray:
     """Equations 3 then 5: a point in Fk expressed in F0."""
     return robot_to_world(kinect_to_robot(person_fk, pan, kinect_fm), robot_f0)
 
 
-def world_to_kinect(point_f0: ArrayLike, pan: float, kinect_fm: ArrayLike, robot_f0: Pose2D) -> FloatArray:
+def world_to_kinect(point_f0: ArrayLike, pan: float, kinect_fm: Sequence[float] | FloatArray, robot_f0: Pose2D) -> FloatArray:
     """The inverse of :func:`kinect_to_world`: a point in F0 expressed in Fk."""
     p_m = robot_f0.inverse_apply(point_f0)
     return Pose2D(float(kinect_fm[0]), float(kinect_fm[1]), pan).inverse_apply(p_m)
@@ -123,8 +124,8 @@ def point_at_length(points: ArrayLike, s: ArrayLike) -> FloatArray:
     """Points at arc lengths ``s`` along a polyline (clamped to its ends)."""
     p = as_points(points)
     c = cumulative_length(p)
-    s = np.clip(np.asarray(s, dtype=float), 0.0, c[-1])
-    return np.column_stack([np.interp(s, c, p[:, 0]), np.interp(s, c, p[:, 1])])
+    at: FloatArray = np.clip(np.asarray(s, dtype=float), 0.0, c[-1])
+    return np.column_stack([np.interp(at, c, p[:, 0]), np.interp(at, c, p[:, 1])])
 
 
 def resample_polyline(points: ArrayLike, spacing: float) -> FloatArray:

@@ -224,6 +224,7 @@ class FollowPipeline:
         self._detections, self._bodies = fk, body
         f0 = kinect_to_world(fk, pan_angle, kinect_fm, pose) if len(fk) else np.zeros((0, 2))
         self._update_tracker(frame.t, f0, pose, pan_angle, body)
+        assert self._track is not None  # the tracker always leaves a state
         if self._track.measured and not self._carried:
             self._last_full_t = frame.t
         new = np.zeros((0, 2))
@@ -251,7 +252,7 @@ class FollowPipeline:
         laid past the last sighting, where the robot has not yet driven, goes, and a new path starts from
         where they are (a bridge from the robot's place on the path), not round the guess. A guess along
         the heading of someone rounding a corner runs into the corner's outer wall."""
-        if self._guessed_from is None or not self._track.measured:
+        if self._guessed_from is None or self._track is None or not self._track.measured:
             return
         self.follower.truncate(self._guessed_from)
         self.path.reset()
@@ -440,7 +441,7 @@ class FollowPipeline:
             return inp, None
         scan = inp.scan
         fresh = scan is not None and scan.sequence != self._last_scan_seq and not scan.fault
-        if fresh:
+        if fresh and scan is not None:
             self._last_scan_seq = scan.sequence
         estimate = self.navigator.localize(inp.odometry, scan if fresh else None)
         odometry = replace(inp.odometry, pose=self.navigator.on_map(inp.odometry.pose))
@@ -515,6 +516,7 @@ class FollowPipeline:
         cmd = self.follower.step(inp.t, inp.odometry.pose, self._beyond_end(person), self._person_speed(inp.t), person)
         safety: SafetyResult = speed_scale(inp.scan, self._laser_pose, self.cfg.robot, self.cfg.safety, cmd.v, cmd.omega)
         v, omega = apply(cmd.v, cmd.omega, safety.scale)
+        mode: str  # the follower's, or detour or stalled
         mode, scale = cmd.mode, safety.scale
         detour = self._detour(inp, inp.odometry.pose, cmd, safety, person)
         if detour is not None:

@@ -107,6 +107,10 @@ class PathFollower:
     error to the extended line and a negative (or beyond-the-end) arc length rather than a jump.
     """
 
+    _points: FloatArray  # (N, 2) buffered path
+    _cum: FloatArray  # (N,) arc length at each point
+    _s: float  # progress along the buffer
+
     def __init__(self, cfg: FollowerConfig, robot: RobotConfig, rate_hz: float = 30.0) -> None:
         if abs(math.atan2(cfg.l2, cfg.l1)) >= math.pi / 2.0 - cfg.theta_e_max:
             reason = "atan2(l2, l1) must stay below 90 deg - theta_e_max_deg, where equation 1 is singular"

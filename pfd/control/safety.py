@@ -87,7 +87,7 @@ def footprint_distance(points: FloatArray, front: float, rear: float, half_width
 
 def _in_swept_region(
     points: FloatArray, front: float, rear: float, half_width: float, margin: float, reach: float, radius: float | None
-) -> FloatArray:
+) -> NDArray[np.bool_]:
     """Mask of the points the footprint sweeps over when moving forward ``reach`` metres along an arc.
 
     ``radius`` is the signed turning radius (positive: centre to the left), None for straight travel,

@@ -121,7 +121,7 @@ class BiclopsTransport:
         self.trace = trace
         self.stats = LinkStats()
         self._clock = clock
-        self._ser: serial.SerialBase | None = None
+        self._ser: serial.Serial | None = None
         self._lock = threading.Lock()
         self._resync_due = False
         self._version_packet = encode_command(0, Op.GET_VERSION, address=address)
@@ -169,7 +169,7 @@ class BiclopsTransport:
 
     # Low-level I/O: any OS failure means the adapter went away.
 
-    def _port(self) -> serial.SerialBase:
+    def _port(self) -> serial.Serial:
         if self._ser is None:
             raise DeviceConnectionError(f"the Biclops port {self.port} is not open")
         return self._ser

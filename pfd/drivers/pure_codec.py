@@ -384,7 +384,7 @@ def parse_properties(payload: bytes) -> DifferentialProperties:
     if n == _PROPS13.size:
         values = _PROPS13.unpack(payload)
         _finite("the Differential properties", values)
-        return DifferentialProperties(*values[:9], speeds=values[9:])
+        return DifferentialProperties._make((*values[:9], values[9:]))
     raise _length_error("the Differential properties", n, PROPERTIES_SIZES)
 
 

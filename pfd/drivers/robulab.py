@@ -575,7 +575,7 @@ class RobulabBase(MobileBase):
         """Stream ages and rates, link counters and recoveries, for diagnostics and supervision."""
         now = self._clock()
         c = self.client.counters
-        streams = {
+        streams: dict[str, dict[str, Any]] = {
             name: {
                 "age_s": round(now - slot.received, 3) if slot.count else None,
                 "rate_hz": round(slot.rate(now), 2),

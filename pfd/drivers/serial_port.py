@@ -7,7 +7,7 @@ import serial
 from pfd.errors import DeviceConnectionError
 
 
-def open_serial(url: str, baud: int, *, timeout: float, stop_bits: int = 1, device: str, key: str) -> serial.SerialBase:
+def open_serial(url: str, baud: int, *, timeout: float, stop_bits: int = 1, device: str, key: str) -> serial.Serial:
     """Open ``url`` (a device path or any pyserial URL); a missing or busy port raises DeviceConnectionError.
 
     ``device`` and ``key`` (the config key holding the port) go into the message.

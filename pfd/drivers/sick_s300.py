@@ -129,7 +129,7 @@ class S300Laser:
         self._parser = S300Parser(strict=cfg.strict)
         self._scan_clock = scan_clock(cfg.latency_s)
         self._angles: dict[int, NDArray[np.float64]] = {}
-        self._serial: serial.SerialBase | None = None
+        self._serial: serial.Serial | None = None
         self._thread: threading.Thread | None = None
         self._closing = threading.Event()
         self._cond = threading.Condition()
@@ -273,7 +273,7 @@ class S300Laser:
 
     # -- reader thread ----------------------------------------------------------------------------
 
-    def _open_port(self) -> serial.SerialBase:
+    def _open_port(self) -> serial.Serial:
         return open_serial(
             self.port, self.cfg.baud, timeout=READ_POLL_S, device="the S300 laser scanner", key="s300.port"
         )

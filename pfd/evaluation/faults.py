@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import pairwise
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import structlog
 
@@ -215,7 +215,8 @@ class FrameSilence:
     def install(self, fake: FakeFreenect2) -> None:
         """Make the binding's listener keep quiet during spells."""
         silence = self
-        base = fake.module.SyncMultiFrameListener
+        module = cast(Any, fake.module)  # the binding's names are set at run time
+        base = module.SyncMultiFrameListener
 
         class QuietListener(base):  # type: ignore[misc, valid-type]
             def waitForNewFrame(self, frame_map: FrameMap | None = None, milliseconds: int | None = None) -> FrameMap | None:
@@ -229,7 +230,7 @@ class FrameSilence:
                         milliseconds = max(1, milliseconds - round(quiet * 1000.0))
                 return super().waitForNewFrame(frame_map, milliseconds)
 
-        fake.module.SyncMultiFrameListener = QuietListener
+        module.SyncMultiFrameListener = QuietListener
 
 
 # --- One run and its record ----------------------------------------------------------------------------
@@ -261,16 +262,16 @@ class TickSample(NamedTuple):
     tracking: bool
 
     def age(self, reading: str) -> float | None:
-        return getattr(self, reading)  # type: ignore[no-any-return]
+        return getattr(self, reading)
 
 
 def tick_sample(inp: TickInputs, out: TickOutputs) -> TickSample:
     t = inp.t
-    ages = [None if r is None else t - r.t for r in (inp.scan, inp.odometry, inp.pan, inp.frame)]
+    scan, odometry, pan, frame = (None if r is None else t - r.t for r in (inp.scan, inp.odometry, inp.pan, inp.frame))
     base = inp.base
     track = out.track
     return TickSample(
-        t, out.v, out.omega, out.stop_reason, *ages,
+        t, out.v, out.omega, out.stop_reason, scan, odometry, pan, frame,
         base is not None and base.estop, "" if base is None else base.error,
         track is not None and not track.lost and track.position is not None,
     )  # fmt: skip
@@ -392,7 +393,8 @@ async def run_bench(
             )
             episode = schedule.episode
             commands = await bench.world.base_commands(episode.injected_at if episode is not None else 0.0)
-            health = {name: device.health() for name, device in zip(DEVICE_NAMES, bench.devices.all())}
+            # each driver has its own health() report; the device interfaces declare none
+            health = {name: cast(Any, device).health() for name, device in zip(DEVICE_NAMES, bench.devices.all())}
         finally:
             await bench.stop()
     return BenchRecord(bench.cfg, episode, schedule.samples, events, control.stats, health, commands)

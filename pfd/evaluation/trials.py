@@ -150,7 +150,7 @@ class TrialRecorder:
         if plan is not None:
             self._plans.append(np.array(plan, dtype=float))
         self._robot.append((pose.x, pose.y))
-        self._person.append(tuple(world.person_position))  # type: ignore[arg-type]
+        self._person.append(tuple(world.person_position))
         if world.elapsed >= self.cfg.sim.max_time_s:
             return False
         if world.person_finished and abs(world.robot_twist.v) < STANDSTILL_V and abs(commanded_v) < STANDSTILL_V:

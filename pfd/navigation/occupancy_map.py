@@ -78,7 +78,7 @@ class OccupancyMap:
     @property
     def shape(self) -> tuple[int, int]:
         """(rows, cols)."""
-        return self.grid.shape  # type: ignore[return-value]
+        return self.grid.shape
 
     def world_to_cell(self, xy: ArrayLike) -> NDArray[np.intp]:
         """(..., 2) points (x, y) in metres -> (..., 2) cells (row, col) holding them; may lie outside the grid."""
@@ -203,6 +203,7 @@ def _read_image(path: Path, image: Path) -> tuple[NDArray[np.float64], NDArray[n
     """The image's gray level and alpha (None when opaque by format) as fractions of full scale, top row first."""
     if image.exists() and not image.is_file():
         raise _error(path, "image", f"{image}: not a regular file")  # a device or a pipe would be read for ever
+    im: Image.Image
     try:
         with Image.open(image) as im:
             im.load()
@@ -332,7 +333,7 @@ def render_course(course: Course, resolution: float = 0.05, height: float = 0.24
         if top < height:
             continue
         (r0, c0), (r1, c1) = np.clip(frame.world_to_cell([polygon.min(axis=0), polygon.max(axis=0)]), 0, [rows - 1, cols - 1])
-        cells = np.stack(np.mgrid[r0 : r1 + 1, c0 : c1 + 1], axis=-1).reshape(-1, 2)
+        cells = np.stack(list(np.mgrid[r0 : r1 + 1, c0 : c1 + 1]), axis=-1).reshape(-1, 2)
         hit = cells[point_in_polygon(frame.cell_to_world(cells), polygon)]
         grid[hit[:, 0], hit[:, 1]] = OCCUPIED
     return OccupancyMap(grid, resolution, frame.origin)

@@ -122,13 +122,13 @@ class GridPlanner:
         rows, cols = self.free.shape
         r, c = np.divmod(self._flat, cols)
         heads, tails, costs = [], [], []
-        for dr, dc, cost in _STEPS:
+        for dr, dc, step_cost in _STEPS:
             r2, c2 = r + dr, c + dc
             ok = (r2 < rows) & (c2 >= 0) & (c2 < cols)
             ok[ok] = self.free[r2[ok], c2[ok]]
             heads.append(self._node[r[ok] * cols + c[ok]])
             tails.append(self._node[r2[ok] * cols + c2[ok]])
-            costs.append(np.full(int(ok.sum()), cost))
+            costs.append(np.full(int(ok.sum()), step_cost))
         head, tail, cost = (np.concatenate(a) for a in (heads, tails, costs))
         n = len(self._flat)
         both = (np.concatenate([head, tail]).astype(np.int32), np.concatenate([tail, head]).astype(np.int32))

@@ -241,7 +241,7 @@ def _body_near(points: Cloud, floor: Floor, near: tuple[float, float], cfg: Dete
 
 
 def _surface_goes_on(
-    forward: FloatArray, left: FloatArray, height: FloatArray, there: NDArray[np.bool_], u: tuple[float, float], min_count: int, cfg: DetectorConfig
+    forward: NDArray[np.float32], left: NDArray[np.float32], height: NDArray[np.float32], there: NDArray[np.bool_], u: tuple[float, float], min_count: int, cfg: DetectorConfig
 ) -> bool:
     """Whether the points ``there`` (around a body's expected place, seen along the unit line of sight
     ``u``) are part of a surface that goes on past them (see SURFACE_RING): on neither side does it end in
@@ -262,7 +262,7 @@ def _surface_goes_on(
         hidden = np.count_nonzero(band & (radial < at_edge - SURFACE_DEPTH)) >= min_count
         if not (on or hidden):
             return False  # the surface ends there: a body standing free on this side
-        goes_on = goes_on or on
+        goes_on = goes_on or bool(on)
     return goes_on
 
 

@@ -183,9 +183,9 @@ def _parse_header(data: bytes, source: str) -> _Header:
     sizes = integers("SIZE", need("SIZE"))
     types = [v.upper() for v in need("TYPE")]
     counts = integers("COUNT", entries.get("COUNT", ["1"] * n))
-    for key, values in (("SIZE", sizes), ("TYPE", types), ("COUNT", counts)):
-        if len(values) != n:
-            raise DataFormatError(f"{source}: bad header: {n} FIELDS but {len(values)} {key} entries")
+    for key, listed in (("SIZE", sizes), ("TYPE", types), ("COUNT", counts)):
+        if len(listed) != n:
+            raise DataFormatError(f"{source}: bad header: {n} FIELDS but {len(listed)} {key} entries")
     if n == 0:
         raise DataFormatError(f"{source}: bad header: FIELDS is empty")
     if any(c < 1 for c in counts):
@@ -291,6 +291,7 @@ def _decode_compressed(payload: memoryview, header: _Header, source: str) -> lis
         )
     # Only the announced bytes are LZF data: PCL may leave padding after them.
     chunk = bytes(payload[8 : 8 + compressed_size])
+    raw: bytes | None  # None: LZF found the output longer than announced
     if expected == 0:
         raw = b""
     else:

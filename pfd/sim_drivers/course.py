@@ -139,7 +139,7 @@ def _first_crossing(p: FloatArray) -> tuple[int, int] | None:
     a, b = p, np.roll(p, -1, axis=0)
     for i in range(n - 2):
         j = np.arange(i + 2, n if i > 0 else n - 1)  # edge 0 and edge n-1 meet at vertex 0
-        hits = np.flatnonzero(segments_intersect(a[i], b[i], a[j], b[j])) if len(j) else ()
+        hits = np.flatnonzero(segments_intersect(a[i], b[i], a[j], b[j])) if len(j) else np.zeros(0, dtype=np.intp)
         if len(hits):
             return i, int(j[hits[0]])
     return None

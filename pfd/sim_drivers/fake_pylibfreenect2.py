@@ -25,7 +25,7 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from enum import IntEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -186,7 +186,7 @@ class FrameMap(Mapping[Any, Frame]):
         kind = _KEYS.get(key.lower()) if isinstance(key, str) else key
         if kind not in self._frames:
             raise KeyError(key)
-        return self._frames[FrameType(kind)]
+        return self._frames[FrameType(cast(int, kind))]  # one of the keys, so a FrameType or its int
 
     def __iter__(self) -> Iterator[FrameType]:
         return iter(self._frames)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -151,8 +152,8 @@ class Crowd:
         material[dark, :_NECK] = MATERIAL_DARK
         material[hair, _HEAD] = MATERIAL_HAIR
         footprint = np.broadcast_to(_FOOTPRINT, (n, PARTS)).copy()
-        footprint[np.ix_(out, _ARMS)] = False
-        return cls(
+        footprint[np.ix_(out, np.array(_ARMS))] = False
+        return cls(  # type: ignore[call-arg]  # mypy cannot count the fields the generators fill
             *(_frozen(x) for x in (h, lateral, swing)),
             *(_frozen(x.reshape(-1)) for x in (across, along, bottom, top)),
             _frozen(material.reshape(-1), np.int8),
@@ -167,7 +168,7 @@ class Crowd:
         (rad), ``swing[i]`` of the way into a walking swing (0 standing still, 1 walking) at gait ``phase[i]``
         (rad): 0 when the left leg (and the right arm) is furthest forward."""
         n = len(self)
-        x, y, heading, phase, swing = (v if getattr(v, "shape", None) == (n,) else np.broadcast_to(np.asarray(v, dtype=float), (n,)) for v in (x, y, heading, phase, swing))
+        x, y, heading, phase, swing = (np.asarray(v) if getattr(v, "shape", None) == (n,) else np.broadcast_to(np.asarray(v, dtype=float), (n,)) for v in (x, y, heading, phase, swing))
         c, s = np.cos(heading), np.sin(heading)
         fore = self.swing * (swing * np.cos(phase))[:, None]
         cx = x[:, None] + (fore * c[:, None] - self.lateral * s[:, None])
@@ -175,8 +176,8 @@ class Crowd:
         return Ellipses(cx.reshape(-1), cy.reshape(-1), np.repeat(-s, PARTS), np.repeat(c, PARTS), self.across, self.along, self.bottom, self.top, self.material)
 
 
-def _frozen(a: ArrayLike, dtype: type = float) -> NDArray[np.generic]:
-    out = np.array(a, dtype=dtype)
+def _frozen(a: ArrayLike, dtype: type = float) -> NDArray[Any]:
+    out: NDArray[Any] = np.array(a, dtype=dtype)
     out.setflags(write=False)
     return out
 

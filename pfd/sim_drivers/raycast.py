@@ -29,7 +29,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -185,7 +185,7 @@ class Prisms:
         out = self._padded_cache.get(key)
         if out is None:
             idx = np.flatnonzero(mask)
-            out = tuple(_readonly(np.ascontiguousarray(np.asarray(a, dtype=float)[idx])) for a in (self.normals, self.offsets, self.bottom, self.top))
+            out = cast("tuple[FloatArray, FloatArray, FloatArray, FloatArray]", tuple(_readonly(np.ascontiguousarray(np.asarray(a, dtype=float)[idx])) for a in (self.normals, self.offsets, self.bottom, self.top)))
             if len(self._padded_cache) > 256:
                 self._padded_cache.clear()
             self._padded_cache[key] = out
@@ -233,7 +233,7 @@ class Ellipses:
         c = np.asarray(centres, dtype=float).reshape(-1, 2)
         n = len(c)
         r = np.broadcast_to(np.asarray(radii, dtype=float), (n,))
-        return cls(
+        return cls(  # type: ignore[call-arg]  # mypy cannot count the fields the generators fill
             *(_readonly(x) for x in (c[:, 0], c[:, 1], np.ones(n), np.zeros(n), r, r)),
             *(_readonly(np.broadcast_to(np.asarray(x, dtype=float), (n,))) for x in (bottoms, tops)),
             _readonly(np.broadcast_to(np.asarray(material), (n,)), np.int8),
@@ -733,7 +733,7 @@ def _render_per_pixel(
                 if c0 >= c1:
                     continue
             mr, ab = m[r0:r1, None], cam.a[None, c0:c1]
-            d = np.empty((2, r1 - r0, c1 - c0))
+            d: FloatArray = np.empty((2, r1 - r0, c1 - c0))
             np.multiply(ab, s, out=d[0])
             d[0] += mr * c
             np.multiply(ab, -c, out=d[1])

@@ -198,6 +198,7 @@ class PureEmulatorCore:
             return []
         self.counters["requests"] += 1
         reply = self._reply_address(addr)
+        result: int  # a Result, or any code a test injects
         try:
             result, payload = Result.OK, self._request(action, target, datagram[ps.REQUEST.size :], reply)
         except RequestRejected as reject:

@@ -76,7 +76,7 @@ _RANDOM_PIECE_MAX = 256
 _RANDOM_JITTER_S = 0.002
 
 
-def _shift_out(register: NDArray[np.uint32], bits: int) -> NDArray[np.uint32]:
+def _shift_out(register: NDArray[np.integer[Any]], bits: int) -> NDArray[np.integer[Any]]:
     """Shift CRC registers ``bits`` times MSB first through polynomial 0x1021, with no data coming in."""
     for _ in range(bits):
         register = np.where(register & 0x8000, (register << 1) ^ 0x1021, register << 1) & 0xFFFF
@@ -88,7 +88,7 @@ CRC_TABLE: list[int] = _shift_out(np.arange(256, dtype=np.uint32) << 8, 8).tolis
 _CRC_TABLE = np.array(CRC_TABLE, dtype=np.uint16)
 
 
-def _shift_byte(register: NDArray[np.uint16]) -> NDArray[np.uint16]:
+def _shift_byte(register: NDArray[np.uint16] | np.uint16) -> NDArray[np.uint16] | np.uint16:
     """CRC registers shifted through one zero byte."""
     return ((register << 8) & 0xFFFF) ^ _CRC_TABLE[register >> 8]
 

@@ -13,7 +13,7 @@ its footprint meets their legs, torso or hanging arms.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -129,7 +129,7 @@ class World:
         The depth frames have the Kinect v2's artefacts (see :func:`~pfd.sim_drivers.raycast.render_depth`) in
         these amounts, besides the configured noise and dropout."""
         self.course = course
-        self._artefacts = {"flying_pixels": flying_pixels, "hair_dropout": hair_dropout, "clothing_dropout": clothing_dropout}
+        self._artefacts: dict[str, Any] = {"flying_pixels": flying_pixels, "hair_dropout": hair_dropout, "clothing_dropout": clothing_dropout}
         self.cfg = cfg
         odom_seed, laser_seed, depth_seed, walk_seed = np.random.SeedSequence(seed).spawn(4)
         self._odom_rng = np.random.default_rng(odom_seed)
@@ -148,7 +148,7 @@ class World:
         self._pan_target: float | None = None
         self._pan_external = False
 
-        self._odom = [self._x, self._y, self._theta]
+        self._odom = (self._x, self._y, self._theta)
         self._odom_bias = (self._odom_rng.normal(0.0, cfg.sim.odom_noise_v), self._odom_rng.normal(0.0, cfg.sim.odom_noise_omega))
         self._odom_v = self._odom_omega = 0.0
         self._odom_noise: list[float] = []  # drawn ahead in batches, consumed from the end
@@ -246,7 +246,7 @@ class World:
         self._odom_v = v * (1.0 + self._odom_bias[0] + self._odom_noise_v * noise_v)
         self._odom_omega = w * (1.0 + self._odom_bias[1] + self._odom_noise_omega * noise_w)
         ox, oy, oth = _arc(*self._odom, self._odom_v, self._odom_omega, h)
-        self._odom = [ox, oy, _wrap(oth)]
+        self._odom = (ox, oy, _wrap(oth))
 
     def _move_pan(self, h: float) -> None:
         p = self.cfg.pan
