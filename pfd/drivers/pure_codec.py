@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
 from typing import Literal, NamedTuple
 
-from pfd.drivers.pure_tables import Action as Action  # noqa: I001 - re-exported: the codec speaks in these
+from pfd.drivers.pure_tables import Action as Action  # re-exported: the codec speaks in these
 from pfd.drivers.pure_tables import Result as Result
 from pfd.errors import DeviceError, DeviceInitError
 
@@ -384,7 +384,7 @@ def parse_properties(payload: bytes) -> DifferentialProperties:
     if n == _PROPS13.size:
         values = _PROPS13.unpack(payload)
         _finite("the Differential properties", values)
-        return DifferentialProperties(*values[:9], speeds=values[9:])
+        return DifferentialProperties._make((*values[:9], values[9:]))
     raise _length_error("the Differential properties", n, PROPERTIES_SIZES)
 
 
