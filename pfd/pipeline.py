@@ -42,7 +42,7 @@ from pfd.timeline import PoseTimeline, Timeline
 if TYPE_CHECKING:
     from pfd.navigation.localization import LocalizationEstimate
     from pfd.navigation.navigator import Navigator
-    from pfd.sim_drivers.course import Course
+    from pfd.navigation.site import Site
 
 
 @dataclass(frozen=True)
@@ -566,7 +566,7 @@ class FollowPipeline:
         return stalled
 
 
-def build_pipeline(course: Course | None, cfg: PfdConfig, seed: int = 0) -> FollowPipeline:
+def build_pipeline(course: Site | None, cfg: PfdConfig, seed: int = 0) -> FollowPipeline:
     """The pipeline of the configured strategy. Adaptive loads (or, on the simulated bench, renders) the
     map and starts localized at navigation.initial_pose or the course's start; both are checked first."""
     if cfg.algorithm != "adaptive":

@@ -16,7 +16,7 @@ from pfd.config import PfdConfig
 from pfd.errors import ConfigError
 from pfd.geometry import Pose2D
 from pfd.navigation.occupancy_map import OccupancyMap, load_map, render_course
-from pfd.sim_drivers.course import Course
+from pfd.navigation.site import Site
 
 _ORIGIN_TOLERANCE = 1e-6  # m (and rad): origins are written with a few decimals
 _RESOLUTION_TOLERANCE = 1e-9  # relative
@@ -35,7 +35,7 @@ def check_map(occupancy: OccupancyMap, cfg: PfdConfig, source: str) -> None:
         raise ConfigError(source, "origin", f"the map's origin is [{have}], navigation.map_origin says [{want}]")
 
 
-def navigation_map(cfg: PfdConfig, course: Course | None = None) -> OccupancyMap:
+def navigation_map(cfg: PfdConfig, course: Site | None = None) -> OccupancyMap:
     """The pre-built map: the configured file (checked against the configuration), or the course rendered at the laser's height."""
     if cfg.navigation.map:
         occupancy = load_map(cfg.navigation.map)
@@ -50,7 +50,7 @@ def navigation_map(cfg: PfdConfig, course: Course | None = None) -> OccupancyMap
     return occupancy
 
 
-def _course_on_map(course: Course, occupancy: OccupancyMap, source: str) -> None:
+def _course_on_map(course: Site, occupancy: OccupancyMap, source: str) -> None:
     """A simulated course run on a given map must lie on it: a person walking off the map would be planned
     for nowhere (and warned about at every re-plan)."""
     for key, walker in (("person.path", course.person), *((f"bystander[{i}].path", b) for i, b in enumerate(course.bystanders))):
@@ -60,7 +60,7 @@ def _course_on_map(course: Course, occupancy: OccupancyMap, source: str) -> None
             raise ConfigError(source, "", f"{course.source}: {key} leaves the map at ({x:.2f}, {y:.2f}): the map does not cover the course")
 
 
-def start_pose(cfg: PfdConfig, occupancy: OccupancyMap, course: Course | None = None) -> Pose2D:
+def start_pose(cfg: PfdConfig, occupancy: OccupancyMap, course: Site | None = None) -> Pose2D:
     """Where localization starts: navigation.initial_pose, else the course's start; it must be in the map's free space."""
     nav = cfg.navigation
     if nav.initial_pose:

@@ -26,7 +26,7 @@ from scipy.ndimage import distance_transform_edt
 from pfd.config import read_text_file
 from pfd.errors import DataFormatError
 from pfd.geometry import FloatArray, point_in_polygon
-from pfd.sim_drivers.course import Course
+from pfd.navigation.site import Site
 
 OCCUPIED = 100
 FREE = 0
@@ -301,7 +301,7 @@ MAX_MAP_CELLS = 16_000_000
 """The most cells a rendered map may have: a 200 m course at 5 cm (16 MB)."""
 
 
-def _course_grid(course: Course, resolution: float, margin: float) -> tuple[FloatArray, tuple[int, int]]:
+def _course_grid(course: Site, resolution: float, margin: float) -> tuple[FloatArray, tuple[int, int]]:
     """The lower corner (a multiple of the resolution) and the (rows, cols) of a map covering ``course``."""
     if not resolution > 0 or not margin >= 0:
         raise ValueError(f"resolution must be positive and margin not negative, got {resolution}, {margin}")
@@ -311,12 +311,12 @@ def _course_grid(course: Course, resolution: float, margin: float) -> tuple[Floa
     return lo, (int(rows), int(cols))
 
 
-def course_map_shape(course: Course, resolution: float, margin: float = 1.0) -> tuple[int, int]:
+def course_map_shape(course: Site, resolution: float, margin: float = 1.0) -> tuple[int, int]:
     """(rows, cols) of :func:`render_course`'s map, without making it."""
     return _course_grid(course, resolution, margin)[1]
 
 
-def render_course(course: Course, resolution: float = 0.05, height: float = 0.24, margin: float = 1.0) -> OccupancyMap:
+def render_course(course: Site, resolution: float = 0.05, height: float = 0.24, margin: float = 1.0) -> OccupancyMap:
     """The map a laser scanning at ``height`` would build of ``course``: occupied where an obstacle or wall reaching
     that height covers a cell's centre, free elsewhere, over the course's bounding box grown by ``margin``.
 
