@@ -1,4 +1,5 @@
-"""The robuLAB10 base driver against the PURE emulator over UDP on 127.0.0.1, real time."""
+"""The robuLAB10 base driver against the PURE emulator: in-process on a virtual clock (deterministic, and
+faster than real time), and, in the tests marked realtime, over UDP on 127.0.0.1 on the wall clock."""
 
 from __future__ import annotations
 
@@ -7,49 +8,87 @@ import contextlib
 import itertools
 import math
 import struct
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Coroutine
 from typing import Any, TypeVar
 
 import pytest
+from virtual_loop import run_virtual
 
 from pfd.config import PfdConfig, with_overrides
-from pfd.diag.robulab import diagnose_robulab
+from pfd.diag.robulab import diagnose, diagnose_robulab
 from pfd.drivers.pure_codec import BatteryState
-from pfd.drivers.robulab import RobulabBase
+from pfd.drivers.robulab import DatagramEndpoint, RobulabBase, Trace
 from pfd.errors import DeviceTimeoutError
+from pfd.sim_drivers.loopback import DatagramNetwork
 from pfd.sim_drivers.robulab_emulator import (
     ROBUROC4_INSTANCE_MAP,
+    AsyncPureEmulator,
     DriveProperties,
     PureEmulatorCore,
     PureEmulatorOptions,
+    PureServer,
     UdpPureEmulator,
 )
 
 T = TypeVar("T")
 DRIVE12 = struct.Struct("<BHBff")
+LATENCY_S = 0.0002
+"""One way across the in-memory network, a wired link's: round trips take time, as on the robot."""
+Emulator = AsyncPureEmulator | UdpPureEmulator
 
 
-def run(coro: Awaitable[T]) -> T:
-    return asyncio.run(coro)  # type: ignore[arg-type]
+class Bench:
+    """Where the driver meets its emulator: in-process through an in-memory network on a virtual-time loop,
+    or (``udp``) through UDP on 127.0.0.1 to the emulator's thread, on the wall clock."""
+
+    def __init__(self, udp: bool = False) -> None:
+        self.network = None if udp else DatagramNetwork(LATENCY_S)
+
+    def run(self, scenario: Coroutine[Any, Any, T]) -> T:
+        return asyncio.run(scenario) if self.network is None else run_virtual(scenario)
+
+    def endpoint(self) -> DatagramEndpoint:
+        if self.network is None:
+            return asyncio.get_running_loop().create_datagram_endpoint
+        return self.network.create_datagram_endpoint
+
+    @contextlib.asynccontextmanager
+    async def emulator(
+        self, options: PureEmulatorOptions | None = None, props: DriveProperties | None = None
+    ) -> AsyncIterator[Emulator]:
+        core = PureEmulatorCore(options, props)
+        if self.network is None:
+            with UdpPureEmulator(core) as udp:
+                yield udp
+            return
+        emu = AsyncPureEmulator(core)
+        await emu.start(self.network.create_datagram_endpoint)
+        try:
+            yield emu
+        finally:
+            emu.stop()
+
+    def base(self, cfg: PfdConfig, trace: Trace | None = None) -> RobulabBase:
+        """A base to use as ``async with bench.base(cfg) as base``: started, and stopped however the block ends."""
+        return RobulabBase(cfg, clock=asyncio.get_running_loop().time, trace=trace, endpoint=self.endpoint())
 
 
-@contextlib.contextmanager
-def emulator(
-    options: PureEmulatorOptions | None = None, props: DriveProperties | None = None
-) -> Iterator[UdpPureEmulator]:
-    with UdpPureEmulator(PureEmulatorCore(options, props)) as emu:
-        yield emu
+@pytest.fixture
+def bench(request: pytest.FixtureRequest) -> Bench:
+    """The virtual bench; a test parametrized with BOTH_BENCHES runs on the UDP one too, as a realtime test."""
+    return Bench(udp=getattr(request, "param", "virtual") == "udp")
 
 
-def config(address: tuple[str, int], robot: dict[str, Any] | None = None, **robulab: Any) -> PfdConfig:
+BOTH_BENCHES = pytest.mark.parametrize(
+    "bench", ["virtual", pytest.param("udp", marks=pytest.mark.realtime)], indirect=True
+)
+
+
+def config(address: tuple[str, int] | None, robot: dict[str, Any] | None = None, **robulab: Any) -> PfdConfig:
+    assert address is not None, "the emulator is not serving"
     host, port = address
     settings = {"host": host, "port": port, "local_host": "127.0.0.1", "local_port": 0, "battery_period": 10, **robulab}
     return with_overrides(PfdConfig(), robulab=settings, robot=robot or {})
-
-
-def started(cfg: PfdConfig) -> RobulabBase:
-    """A base to use as ``async with started(cfg) as base``: started, and stopped however the block ends."""
-    return RobulabBase(cfg)
 
 
 async def drive_for(base: RobulabBase, seconds: float, v: float, omega: float = 0.0, rate_hz: float = 30.0) -> None:
@@ -71,7 +110,7 @@ async def wait_for(predicate: Callable[[], bool], timeout: float, step: float = 
     return predicate()
 
 
-def drive_commands_in(emu: UdpPureEmulator, since_tick: int = 0) -> list[tuple[int, int, float, float]]:
+def drive_commands_in(emu: PureServer, since_tick: int = 0) -> list[tuple[int, int, float, float]]:
     """(tick, enable, v, omega) of every 12-byte drive command the emulator received."""
     with emu.lock:
         log = list(emu.core.log)
@@ -82,7 +121,7 @@ def drive_commands_in(emu: UdpPureEmulator, since_tick: int = 0) -> list[tuple[i
     ]
 
 
-def ticks(emu: UdpPureEmulator) -> int:
+def ticks(emu: PureServer) -> int:
     with emu.lock:
         return emu.core.ticks
 
@@ -90,15 +129,15 @@ def ticks(emu: UdpPureEmulator) -> int:
 # -- discovery, limits ------------------------------------------------------------------------------------
 
 
-def test_discovery_limits_and_pose_reset_on_the_robulab10_map() -> None:
+def test_discovery_limits_and_pose_reset_on_the_robulab10_map(bench: Bench) -> None:
     props = DriveProperties(
         max_v=0.8, min_v=-0.5, max_omega=1.5, min_omega=-1.5, accel=0.4, decel=0.6, alpha=3.0, width=0.42
     )
-    with emulator(props=props) as emu:
-        cfg = config(emu.address, robot={"max_v": 1.0, "max_omega": 1.2, "max_accel": 1.0, "max_alpha": 2.5})
 
-        async def scenario() -> None:
-            async with started(cfg) as base:
+    async def scenario() -> None:
+        async with bench.emulator(props=props) as emu:
+            cfg = config(emu.address, robot={"max_v": 1.0, "max_omega": 1.2, "max_accel": 1.0, "max_alpha": 2.5})
+            async with bench.base(cfg) as base:
                 assert dict(base.services.instances) == {"differential": 3, "localization": 5, "battery": 10}
                 assert base.services.found_by["differential"] == "type"
                 assert base.services.found_by["battery"] == "name"
@@ -125,67 +164,63 @@ def test_discovery_limits_and_pose_reset_on_the_robulab10_map() -> None:
                     emu.core.battery(3, 9)
                 assert await wait_for(lambda: base.battery() == (BatteryState.CRITICAL, 9), 0.5)
 
-        run(scenario())
+    bench.run(scenario())
 
 
-def test_discovery_on_a_permuted_roburoc4_map_and_layouts() -> None:
+def test_discovery_on_a_permuted_roburoc4_map_and_layouts(bench: Bench) -> None:
     options = PureEmulatorOptions(variant="roburoc4", instance_map=dict(ROBUROC4_INSTANCE_MAP))
-    with emulator(options) as emu:
-        cfg = config(emu.address, variant="roburoc4")
 
-        async def scenario() -> tuple[float, dict[str, Any]]:
-            async with started(cfg) as base:
+    async def scenario() -> tuple[float, dict[str, Any], Emulator]:
+        async with bench.emulator(options) as emu:
+            async with bench.base(config(emu.address, variant="roburoc4")) as base:
                 assert dict(base.services.instances) == {"differential": 6, "localization": 5, "battery": 4}
                 assert base.properties is not None and base.properties.speeds is not None  # 52-byte properties
                 await drive_for(base, 1.0, 0.2)
                 assert base.status().enabled and base.status().error == ""  # 27-byte status, no status byte
                 odom = base.odometry()
-                return odom.pose.x, base.health()
+                return odom.pose.x, base.health(), emu
 
-        x, health = run(scenario())
-        assert 0.1 < x < 0.25
-        assert health["bad_datagrams"] == 0
-        with emu.lock:
-            assert emu.core.counters["bad_length"] == 0 and emu.core.counters["commands"] > 10
+    x, health, emu = bench.run(scenario())
+    assert 0.1 < x < 0.25
+    assert health["bad_datagrams"] == 0
+    with emu.lock:
+        assert emu.core.counters["bad_length"] == 0 and emu.core.counters["commands"] > 10
 
 
-def test_omega_sign_mirrors_commands_and_odometry() -> None:
+def test_omega_sign_mirrors_commands_and_odometry(bench: Bench) -> None:
     """A base whose positive turn rate is clockwise: pfd still sees REP-103 (counter-clockwise) angles."""
-    with emulator() as emu:
-        cfg = config(emu.address, omega_sign=-1)
 
-        async def scenario() -> tuple[float, float]:
-            async with started(cfg) as base:
+    async def scenario() -> tuple[float, float, Emulator]:
+        async with bench.emulator() as emu:
+            async with bench.base(config(emu.address, omega_sign=-1)) as base:
                 await drive_for(base, 0.6, 0.0, 0.5)
                 odom = base.odometry()
-                return odom.pose.theta, odom.omega
+                return odom.pose.theta, odom.omega, emu
 
-        theta, omega = run(scenario())
-        with emu.lock:
-            base_theta = emu.core.model.pose()[2]
+    theta, omega, emu = bench.run(scenario())
+    with emu.lock:
+        base_theta = emu.core.model.pose()[2]
     assert all(c[3] == pytest.approx(-0.5) for c in drive_commands_in(emu) if c[1] == 1)
     assert base_theta < -0.1 and theta == pytest.approx(-base_theta, abs=0.03)
     assert omega == pytest.approx(0.5, abs=0.02)
 
 
-def test_a_refused_directory_falls_back_to_the_known_map() -> None:
-    with emulator() as emu:
-        with emu.lock:
-            emu.core.inject_result(0x00, 0x02)  # the first GET is the Directory's
-        cfg = config(emu.address)
-
-        async def scenario() -> dict[str, str]:
-            async with started(cfg) as base:
+def test_a_refused_directory_falls_back_to_the_known_map(bench: Bench) -> None:
+    async def scenario() -> dict[str, str]:
+        async with bench.emulator() as emu:
+            with emu.lock:
+                emu.core.inject_result(0x00, 0x02)  # the first GET is the Directory's
+            async with bench.base(config(emu.address)) as base:
                 return dict(base.services.found_by)
 
-        assert run(scenario()) == {"differential": "fallback", "localization": "fallback", "battery": "fallback"}
+    assert bench.run(scenario()) == {"differential": "fallback", "localization": "fallback", "battery": "fallback"}
 
 
-def test_diagnostic_reports_without_moving_the_base() -> None:
-    with emulator() as emu:
-        report = diagnose_robulab(config(emu.address))
-        with emu.lock:
-            pose = emu.core.model.pose()
+def check_diagnostic(report: dict[str, Any], emu: Emulator) -> None:
+    """The report of a still base with the emulator's defaults, and the base never moved."""
+    with emu.lock:
+        pose = emu.core.model.pose()
+    assert emu.address is not None
     assert report["ok"] and report["host"] == "127.0.0.1" and report["port"] == emu.address[1]
     assert {"instance": 3, "type": "0x4005", "type_name": "DIFFERENTIAL", "name": "Differential"} in report["services"]
     assert report["properties"]["width"] == pytest.approx(0.35) and report["limits"]["max_v"] == pytest.approx(1.0)
@@ -198,39 +233,60 @@ def test_diagnostic_reports_without_moving_the_base() -> None:
     assert pose == (0.0, 0.0, 0.0) and all(c[2:] == (0.0, 0.0) for c in drive_commands_in(emu))
 
 
-def test_a_silent_base_fails_with_what_to_check() -> None:
-    with emulator() as emu:
-        emu.silence(5.0)
-        cfg = config(emu.address, request_timeout_s=0.05, attempts=2)
-        with pytest.raises(
-            DeviceTimeoutError, match=r"no reply from the robuLAB10 at 127\.0\.0\.1:\d+ .*robulab\.host"
-        ):
-            diagnose_robulab(cfg)
+def test_diagnostic_reports_without_moving_the_base(bench: Bench) -> None:
+    async def scenario() -> tuple[dict[str, Any], Emulator]:
+        async with bench.emulator() as emu:
+            return await diagnose(bench.base(config(emu.address))), emu
+
+    report, emu = bench.run(scenario())
+    check_diagnostic(report, emu)
+    assert report["rtt_ms"] == pytest.approx(2e3 * LATENCY_S)  # the in-memory network's, exactly
+
+
+@pytest.mark.realtime
+def test_diagnostic_over_udp_reports_without_moving_the_base() -> None:
+    """``pfd diag robulab``'s own entry point, on its own event loop, against the emulator's UDP thread."""
+    with UdpPureEmulator() as emu:
+        report = diagnose_robulab(config(emu.address))
+    check_diagnostic(report, emu)
+
+
+def test_a_silent_base_fails_with_what_to_check(bench: Bench) -> None:
+    async def scenario() -> None:
+        async with bench.emulator() as emu:
+            emu.silence(5.0)
+            cfg = config(emu.address, request_timeout_s=0.05, attempts=2)
+            with pytest.raises(
+                DeviceTimeoutError, match=r"no reply from the robuLAB10 at 127\.0\.0\.1:\d+ .*robulab\.host"
+            ):
+                await diagnose(bench.base(cfg))
+
+    bench.run(scenario())
 
 
 # -- motion, keep-alive, command timeout, packet loss ---------------------------------------------------
 
 
-def test_constant_command_moves_the_pose_even_with_20_percent_loss() -> None:
+def test_constant_command_moves_the_pose_even_with_20_percent_loss(bench: Bench) -> None:
     """Lossless and lossy runs side by side: the lossy base follows as well, its requests retried."""
-    with emulator() as clean, emulator(PureEmulatorOptions(seed=7)) as lossy:
-        with lossy.lock:
-            lossy.core.drop_in = lossy.core.drop_out = 0.2
 
-        async def one(emu: UdpPureEmulator, attempts: int) -> tuple[float, float, dict[str, Any]]:
-            async with started(config(emu.address, attempts=attempts)) as base:
-                x0 = base.odometry().pose.x
-                loop = asyncio.get_running_loop()
-                t0 = loop.time()
-                await drive_for(base, 2.5, 0.2)
-                elapsed = loop.time() - t0
-                await asyncio.sleep(0.1)
-                return base.odometry().pose.x - x0, elapsed, base.health()
+    async def one(emu: Emulator, attempts: int) -> tuple[float, float, dict[str, Any]]:
+        async with bench.base(config(emu.address, attempts=attempts)) as base:
+            x0 = base.odometry().pose.x
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            await drive_for(base, 2.5, 0.2)
+            elapsed = loop.time() - t0
+            await asyncio.sleep(0.1)
+            return base.odometry().pose.x - x0, elapsed, base.health()
 
-        async def both() -> list[tuple[float, float, dict[str, Any]]]:
+    async def both() -> list[tuple[float, float, dict[str, Any]]]:
+        async with bench.emulator() as clean, bench.emulator(PureEmulatorOptions(seed=7)) as lossy:
+            with lossy.lock:
+                lossy.core.drop_in = lossy.core.drop_out = 0.2
             return list(await asyncio.gather(one(clean, 3), one(lossy, 8)))
 
-        (x_clean, t_clean, h_clean), (x_lossy, t_lossy, h_lossy) = run(both())
+    (x_clean, t_clean, h_clean), (x_lossy, t_lossy, h_lossy) = bench.run(both())
     ramp_loss = 0.2**2 / (2 * 0.5)  # the emulator's 0.5 m/s^2 ramp up
     assert x_clean == pytest.approx(0.2 * t_clean - ramp_loss, abs=0.06)
     assert x_lossy == pytest.approx(0.2 * t_lossy - ramp_loss, abs=0.06)
@@ -240,12 +296,11 @@ def test_constant_command_moves_the_pose_even_with_20_percent_loss() -> None:
     assert h_lossy["streams"]["drive"]["count"] < h_clean["streams"]["drive"]["count"]
 
 
-def test_keepalive_feeds_the_watchdog_and_the_driver_zeroes_a_stale_command() -> None:
-    with emulator() as emu:
-        cfg = config(emu.address, command_timeout_s=1.5)
-
-        async def scenario() -> tuple[dict[str, Any], float, float, float, int]:
-            async with started(cfg) as base:
+@BOTH_BENCHES
+def test_keepalive_feeds_the_watchdog_and_the_driver_zeroes_a_stale_command(bench: Bench) -> None:
+    async def scenario() -> tuple[dict[str, Any], float, float, float, int, Emulator]:
+        async with bench.emulator() as emu:
+            async with bench.base(config(emu.address, command_timeout_s=1.5)) as base:
                 start = ticks(emu)
                 base.command(0.3, 0.0)  # once, and never again
                 await asyncio.sleep(1.3)  # past the emulator's 1 s watchdog
@@ -253,9 +308,9 @@ def test_keepalive_feeds_the_watchdog_and_the_driver_zeroes_a_stale_command() ->
                 await asyncio.sleep(0.9)  # past command_timeout_s
                 stopped = base.odometry().v
                 rate = len(drive_commands_in(emu, start)) / ((ticks(emu) - start) * 0.01)
-                return base.health(), moving, stopped, rate, start
+                return base.health(), moving, stopped, rate, start, emu
 
-        health, moving, stopped, rate, start = run(scenario())
+    health, moving, stopped, rate, start, emu = bench.run(scenario())
     commands = drive_commands_in(emu, start)
     assert 17 < rate < 23
     assert moving == pytest.approx(0.3, abs=0.01) and abs(stopped) < 0.05
@@ -271,12 +326,10 @@ def test_keepalive_feeds_the_watchdog_and_the_driver_zeroes_a_stale_command() ->
 # -- link loss, restart ---------------------------------------------------------------------------------
 
 
-def test_a_silent_base_shows_link_lost_and_recovers_by_itself() -> None:
-    with emulator() as emu:
-        cfg = config(emu.address)
-
-        async def scenario() -> tuple[list[str], dict[str, Any]]:
-            async with started(cfg) as base:
+def test_a_silent_base_shows_link_lost_and_recovers_by_itself(bench: Bench) -> None:
+    async def scenario() -> tuple[list[str], dict[str, Any]]:
+        async with bench.emulator() as emu:
+            async with bench.base(config(emu.address)) as base:
                 await drive_for(base, 0.3, 0.0)
                 assert base.status().enabled
                 emu.silence(1.0)
@@ -291,19 +344,17 @@ def test_a_silent_base_shows_link_lost_and_recovers_by_itself() -> None:
                 assert base.status().enabled
                 return errors, base.health()
 
-        errors, health = run(scenario())
+    errors, health = bench.run(scenario())
     assert "link lost" in errors and errors[-1] == ""
     assert errors[:10] == [""] * 10  # not before link_loss_s
     assert health["link_losses"] == 1 and health["connected"]
     assert health["resubscribe_failures"] >= 1 and health["timeouts"] >= 1
 
 
-def test_a_restarted_server_gets_its_subscriptions_back() -> None:
-    with emulator() as emu:
-        cfg = config(emu.address)
-
-        async def scenario() -> tuple[bool, dict[str, Any]]:
-            async with started(cfg) as base:
+def test_a_restarted_server_gets_its_subscriptions_back(bench: Bench) -> None:
+    async def scenario() -> tuple[bool, dict[str, Any], Emulator]:
+        async with bench.emulator() as emu:
+            async with bench.base(config(emu.address)) as base:
                 await drive_for(base, 0.9, 0.0)  # the controller's clock must be ahead of where it restarts
                 with emu.lock:
                     emu.core.restart()
@@ -311,11 +362,11 @@ def test_a_restarted_server_gets_its_subscriptions_back() -> None:
                 lost = await wait_for(lambda: base.status().error == "link lost", 1.0)
                 back = await wait_for(lambda: base.status().error == "" and base.status().enabled, 1.5)
                 loop_task.cancel()
-                return lost and back, base.health()
+                return lost and back, base.health(), emu
 
-        recovered, health = run(scenario())
-        with emu.lock:
-            subscribed = {s["service"] for s in emu.core.dump_state()["subscriptions"]}
+    recovered, health, emu = bench.run(scenario())
+    with emu.lock:
+        subscribed = {s["service"] for s in emu.core.dump_state()["subscriptions"]}
     assert recovered
     assert health["resubscriptions"] >= 3 and health["restarts_seen"] == 1 and health["link_losses"] == 1
     assert subscribed == set()  # stop() unsubscribed
@@ -332,12 +383,10 @@ def test_a_restarted_server_gets_its_subscriptions_back() -> None:
         ("bumper", "disabled while commanded"),
     ],
 )
-def test_base_faults_show_in_status_and_clear(fault: str, expected: str) -> None:
-    with emulator() as emu:
-        cfg = config(emu.address, link_loss_s=0.3)
-
-        async def scenario() -> None:
-            async with started(cfg) as base:
+def test_base_faults_show_in_status_and_clear(bench: Bench, fault: str, expected: str) -> None:
+    async def scenario() -> None:
+        async with bench.emulator() as emu:
+            async with bench.base(config(emu.address, link_loss_s=0.3)) as base:
                 await drive_for(base, 0.3, 0.0)
                 assert base.status().enabled
                 with emu.lock:
@@ -349,7 +398,7 @@ def test_base_faults_show_in_status_and_clear(fault: str, expected: str) -> None
                 assert await wait_for(lambda: base.status().enabled and base.status().error == "", 0.6)
                 task.cancel()
 
-        run(scenario())
+    bench.run(scenario())
 
 
 # -- bad datagrams --------------------------------------------------------------------------------------
@@ -380,16 +429,15 @@ class Relay(asyncio.DatagramProtocol):
         self.transport.sendto(data, self.client)
 
 
-def test_bad_datagrams_are_counted_and_ignored() -> None:
-    with emulator() as emu:
-
-        async def scenario() -> dict[str, Any]:
-            loop = asyncio.get_running_loop()
-            transport, relay = await loop.create_datagram_endpoint(
-                lambda: Relay(emu.address), local_addr=("127.0.0.1", 0)
-            )
+def test_bad_datagrams_are_counted_and_ignored(bench: Bench) -> None:
+    async def scenario() -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        async with bench.emulator() as emu:
+            assert emu.address is not None
+            server = emu.address
+            transport, relay = await bench.endpoint()(lambda: Relay(server), local_addr=("127.0.0.1", 0))
             try:
-                async with started(config(transport.get_extra_info("sockname"))) as base:
+                async with bench.base(config(transport.get_extra_info("sockname"))) as base:
                     await drive_for(base, 0.2, 0.1)
                     good = bytes.fromhex(
                         "FF 03 00 39 30 00 00 00 00 00 00 01 CD CC 4C 3E 5C 8F 42 3E 00 00 00 3F 8F C2 F5 3E"
@@ -413,7 +461,7 @@ def test_bad_datagrams_are_counted_and_ignored() -> None:
             finally:
                 transport.close()
 
-        health = run(scenario())
+    health = bench.run(scenario())
     assert health["truncated"] >= 4 and health["oversized"] == 1
     assert health["unknown_service"] == 1 and health["unknown"] == 1 and health["unmatched"] == 1
     assert health["link_losses"] == 0
@@ -422,24 +470,23 @@ def test_bad_datagrams_are_counted_and_ignored() -> None:
 # -- shutdown -------------------------------------------------------------------------------------------
 
 
-def test_stop_sends_the_stop_frame_three_times_and_unsubscribes() -> None:
-    with emulator() as emu:
-        cfg = config(emu.address)
+def test_stop_sends_the_stop_frame_three_times_and_unsubscribes(bench: Bench) -> None:
+    traced: list[tuple[str, bytes, float]] = []
 
-        traced: list[tuple[str, bytes, float]] = []
-
-        async def scenario() -> None:
-            base = RobulabBase(cfg, trace=lambda *entry: traced.append(entry))
+    async def scenario() -> Emulator:
+        async with bench.emulator() as emu:
+            base = bench.base(config(emu.address), trace=lambda *entry: traced.append(entry))
             await base.start()
             await drive_for(base, 0.3, 0.25)
             await base.stop()
             await base.stop()  # a second stop does nothing
             base.command(0.5, 0.0)  # and a command after stop sends nothing
+            return emu
 
-        run(scenario())
-        with emu.lock:
-            state = emu.core.dump_state()
-            log = list(emu.core.log)
+    emu = bench.run(scenario())
+    with emu.lock:
+        state = emu.core.dump_state()
+        log = list(emu.core.log)
     inbound = [e.data for e in log if e.direction == "in"]
     drive = [d for d in inbound if len(d) == 12 and d[0] == 0xFF]
     assert drive[-3:] == [bytes.fromhex("FF 03 00 00 00 00 00 00 00 00 00 00")] * 3

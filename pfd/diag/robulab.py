@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import statistics
-import time
 from dataclasses import asdict
 from typing import Any
 
@@ -29,13 +28,13 @@ STILL_OMEGA = 0.05
 
 def diagnose_robulab(cfg: PfdConfig) -> dict[str, Any]:
     """Connect to the base described by ``cfg.robulab`` and report on it; raises a DeviceError if it does not answer."""
-    return asyncio.run(_diagnose(cfg))
+    return asyncio.run(diagnose(RobulabBase(cfg)))
 
 
-async def _diagnose(cfg: PfdConfig) -> dict[str, Any]:
-    r = cfg.robulab
+async def diagnose(base: RobulabBase) -> dict[str, Any]:
+    """Start ``base``, report on it and stop it; the report's times are on the running loop's clock."""
+    r = base.cfg.robulab
     report: dict[str, Any] = {"ok": False, "host": r.host, "port": r.port, "variant": r.variant}
-    base = RobulabBase(cfg)
     await base.start()
     try:
         assert base.services is not None and base.properties is not None  # set by start()
@@ -92,11 +91,12 @@ async def _round_trip(base: RobulabBase) -> tuple[float, float]:
     """Median and largest time of a pose GET (retries included, as the driver lives with them)."""
     assert base.services is not None
     instance = base.services.instances["localization"]
+    clock = asyncio.get_running_loop().time
     times = []
     for _ in range(RTT_REQUESTS):
-        started = time.perf_counter()
+        started = clock()
         await base.client.request(pc.Action.GET, instance)
-        times.append(time.perf_counter() - started)
+        times.append(clock() - started)
     return round(statistics.median(times) * 1e3, 3), round(max(times) * 1e3, 3)
 
 

@@ -24,9 +24,9 @@ import math
 import socket
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from pfd.config import PfdConfig, RobulabConfig
 from pfd.drivers import pure_codec as pc
@@ -67,6 +67,18 @@ Trace = Callable[[str, bytes, float], None]
 """``trace(direction, datagram, t)``: direction is "in" or "out", ``t`` the client clock."""
 Decoder = Callable[[bytes], Any]
 Listener = Callable[[Any, float], None]
+
+
+class DatagramEndpoint(Protocol):
+    """Where the client's socket comes from, called as :meth:`asyncio.loop.create_datagram_endpoint` is (the
+    default): tests hand in an in-memory network instead, to run the client against its emulator in-process."""
+
+    def __call__(
+        self,
+        protocol_factory: Callable[[], asyncio.DatagramProtocol],
+        local_addr: tuple[str, int] | None = ...,
+        remote_addr: tuple[str, int] | None = ...,
+    ) -> Awaitable[tuple[asyncio.DatagramTransport, asyncio.DatagramProtocol]]: ...
 
 
 class Slot:
@@ -130,12 +142,18 @@ class PureClient:
     """One UDP socket to a PURE server: requests with retries, notifications into latest-value slots."""
 
     def __init__(
-        self, cfg: RobulabConfig, *, clock: Callable[[], float] = time.monotonic, trace: Trace | None = None
+        self,
+        cfg: RobulabConfig,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        trace: Trace | None = None,
+        endpoint: DatagramEndpoint | None = None,
     ) -> None:
         self.cfg = cfg
         self.counters = ClientCounters()
         self.trace = trace
         self._clock = clock
+        self._endpoint = endpoint
         self._transport: asyncio.DatagramTransport | None = None
         self._pending: dict[tuple[int, int, int], asyncio.Future[pc.Response]] = {}
         self._next_id = pc.MIN_REQUEST_ID
@@ -153,9 +171,9 @@ class PureClient:
         if self._transport is not None:
             return
         c = self.cfg
-        loop = asyncio.get_running_loop()
+        endpoint = self._endpoint or asyncio.get_running_loop().create_datagram_endpoint
         try:
-            transport, _ = await loop.create_datagram_endpoint(
+            transport, _ = await endpoint(
                 lambda: _Protocol(self), local_addr=(c.local_host, c.local_port), remote_addr=(c.host, c.port)
             )
         except OSError as exc:
@@ -382,12 +400,17 @@ class RobulabBase(MobileBase):
     """The robuLAB10 as pfd's mobile base; nothing the control loop calls ever blocks or raises."""
 
     def __init__(
-        self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, trace: Trace | None = None
+        self,
+        cfg: PfdConfig,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        trace: Trace | None = None,
+        endpoint: DatagramEndpoint | None = None,
     ) -> None:
         self.cfg = cfg
         self._rc = cfg.robulab
         self._sign = float(cfg.robulab.omega_sign)
-        self.client = PureClient(cfg.robulab, clock=clock, trace=trace)
+        self.client = PureClient(cfg.robulab, clock=clock, trace=trace, endpoint=endpoint)
         self._clock = clock
         self.services: pc.ServiceMap | None = None
         self.properties: pc.DifferentialProperties | None = None
@@ -585,7 +608,7 @@ class RobulabBase(MobileBase):
             for name, slot in self._slots.items()
         }
         return {
-            "connected": self._started and not self._link_lost,
+            "connected": self._started and self._drive_silence(now) <= self._rc.link_loss_s,  # as status() judges
             "where": self.client.where,
             "services": dict(self.services.instances) if self.services else {},
             "streams": streams,

@@ -1,9 +1,11 @@
 """A byte-accurate robuLAB10 PURE server, for testing the real base driver over UDP without the robot.
 
-Two faces. :class:`PureEmulatorCore` is sans-IO and deterministic: :meth:`~PureEmulatorCore.handle` answers
-one datagram, :meth:`~PureEmulatorCore.tick` advances one 10 ms low-level cycle (watchdog, dynamics, due
-status notifications). :class:`UdpPureEmulator` puts the core on a real UDP socket, answers each request as
-soon as it arrives and ticks the core in clock time from a thread.
+:class:`PureEmulatorCore` is sans-IO and deterministic: :meth:`~PureEmulatorCore.handle` answers one
+datagram, :meth:`~PureEmulatorCore.tick` advances one 10 ms low-level cycle (watchdog, dynamics, due status
+notifications). :class:`PureServer` answers each request as it arrives and ticks the core in clock time,
+with network faults; it is served by :class:`UdpPureEmulator` on a real UDP socket from a thread, or by
+:class:`AsyncPureEmulator` on an asyncio endpoint on the loop's clock (with an in-memory network and a
+virtual-time loop, a driver test runs in-process, deterministically, faster than real time).
 
 It serves the Directory, the Notification manager (per client address), Differential, Localization,
 Battery, IO and the telemeters, in the robuLAB10 layouts or the RobuROC4 ones, and takes fault injection on
@@ -13,6 +15,7 @@ the driver's codec.
 
 from __future__ import annotations
 
+import asyncio
 import math
 import random
 import selectors
@@ -21,7 +24,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from pfd.errors import DeviceConnectionError
 from pfd.log import get_logger
@@ -49,16 +52,21 @@ __all__ = [
     "ROBUROC4_INSTANCE_MAP",
     "TICK_S",
     "Action",
+    "AsyncPureEmulator",
     "DriveProperties",
     "DriveStatus",
     "LogEntry",
     "PureEmulatorCore",
     "PureEmulatorOptions",
+    "PureServer",
     "Result",
     "RobotModel",
     "UdpPureEmulator",
     "UnicycleModel",
 ]
+
+if TYPE_CHECKING:
+    from pfd.drivers.robulab import DatagramEndpoint  # the driver's type for where a socket comes from
 
 _log = get_logger("robulab_emulator")
 
@@ -522,12 +530,86 @@ _RECEIVE_BURST = 64
 """Datagrams taken in one go before the clock is looked at again."""
 
 
-class UdpPureEmulator:
-    """The core on a UDP socket: requests answered as they arrive, the core ticked every 10 ms of ``clock``
-    time from a thread (a late wake-up runs every tick that was due). Network faults apply to what it
-    sends: ``delay_s``, and ``duplicate`` and ``reorder`` probabilities (seeded by the core's seed).
-    Hold :attr:`lock` to look at or change the core while it runs.
+class PureServer:
+    """What both servers do around the core, whatever moves their datagrams and whatever their clock:
+    each request answered as it arrives, the core ticked every 10 ms of clock time (a late wake-up runs
+    every tick that was due), and network faults on what is sent: ``delay_s``, and ``duplicate`` and
+    ``reorder`` probabilities (seeded by the core's seed), and :meth:`silence`.
+
+    Subclasses only carry datagrams and wake up by :meth:`_next_wake`. Hold :attr:`lock` to look at or
+    change the core while it runs.
     """
+
+    def __init__(self, core: PureEmulatorCore | None, clock: Callable[[], float]) -> None:
+        self.core = core if core is not None else PureEmulatorCore()
+        self.lock = threading.Lock()
+        self.delay_s = 0.0
+        self.duplicate = 0.0
+        self.reorder = 0.0
+        self._clock = clock
+        self._network = ps.NetworkFaults(self.core.options.seed, self._count)
+        self._silent_until = -math.inf
+        self._t0 = 0.0
+        self._ticks_done = 0
+
+    def silence(self, seconds: float) -> None:
+        """The server goes away for this long: nothing is received or sent (the robot lives on), then it
+        comes back with its subscriptions."""
+        if seconds <= 0:
+            raise ValueError(f"seconds must be positive, got {seconds}")
+        self._silent_until = self._clock() + seconds
+        _log.info("pure emulator: silent", seconds=seconds)
+
+    def _begin(self) -> None:
+        """Tick from now on."""
+        self._t0, self._ticks_done = self._clock(), 0
+
+    def _next_wake(self) -> float:
+        """When the next tick or delayed datagram is due."""
+        return min(self._t0 + (self._ticks_done + 1) * TICK_S, self._network.next_due())
+
+    def _received(self, data: bytes, addr: Address, now: float) -> Outgoing:
+        """What to send now in answer to a datagram from ``addr``."""
+        if now < self._silent_until:
+            self._count("silenced_in")
+            return []
+        with self.lock:
+            out = self.core.handle(data, (addr[0], addr[1]))
+        return self._outgoing(out, now)
+
+    def _advance(self, now: float) -> Outgoing:
+        """Run the ticks due by now; what to send now of their notifications and of the delayed datagrams."""
+        out: Outgoing = []
+        due = math.floor((now - self._t0) / TICK_S + 1e-9) - self._ticks_done
+        if due > 0:
+            with self.lock:
+                ticked = [item for _ in range(due) for item in self.core.tick()]
+            self._ticks_done += due
+            out = self._outgoing(ticked, now)
+        return out + self._passing(self._network.due(now, self.reorder), now)
+
+    def _outgoing(self, out: Outgoing, now: float) -> Outgoing:
+        if not out or self._silenced(out, now):
+            return []
+        return self._passing(self._network.send(out, now, self.delay_s, self.duplicate, self.reorder), now)
+
+    def _passing(self, out: Outgoing, now: float) -> Outgoing:
+        return [] if not out or self._silenced(out, now) else out
+
+    def _silenced(self, out: Outgoing, now: float) -> bool:
+        if now < self._silent_until:
+            self._count("silenced_out", len(out))
+            return True
+        return False
+
+    def _count(self, key: str, n: int = 1) -> None:
+        with self.lock:
+            self.core.counters[key] += n
+
+
+class UdpPureEmulator(PureServer):
+    """The server on a UDP socket, served from a thread in ``clock`` time: for a driver in another event
+    loop or process (``pfd sim``, ``pfd run`` against emulated devices, the real-time tests)."""
 
     def __init__(
         self,
@@ -537,18 +619,11 @@ class UdpPureEmulator:
         port: int = 0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        self.core = core if core is not None else PureEmulatorCore()
-        self.lock = threading.Lock()
-        self.delay_s = 0.0
-        self.duplicate = 0.0
-        self.reorder = 0.0
-        self._clock = clock
-        self._network = ps.NetworkFaults(self.core.options.seed, self._count)
+        super().__init__(core, clock)
         self._sock = self._bind((host, port))
         self.address: Address = self._sock.getsockname()[:2]
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._silent_until = -math.inf
         self._socket_error_logged = False
 
     @staticmethod
@@ -591,35 +666,16 @@ class UdpPureEmulator:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def silence(self, seconds: float) -> None:
-        """The server goes away for this long: nothing is received or sent (the robot lives on), then it
-        comes back with its subscriptions."""
-        if seconds <= 0:
-            raise ValueError(f"seconds must be positive, got {seconds}")
-        self._silent_until = self._clock() + seconds
-        _log.info("pure emulator: silent", seconds=seconds)
-
-    # --- the server thread -------------------------------------------------------------------------
-
     def _run(self) -> None:
         clock = self._clock
         selector = selectors.DefaultSelector()
         selector.register(self._sock, selectors.EVENT_READ)
-        t0, done = clock(), 0
+        self._begin()
         try:
             while not self._stop.is_set():
-                wake = min(t0 + (done + 1) * TICK_S, self._network.next_due())
-                if selector.select(min(max(wake - clock(), 0.0), TICK_S)):
+                if selector.select(min(max(self._next_wake() - clock(), 0.0), TICK_S)):
                     self._receive()
-                now = clock()
-                due = math.floor((now - t0) / TICK_S + 1e-9) - done
-                if due > 0:
-                    with self.lock:
-                        out = [item for _ in range(due) for item in self.core.tick()]
-                    done += due
-                    self._send(out, now)
-                now = clock()
-                self._transmit(self._network.due(now, self.reorder), now)
+                self._transmit(self._advance(clock()))
         finally:
             selector.close()
 
@@ -632,34 +688,14 @@ class UdpPureEmulator:
             except OSError as exc:
                 self._socket_error(exc)
                 return
-            now = self._clock()
-            if now < self._silent_until:
-                self._count("silenced_in")
-                continue
-            with self.lock:
-                out = self.core.handle(data, (addr[0], addr[1]))
-            self._send(out, now)
+            self._transmit(self._received(data, addr, self._clock()))
 
-    def _send(self, out: Outgoing, now: float) -> None:
-        if out and not self._silenced(out, now):
-            self._transmit(self._network.send(out, now, self.delay_s, self.duplicate, self.reorder), now)
-
-    def _transmit(self, out: Outgoing, now: float) -> None:
-        if out and not self._silenced(out, now):
-            for data, addr in out:
-                self._sendto(data, addr)
-
-    def _silenced(self, out: Outgoing, now: float) -> bool:
-        if now < self._silent_until:
-            self._count("silenced_out", len(out))
-            return True
-        return False
-
-    def _sendto(self, data: bytes, addr: Address) -> None:
-        try:
-            self._sock.sendto(data, addr)
-        except OSError as exc:
-            self._socket_error(exc)
+    def _transmit(self, out: Outgoing) -> None:
+        for data, addr in out:
+            try:
+                self._sock.sendto(data, addr)
+            except OSError as exc:
+                self._socket_error(exc)
 
     def _socket_error(self, exc: OSError) -> None:
         self._count("socket_errors")
@@ -667,6 +703,64 @@ class UdpPureEmulator:
             self._socket_error_logged = True
             _log.warning("pure emulator: socket error (logged once)", error=str(exc), address=self.address)
 
-    def _count(self, key: str, n: int = 1) -> None:
-        with self.lock:
-            self.core.counters[key] += n
+
+class AsyncPureEmulator(PureServer):
+    """The server on an asyncio datagram endpoint, ticked by the event loop's clock: in-process with the
+    driver, and on a virtual-time loop with an in-memory network (:mod:`pfd.sim_drivers.loopback`) as
+    deterministic as the core itself. Every call is made on the loop it was started on."""
+
+    def __init__(self, core: PureEmulatorCore | None = None) -> None:
+        super().__init__(core, lambda: asyncio.get_running_loop().time())
+        self.address: Address | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._timer: asyncio.TimerHandle | None = None
+
+    async def start(self, endpoint: DatagramEndpoint, host: str = "127.0.0.1", port: int = 0) -> None:
+        """Bind ``host:port`` through ``endpoint`` (as :meth:`asyncio.loop.create_datagram_endpoint`) and serve."""
+        if self._transport is not None:
+            return
+        transport, _ = await endpoint(lambda: _ServerProtocol(self), local_addr=(host, port))
+        self._transport = transport
+        self.address = transport.get_extra_info("sockname")[:2]
+        self._begin()
+        self._wake_later()
+        _log.info("pure emulator listening", address=self.address, variant=self.core.options.variant)
+
+    def stop(self) -> None:
+        """Stop serving and close the endpoint (idempotent)."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        transport, self._transport = self._transport, None
+        if transport is not None:
+            transport.close()
+
+    def _wake_later(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer = asyncio.get_running_loop().call_at(self._next_wake(), self._wake)
+
+    def _wake(self) -> None:
+        self._transmit(self._advance(self._clock()))
+        self._wake_later()
+
+    def _datagram(self, data: bytes, addr: Address) -> None:
+        self._transmit(self._received(data, addr, self._clock()))
+        self._wake_later()  # a delayed answer may be due before the next tick
+
+    def _transmit(self, out: Outgoing) -> None:
+        transport = self._transport
+        if transport is not None:
+            for data, addr in out:
+                transport.sendto(data, addr)
+
+
+class _ServerProtocol(asyncio.DatagramProtocol):
+    def __init__(self, server: AsyncPureEmulator) -> None:
+        self._server = server
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._server._datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        self._server._count("socket_errors")
