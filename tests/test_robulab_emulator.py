@@ -1,5 +1,6 @@
 """The robuLAB10 PURE server emulator: the protocol's byte vectors, every service and result code, the drive
-dynamics and watchdog, the fault hooks, and the UDP server on 127.0.0.1.
+dynamics and watchdog, the fault hooks, the UDP server on 127.0.0.1, and the same server on an event loop in
+virtual time.
 
 Requests and notifications are written here by hand (hex from the protocol's vectors, or ``struct``), never
 with the driver's codec.
@@ -7,21 +8,27 @@ with the driver's codec.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import itertools
 import math
 import socket
 import statistics
 import struct
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
+from typing import Any
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from virtual_loop import run_virtual
 
 from pfd.errors import DeviceConnectionError
+from pfd.sim_drivers.loopback import DatagramNetwork
 from pfd.sim_drivers.robulab_emulator import (
     ROBUROC4_INSTANCE_MAP,
+    AsyncPureEmulator,
     DriveProperties,
     PureEmulatorCore,
     PureEmulatorOptions,
@@ -673,7 +680,7 @@ def test_a_world_robot_is_driven_through_the_model_protocol() -> None:
     assert model.commanded == [(1.0, pytest.approx(0.5))] * 3
 
 
-# --- the UDP server ---------------------------------------------------------------------------------
+# --- the UDP server (its logic is the one served on the event loop, below) ------------------------------
 
 
 @pytest.fixture
@@ -721,6 +728,7 @@ def test_udp_response_comes_from_the_server_to_the_sender(server: UdpPureEmulato
     assert data == PROPERTIES_RESPONSE and source == server.address
 
 
+@pytest.mark.realtime
 def test_udp_round_trips_are_fast(server: UdpPureEmulator, client: socket.socket) -> None:
     times = []
     for k in range(100):
@@ -731,6 +739,7 @@ def test_udp_round_trips_are_fast(server: UdpPureEmulator, client: socket.socket
     assert statistics.median(times) < 0.005
 
 
+@pytest.mark.realtime
 def test_udp_ticks_in_clock_time_and_notifies_at_the_subscription_rate(server: UdpPureEmulator, client: socket.socket) -> None:
     client.sendto(SUBSCRIBE_DRIVE, server.address)
     assert client.recvfrom(2048)[0] == bytes.fromhex("03 04 01 00 00")
@@ -742,41 +751,6 @@ def test_udp_ticks_in_clock_time_and_notifies_at_the_subscription_rate(server: U
         assert server.core.ticks == pytest.approx(stamps[-1], abs=15)
 
 
-def test_udp_drive_over_the_socket(server: UdpPureEmulator, client: socket.socket) -> None:
-    for _ in range(10):
-        client.sendto(drive(0.3, 0.0), server.address)
-        time.sleep(0.02)
-    with server.lock:
-        state = server.core.dump_state()
-    assert state["target"][0] == pytest.approx(0.3) and state["current"][0] > 0.03
-
-
-def test_udp_silence_goes_away_and_comes_back(server: UdpPureEmulator, client: socket.socket) -> None:
-    client.sendto(subscribe(DRIVE, 2), server.address)
-    client.recvfrom(2048)
-    server.silence(0.3)
-    drain(client)  # what was in flight before the silence
-    client.sendto(DIRECTORY_GET, server.address)
-    assert receive_for(client, 0.2) == []
-    time.sleep(0.15)
-    later = receive_for(client, 0.1)
-    assert len(later) >= 3 and all(d[0] == 0xFF for d in later)  # the subscription survived
-    client.sendto(DIRECTORY_GET, server.address)
-    assert any(d[:5] == DIRECTORY_GET + b"\x00" for d in receive_for(client, 0.1))
-    with server.lock:
-        assert server.core.counters["silenced_in"] == 1 and server.core.counters["silenced_out"] > 0
-
-
-def test_udp_restart_loses_subscriptions(server: UdpPureEmulator, client: socket.socket) -> None:
-    client.sendto(subscribe(DRIVE, 2), server.address)
-    assert len(receive_for(client, 0.1)) >= 3
-    with server.lock:
-        server.core.restart()
-    time.sleep(0.02)
-    drain(client)  # what was already in flight
-    assert receive_for(client, 0.15) == []
-
-
 def test_udp_fixed_reply_port(client: socket.socket) -> None:
     listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     listener.bind(("127.0.0.1", 0))
@@ -786,21 +760,6 @@ def test_udp_fixed_reply_port(client: socket.socket) -> None:
         client.sendto(DIRECTORY_GET, server.address)
         assert listener.recvfrom(2048)[0][:5] == DIRECTORY_GET + b"\x00"
         assert receive_for(client, 0.05) == []
-
-
-def test_udp_network_faults(server: UdpPureEmulator, client: socket.socket) -> None:
-    server.duplicate = 1.0
-    client.sendto(DIRECTORY_GET, server.address)
-    assert len(receive_for(client, 0.1)) == 2
-    server.duplicate, server.reorder = 0.0, 1.0
-    client.sendto(request(1, 0x00, 0), server.address)
-    client.sendto(request(2, 0x00, 0), server.address)
-    assert [d[0] for d in receive_for(client, 0.1)] == [2, 1]
-    server.reorder, server.delay_s = 0.0, 0.08
-    start = time.monotonic()
-    client.sendto(DIRECTORY_GET, server.address)
-    client.recvfrom(2048)
-    assert time.monotonic() - start >= 0.075
 
 
 def test_udp_port_clash_says_what_to_do(server: UdpPureEmulator) -> None:
@@ -820,3 +779,119 @@ def test_udp_start_stop_are_idempotent_and_restartable(client: socket.socket) ->
         assert client.recvfrom(2048)[0][:5] == DIRECTORY_GET + b"\x00"
     finally:
         server.stop()
+
+
+# --- the server on the event loop, in virtual time ---------------------------------------------------
+
+
+class Inbox(asyncio.DatagramProtocol):
+    """A client endpoint that keeps what it receives, with the loop time it came at."""
+
+    def __init__(self) -> None:
+        self.received: list[tuple[float, bytes]] = []
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.received.append((asyncio.get_running_loop().time(), data))
+
+    def between(self, start: float, end: float = math.inf) -> list[bytes]:
+        return [data for t, data in self.received if start < t <= end]
+
+
+@contextlib.asynccontextmanager
+async def on_the_loop(
+    core: PureEmulatorCore | None = None,
+) -> AsyncIterator[tuple[AsyncPureEmulator, Callable[[bytes], None], Inbox]]:
+    """The server on an in-memory network, and a client's send function and inbox."""
+    network = DatagramNetwork()
+    emu = AsyncPureEmulator(core)
+    await emu.start(network.create_datagram_endpoint)
+    transport, inbox = await network.create_datagram_endpoint(Inbox, remote_addr=emu.address)
+    try:
+        yield emu, transport.sendto, inbox
+    finally:
+        transport.close()
+        emu.stop()
+
+
+def test_on_the_loop_it_ticks_in_loop_time_and_notifies_at_the_subscription_rate() -> None:
+    async def scenario() -> tuple[Inbox, int]:
+        async with on_the_loop() as (emu, send, inbox):
+            send(SUBSCRIBE_DRIVE)
+            await asyncio.sleep(0.605)
+            return inbox, emu.core.ticks
+
+    inbox, ticks = run_virtual(scenario())
+    assert inbox.received[0] == (0.0, bytes.fromhex("03 04 01 00 00"))
+    statuses = [(t, d) for t, d in inbox.received if d[0] == 0xFF]
+    stamps = [struct.unpack_from("<Q", d, 3)[0] for _, d in statuses]
+    assert stamps == list(range(5, 61, 5)) and ticks == 60  # every 50 ms, from the subscription on
+    assert [t for t, _ in statuses] == pytest.approx([0.01 * k for k in stamps], abs=1e-9)
+
+
+def test_on_the_loop_a_drive_command_moves_the_base() -> None:
+    async def scenario() -> dict[str, Any]:
+        async with on_the_loop() as (emu, send, _):
+            for _ in range(10):
+                send(drive(0.3, 0.0))
+                await asyncio.sleep(0.02)
+            return emu.core.dump_state()
+
+    state = run_virtual(scenario())
+    assert state["target"][0] == pytest.approx(0.3) and state["current"][0] > 0.03
+
+
+def test_on_the_loop_silence_goes_away_and_comes_back() -> None:
+    async def scenario() -> tuple[Inbox, dict[str, int]]:
+        async with on_the_loop() as (emu, send, inbox):
+            send(subscribe(DRIVE, 2))
+            await asyncio.sleep(0.001)
+            emu.silence(0.3)
+            send(DIRECTORY_GET)
+            await asyncio.sleep(0.45)
+            send(DIRECTORY_GET)
+            await asyncio.sleep(0.1)
+            return inbox, emu.core.counters
+
+    inbox, counters = run_virtual(scenario())
+    assert inbox.between(0.001, 0.201) == []
+    later = inbox.between(0.351, 0.45)
+    assert len(later) >= 3 and all(d[0] == 0xFF for d in later)  # the subscription survived
+    assert any(d[:5] == DIRECTORY_GET + b"\x00" for d in inbox.between(0.45))
+    assert counters["silenced_in"] == 1 and counters["silenced_out"] > 0
+
+
+def test_on_the_loop_restart_loses_subscriptions() -> None:
+    async def scenario() -> tuple[Inbox, float]:
+        async with on_the_loop() as (emu, send, inbox):
+            send(subscribe(DRIVE, 2))
+            await asyncio.sleep(0.1)
+            emu.core.restart()
+            restarted = asyncio.get_running_loop().time()
+            await asyncio.sleep(0.15)
+            return inbox, restarted
+
+    inbox, restarted = run_virtual(scenario())
+    assert len(inbox.between(0.0, restarted)) >= 3
+    assert inbox.between(restarted) == []
+
+
+def test_on_the_loop_network_faults() -> None:
+    async def scenario() -> None:
+        async with on_the_loop() as (emu, send, inbox):
+            loop = asyncio.get_running_loop()
+            emu.duplicate = 1.0
+            send(DIRECTORY_GET)
+            await asyncio.sleep(0.1)
+            assert len(inbox.received) == 2
+            emu.duplicate, emu.reorder = 0.0, 1.0
+            send(request(1, 0x00, 0))
+            send(request(2, 0x00, 0))
+            await asyncio.sleep(0.1)
+            assert [d[0] for _, d in inbox.received[2:]] == [2, 1]
+            emu.reorder, emu.delay_s = 0.0, 0.08
+            start = loop.time()
+            send(DIRECTORY_GET)
+            await asyncio.sleep(0.1)
+            assert [t - start for t, _ in inbox.received if t > start] == [pytest.approx(0.08)]
+
+    run_virtual(scenario())
