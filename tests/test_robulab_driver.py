@@ -296,6 +296,29 @@ def test_constant_command_moves_the_pose_even_with_20_percent_loss(bench: Bench)
     assert h_lossy["streams"]["drive"]["count"] < h_clean["streams"]["drive"]["count"]
 
 
+def test_a_run_is_the_same_every_time_loss_included_and_the_loss_follows_its_seed() -> None:
+    """In-process on virtual time nothing but the scenario decides what happens: every datagram, both ways,
+    at the same virtual time on every run."""
+
+    def traced(seed: int) -> list[tuple[str, bytes, float]]:
+        bench, trace = Bench(), []
+
+        async def scenario() -> None:
+            async with bench.emulator(PureEmulatorOptions(seed=seed)) as emu:
+                with emu.lock:
+                    emu.core.drop_in = emu.core.drop_out = 0.2
+                cfg = config(emu.address, attempts=8)
+                async with bench.base(cfg, trace=lambda *entry: trace.append(entry)) as base:
+                    await drive_for(base, 1.0, 0.2, 0.1)
+
+        bench.run(scenario())
+        return trace
+
+    first = traced(7)
+    assert len(first) > 100 and first == traced(7)
+    assert first != traced(8)
+
+
 @BOTH_BENCHES
 def test_keepalive_feeds_the_watchdog_and_the_driver_zeroes_a_stale_command(bench: Bench) -> None:
     async def scenario() -> tuple[dict[str, Any], float, float, float, int, Emulator]:
