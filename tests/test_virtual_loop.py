@@ -32,8 +32,12 @@ def test_timers_run_in_time_order_each_at_its_own_time() -> None:
     async def scenario() -> list[tuple[str, float]]:
         loop = asyncio.get_running_loop()
         ran: list[tuple[str, float]] = []
+
+        def run(name: str) -> None:
+            ran.append((name, loop.time()))
+
         for name, delay in (("c", 0.3), ("a", 0.1), ("b", 0.2), ("a2", 0.1)):
-            loop.call_later(delay, lambda n=name: ran.append((n, loop.time())))
+            loop.call_later(delay, run, name)
         await asyncio.sleep(1.0)
         return ran
 

@@ -26,7 +26,7 @@ import time
 from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 from pfd.config import PfdConfig, RobulabConfig
 from pfd.drivers import pure_codec as pc
@@ -69,16 +69,19 @@ Decoder = Callable[[bytes], Any]
 Listener = Callable[[Any, float], None]
 
 
+_P = TypeVar("_P", bound=asyncio.DatagramProtocol)
+
+
 class DatagramEndpoint(Protocol):
     """Where the client's socket comes from, called as :meth:`asyncio.loop.create_datagram_endpoint` is (the
     default): tests hand in an in-memory network instead, to run the client against its emulator in-process."""
 
     def __call__(
         self,
-        protocol_factory: Callable[[], asyncio.DatagramProtocol],
+        protocol_factory: Callable[[], _P],
         local_addr: tuple[str, int] | None = ...,
         remote_addr: tuple[str, int] | None = ...,
-    ) -> Awaitable[tuple[asyncio.DatagramTransport, asyncio.DatagramProtocol]]: ...
+    ) -> Awaitable[tuple[asyncio.DatagramTransport, _P]]: ...
 
 
 class Slot:
