@@ -1,6 +1,7 @@
 """The Robosoft robuLAB10 base over PURE (UDP): a request/notification client and the daemon's base device.
 
-:class:`PureClient` owns one asyncio UDP socket. Requests carry ids cycling over 1..253 and are matched
+:class:`PureClient` owns one asyncio UDP socket (or the endpoint it is handed: tests run it against the
+emulator on an in-memory network). Requests carry ids cycling over 1..253 and are matched
 to responses on (id, action, target); a lost datagram is retried (idempotent actions only) and a request
 unanswered after every try raises :class:`~pfd.errors.DeviceTimeoutError`. Status notifications land in
 per-instance latest-value slots stamped with the host receive time. A bad datagram is counted and dropped,
