@@ -589,11 +589,13 @@ class PureServer:
         return out + self._passing(self._network.due(now, self.reorder), now)
 
     def _outgoing(self, out: Outgoing, now: float) -> Outgoing:
+        """What to send now of ``out``: nothing while silent; the network faults keep some for later."""
         if not out or self._silenced(out, now):
             return []
-        return self._passing(self._network.send(out, now, self.delay_s, self.duplicate, self.reorder), now)
+        return self._network.send(out, now, self.delay_s, self.duplicate, self.reorder)
 
     def _passing(self, out: Outgoing, now: float) -> Outgoing:
+        """Delayed datagrams now due: lost if the server went silent meanwhile."""
         return [] if not out or self._silenced(out, now) else out
 
     def _silenced(self, out: Outgoing, now: float) -> bool:
@@ -745,6 +747,8 @@ class AsyncPureEmulator(PureServer):
         self._wake_later()
 
     def _datagram(self, data: bytes, addr: Address) -> None:
+        if self._transport is None:  # delivered after stop()
+            return
         self._transmit(self._received(data, addr, self._clock()))
         self._wake_later()  # a delayed answer may be due before the next tick
 
