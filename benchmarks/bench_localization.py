@@ -15,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from pfd.config import load_config, with_overrides
-from pfd.drivers.interfaces import Odometry
+from pfd.core.readings import Odometry
 from pfd.geometry import Pose2D
 from pfd.navigation.localization import MonteCarloLocalizer
 from pfd.navigation.occupancy_map import render_course

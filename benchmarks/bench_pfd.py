@@ -19,7 +19,7 @@ import numpy as np
 from pfd.allocator import keep_arrays_in_heap
 from pfd.config import PfdConfig, load_config, with_overrides
 from pfd.daemon.loop import read_inputs
-from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame
+from pfd.core.readings import KINECT_V2_DEPTH, DepthFrame
 from pfd.evaluation.trials import build_bench, run_trial, run_trials
 from pfd.perception.detector import detect
 from pfd.perception.floor import Floor

@@ -30,7 +30,7 @@ from pfd.control.pan import PanController
 from pfd.control.path_follower import FollowerCommand, PathFollower
 from pfd.control.path_generation import PathGenerator
 from pfd.control.safety import SafetyResult, apply, blind_reason, scale_for_points, scan_points_fm, speed_scale
-from pfd.drivers.interfaces import BaseLimits, BaseStatus, DepthFrame, LaserScan, Odometry, PanState
+from pfd.core.readings import BaseLimits, BaseStatus, DepthFrame, LaserScan, Odometry, PanState
 from pfd.geometry import FloatArray, Pose2D, bearing, kinect_to_world, world_to_kinect
 from pfd.perception.depth_points import valid_share
 from pfd.perception.detector import detect

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pfd.drivers.interfaces import KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
+from pfd.core.readings import KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
 
 CAMERA_HEIGHT = 1.3
 

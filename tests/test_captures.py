@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from PIL import Image
 
-from pfd.drivers.interfaces import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics
+from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.errors import DataFormatError
 from pfd.perception.captures import (
     Calibration,

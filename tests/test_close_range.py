@@ -11,7 +11,7 @@ import pytest
 from depth_scene import CAMERA_HEIGHT, Box, noisy, person, render
 
 from pfd.config import PfdConfig, with_overrides
-from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry, PanState
+from pfd.core.readings import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry, PanState
 from pfd.geometry import Pose2D
 from pfd.perception.detector import detect
 from pfd.perception.floor import Floor

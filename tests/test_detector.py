@@ -16,12 +16,7 @@ from hypothesis.extra import numpy as hnp
 from depth_scene import CAMERA_HEIGHT, Box, Cylinder, Ellipse, Sphere, noisy, person, render
 
 from pfd.config import DetectorConfig
-from pfd.drivers.interfaces import (
-    KINECT_V1_REGISTERED,
-    KINECT_V2_DEPTH,
-    CameraIntrinsics,
-    DepthFrame,
-)
+from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
 from pfd.perception.close_range import BlobBox, nearest_blob
 from pfd.perception.detector import PersonDetection, detect, detect_people
 from pfd.perception.floor import Floor
@@ -420,7 +415,7 @@ def test_detect_people_on_person_pcd_is_sane(person_frame: DepthFrame, camera_he
 
 def test_a_decimated_frame_is_read_as_the_sensor_pixels_it_holds() -> None:
     """A frame rendered at every 2nd pixel (decimation 2) gives what the full frame gives at stride 2."""
-    from pfd.drivers.interfaces import KINECT_V2_DEPTH
+    from pfd.core.readings import KINECT_V2_DEPTH
     from pfd.geometry import Pose2D
     from pfd.sim_drivers.raycast import Prisms, Scene, render_depth
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from pfd.config import with_overrides
 from pfd.daemon.loop import ControlLoop
-from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry, PanState
+from pfd.core.readings import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry, PanState
 from pfd.evaluation.trials import build_bench
 from pfd.geometry import Pose2D
 from pfd.pipeline import FollowPipeline, TickInputs

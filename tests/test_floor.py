@@ -136,7 +136,7 @@ def test_the_cloud_drops_flying_pixels_but_keeps_silhouettes() -> None:
 def test_surfaces_running_on_beyond_the_range_limit_are_marked_and_outlines_are_not() -> None:
     """A wall sloping away across 4.5 m runs on beyond the range limit (its shape in range is a cut); a
     person 4.3 m away in front of a wall at 4.8 m has an outline, not a run-on."""
-    from pfd.drivers.interfaces import CameraIntrinsics, DepthFrame
+    from pfd.core.readings import CameraIntrinsics, DepthFrame
 
     intr = CameraIntrinsics(40, 30, 30.0, 30.0, 19.5, 14.5)
     ramp = np.tile(np.linspace(4.2, 4.9, 40, dtype=np.float32), (30, 1))  # 1.8 cm a column

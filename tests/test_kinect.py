@@ -23,7 +23,8 @@ from structlog.testing import capture_logs
 
 from pfd.config import DetectorConfig, PfdConfig, with_overrides
 from pfd.diag.kinect import diagnose_kinect, list_usb_kinects
-from pfd.drivers.interfaces import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, DepthCamera
+from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH
+from pfd.drivers.interfaces import DepthCamera
 from pfd.drivers.kinect import (
     TIMESTAMP_UNIT_S,
     KinectCamera,

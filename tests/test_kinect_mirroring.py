@@ -18,7 +18,7 @@ from PIL import Image
 
 from pfd.config import PfdConfig, with_overrides
 from pfd.diag.kinect import diagnose_kinect
-from pfd.drivers.interfaces import KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
+from pfd.core.readings import KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
 from pfd.drivers.kinect import KinectCamera
 from pfd.perception.captures import Capture, read_manifest
 from pfd.perception.detector import detect

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pfd.config import PfdConfig, load_config, with_overrides
-from pfd.drivers.interfaces import LaserScan, Odometry
+from pfd.core.readings import LaserScan, Odometry
 from pfd.errors import ConfigError
 from pfd.geometry import Pose2D
 from pfd.navigation.localization import (

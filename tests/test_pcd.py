@@ -9,11 +9,7 @@ import lzf
 import numpy as np
 import pytest
 
-from pfd.drivers.interfaces import (
-    KINECT_V1_REGISTERED,
-    KINECT_V2_DEPTH,
-    CameraIntrinsics,
-)
+from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.errors import DataFormatError
 from pfd.perception.pcd import PointCloud, depth_frame_from_pcd, parse_pcd, read_pcd
 

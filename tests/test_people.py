@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pfd.drivers.interfaces import KINECT_V2_DEPTH
+from pfd.core.readings import KINECT_V2_DEPTH
 from pfd.geometry import Pose2D
 from pfd.sim_drivers.people import (
     ARM_SPAN,

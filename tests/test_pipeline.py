@@ -8,14 +8,7 @@ import pytest
 
 from pfd.config import with_overrides
 from pfd.daemon.loop import ControlLoop, read_inputs
-from pfd.drivers.interfaces import (
-    KINECT_V2_DEPTH,
-    BaseStatus,
-    DepthFrame,
-    LaserScan,
-    Odometry,
-    PanState,
-)
+from pfd.core.readings import KINECT_V2_DEPTH, BaseStatus, DepthFrame, LaserScan, Odometry, PanState
 from pfd.evaluation.trials import build_bench, run_trial
 from pfd.geometry import Pose2D
 from pfd.pipeline import FollowPipeline, TickInputs
@@ -263,7 +256,7 @@ def test_the_bases_own_limits_cap_the_followers_top_speed() -> None:
     """A base that reports stricter limits than the configuration's is planned for within them, and no
     faster than it can stop from within the laser's slowing band at its own braking."""
     from pfd.config import PfdConfig
-    from pfd.drivers.interfaces import BaseLimits
+    from pfd.core.readings import BaseLimits
     from pfd.pipeline import FollowPipeline
 
     pipeline = FollowPipeline(PfdConfig())

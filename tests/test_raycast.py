@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pfd.drivers.interfaces import KINECT_V2_DEPTH, CameraIntrinsics
+from pfd.core.readings import KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.geometry import Pose2D, point_in_polygon
 from pfd.sim_drivers.course import load_course
 from pfd.config import PfdConfig

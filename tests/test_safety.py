@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from pfd.config import RobotConfig, SafetyConfig
 from pfd.control.safety import apply, blind_reason, footprint_distance, speed_scale
-from pfd.drivers.interfaces import LaserScan
+from pfd.core.readings import LaserScan
 from pfd.geometry import Pose2D
 
 ROBOT = RobotConfig()

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pfd.config import RobotConfig, SafetyConfig
-from pfd.drivers.interfaces import LaserScan
+from pfd.core.readings import LaserScan
 from pfd.geometry import FloatArray, Pose2D
 
 _STILL = 1e-3  # |v| below this (m/s) is a turn in place

@@ -42,14 +42,7 @@ from pfd.daemon.telemetry_messages import (
     TOPIC_TICK,
     TOPIC_TRUTH,
 )
-from pfd.drivers.interfaces import (
-    BaseStatus,
-    CameraIntrinsics,
-    DepthFrame,
-    LaserScan,
-    Odometry,
-    PanState,
-)
+from pfd.core.readings import BaseStatus, CameraIntrinsics, DepthFrame, LaserScan, Odometry, PanState
 from pfd.errors import DataFormatError
 from pfd.geometry import FloatArray, Pose2D
 from pfd.pipeline import TickInputs

@@ -22,7 +22,7 @@ from pfd.daemon.foxglove_schemas import (
     LINE_STRIP,
     LOG_LEVELS,
 )
-from pfd.drivers.interfaces import CameraIntrinsics, DepthFrame, LaserScan
+from pfd.core.readings import CameraIntrinsics, DepthFrame, LaserScan
 from pfd.geometry import FloatArray, Pose2D
 from pfd.pipeline import TickInputs, TickOutputs
 

@@ -26,7 +26,8 @@ import numpy as np
 
 from pfd.config import PfdConfig
 from pfd.drivers.device_clock import DeviceClock
-from pfd.drivers.interfaces import CameraIntrinsics, DepthCamera, DepthFrame
+from pfd.core.readings import CameraIntrinsics, DepthFrame
+from pfd.drivers.interfaces import DepthCamera
 from pfd.drivers.kinect_sources import (
     EndOfReplay,
     FrameSource,

@@ -31,11 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pfd.config import KinectConfig, read_text_file
-from pfd.drivers.interfaces import (
-    KINECT_V1_REGISTERED,
-    KINECT_V2_DEPTH,
-    CameraIntrinsics,
-)
+from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.errors import (
     ConfigError,
     DataFormatError,

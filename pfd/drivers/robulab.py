@@ -31,7 +31,8 @@ from typing import Any, Protocol, TypeVar
 
 from pfd.config import PfdConfig, RobulabConfig
 from pfd.drivers import pure_codec as pc
-from pfd.drivers.interfaces import BaseLimits, BaseStatus, MobileBase, Odometry
+from pfd.core.readings import BaseLimits, BaseStatus, Odometry
+from pfd.drivers.interfaces import MobileBase
 from pfd.errors import (
     DeviceConnectionError,
     DeviceError,

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pfd.config import PfdConfig
-from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame
+from pfd.core.readings import KINECT_V2_DEPTH, DepthFrame
 from pfd.evaluation.detection_scores import score_frame
 from pfd.geometry import Pose2D
 from pfd.perception.detector import detect

@@ -18,7 +18,7 @@ import numpy as np
 
 from pfd.config import PfdConfig
 from pfd.daemon.recording import RecordedTick, read_recording
-from pfd.drivers.interfaces import DepthFrame
+from pfd.core.readings import DepthFrame
 from pfd.evaluation.trials import TrialResult, trial_result
 from pfd.errors import DataFormatError, PfdError
 from pfd.geometry import FloatArray

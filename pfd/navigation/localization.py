@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import distance_transform_edt
 
 from pfd.config import PfdConfig
-from pfd.drivers.interfaces import LaserScan, Odometry
+from pfd.core.readings import LaserScan, Odometry
 from pfd.errors import ConfigError
 from pfd.geometry import FloatArray, Pose2D, wrap_angle
 from pfd.navigation.occupancy_map import OccupancyMap

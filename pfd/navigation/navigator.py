@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pfd.config import PfdConfig
-from pfd.drivers.interfaces import LaserScan, Odometry
+from pfd.core.readings import LaserScan, Odometry
 from pfd.geometry import FloatArray, Pose2D
 from pfd.log import get_logger
 from pfd.navigation.adaptive import Replanner, splice

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from pfd.drivers.interfaces import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
+from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
 from pfd.drivers.kinect_sources import (
     depth_to_metres,
     intrinsics_from_json,

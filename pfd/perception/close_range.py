@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from pfd.config import DetectorConfig
-from pfd.drivers.interfaces import DepthFrame
+from pfd.core.readings import DepthFrame
 from pfd.geometry import FloatArray
 from pfd.perception.depth_points import cloud, image_box
 from pfd.perception.floor import Floor

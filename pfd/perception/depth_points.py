@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from pfd.drivers.interfaces import CameraIntrinsics, DepthFrame
+from pfd.core.readings import CameraIntrinsics, DepthFrame
 from pfd.perception.floor import Floor
 from pfd.perception.kernels import cloud_points
 

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from pfd.config import DetectorConfig
-from pfd.drivers.interfaces import DepthFrame
+from pfd.core.readings import DepthFrame
 from pfd.geometry import FloatArray
 from pfd.perception.depth_points import Cloud, cloud, full_box
 from pfd.perception.floor import REFINE_SIZE, Floor, fit_floor, spread

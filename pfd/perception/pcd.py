@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pfd.drivers.interfaces import KINECT_V1_REGISTERED, CameraIntrinsics, DepthFrame
+from pfd.core.readings import KINECT_V1_REGISTERED, CameraIntrinsics, DepthFrame
 from pfd.errors import DataFormatError
 from pfd.extras import require
 

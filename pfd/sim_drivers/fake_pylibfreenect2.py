@@ -30,7 +30,7 @@ from typing import Any, cast
 import numpy as np
 from numpy.typing import NDArray
 
-from pfd.drivers.interfaces import KINECT_V2_DEPTH, CameraIntrinsics
+from pfd.core.readings import KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.perception.pcd import PointCloud, read_pcd
 
 MODULE_NAME = "pylibfreenect2"

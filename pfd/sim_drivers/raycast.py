@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtri
 
-from pfd.drivers.interfaces import CameraIntrinsics
+from pfd.core.readings import CameraIntrinsics
 from pfd.geometry import FloatArray, Pose2D, as_points
 from pfd.sim_drivers.raycast_kernels import cast_beams, edge_pairs, finish_depth, render_level
 

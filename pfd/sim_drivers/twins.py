@@ -10,18 +10,8 @@ from __future__ import annotations
 import math
 
 from pfd.config import PfdConfig, RobotConfig
-from pfd.drivers.interfaces import (
-    BaseLimits,
-    BaseStatus,
-    DepthCamera,
-    DepthFrame,
-    LaserScan,
-    LaserScanner,
-    MobileBase,
-    Odometry,
-    PanState,
-    PanUnit,
-)
+from pfd.core.readings import BaseLimits, BaseStatus, DepthFrame, LaserScan, Odometry, PanState
+from pfd.drivers.interfaces import DepthCamera, LaserScanner, MobileBase, PanUnit
 from pfd.sim_drivers.world import World
 
 SIM_BATTERY_V = 25.0

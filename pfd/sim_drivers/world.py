@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pfd.config import PfdConfig
-from pfd.drivers.interfaces import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry
+from pfd.core.readings import KINECT_V2_DEPTH, DepthFrame, LaserScan, Odometry
 from pfd.geometry import FloatArray, Pose2D
 from pfd.sim_drivers.course import Course, Gait, Walker
 from pfd.sim_drivers.people import PARTS, Crowd, footprint_radius

@@ -1,0 +1,1 @@
+"""What every layer of pfd builds on: the devices' typed readings (and nothing of pfd above it)."""
