@@ -16,7 +16,7 @@ from pfd.allocator import keep_arrays_in_heap
 from pfd.config import PfdConfig
 from pfd.evaluation.detection_rates import groups, single_person
 from pfd.evaluation.detection_scores import score_frame, total
-from pfd.perception.captures import read_captures
+from pfd.formats.captures import read_captures
 from pfd.perception.detector import detect
 from pfd.perception.floor import Floor
 

@@ -18,7 +18,7 @@ from pfd.config import load_config, with_overrides
 from pfd.core.readings import Odometry
 from pfd.geometry import Pose2D
 from pfd.navigation.localization import MonteCarloLocalizer
-from pfd.navigation.occupancy_map import render_course
+from pfd.navigation.site_map import render_course
 from pfd.sim_drivers.course import load_course
 from pfd.sim_drivers.world import World
 

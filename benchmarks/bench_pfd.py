@@ -113,7 +113,7 @@ def bench_detector(cfg: PfdConfig, frames: list[DepthFrame], label: str, priors:
 
 def real_frames() -> tuple[list[DepthFrame], list[Floor]]:
     """The development set of real captures (tests/data/real) with each frame's mount prior."""
-    from pfd.perception.captures import read_captures
+    from pfd.formats.captures import read_captures
 
     frames, priors = [], []
     for capture, frame in read_captures(Path(__file__).resolve().parent.parent / "tests" / "data" / "real"):

@@ -351,7 +351,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
     import numpy as np
 
     from pfd.evaluation.detection_scores import score_frame, total
-    from pfd.perception.captures import list_captures, read_calibration, tilt_from_deg
+    from pfd.formats.captures import list_captures, read_calibration, tilt_from_deg
     from pfd.perception.close_range import nearest_blob
     from pfd.perception.detector import detect
     from pfd.perception.floor import Floor
@@ -619,7 +619,8 @@ def cmd_diag(args: argparse.Namespace) -> int:
 
 def cmd_map(args: argparse.Namespace) -> int:
     from pfd.navigation.map_tools import map_png, map_summary
-    from pfd.navigation.occupancy_map import MAX_MAP_CELLS, course_map_shape, load_map, render_course, save_map
+    from pfd.formats.map_server import load_map, save_map
+    from pfd.navigation.site_map import MAX_MAP_CELLS, course_map_shape, render_course
 
     if args.map_command == "render":
         from pfd.sim_drivers.course import load_course

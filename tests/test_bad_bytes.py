@@ -24,9 +24,10 @@ from hypothesis import strategies as st
 from pfd.config import load_config, render_toml
 from pfd.daemon.recording import read_recording
 from pfd.errors import PfdError
-from pfd.navigation.occupancy_map import load_map, render_course, save_map
-from pfd.perception.captures import Calibration, calibration_from_json, read_depth_png
-from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
+from pfd.formats.map_server import load_map, save_map
+from pfd.navigation.site_map import render_course
+from pfd.formats.captures import Calibration, calibration_from_json, read_depth_png
+from pfd.formats.pcd import depth_frame_from_pcd, read_pcd
 from pfd.sim_drivers.course import load_course
 
 DATA = Path(__file__).parent / "data"

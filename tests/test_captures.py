@@ -18,7 +18,7 @@ from PIL import Image
 
 from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.errors import DataFormatError
-from pfd.perception.captures import (
+from pfd.formats.captures import (
     Calibration,
     Capture,
     TruePerson,
@@ -387,7 +387,7 @@ def test_an_intrinsics_or_manifest_file_that_is_a_device_or_nested_too_deep_is_o
     """`--intrinsics /dev/zero` read for ever; JSON nested 100,000 deep raised a RecursionError."""
     import os
 
-    from pfd.perception.pcd import read_pcd
+    from pfd.formats.pcd import read_pcd
 
     with pytest.raises(DataFormatError, match="/dev/zero: not a regular file"):
         read_calibration("/dev/zero")

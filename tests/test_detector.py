@@ -20,7 +20,7 @@ from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntri
 from pfd.perception.close_range import BlobBox, nearest_blob
 from pfd.perception.detector import PersonDetection, detect, detect_people
 from pfd.perception.floor import Floor
-from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
+from pfd.formats.pcd import depth_frame_from_pcd, read_pcd
 
 PERSON_PCD = Path(__file__).parent / "data" / "person.pcd"
 

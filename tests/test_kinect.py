@@ -34,7 +34,8 @@ from pfd.drivers.kinect import (
     KinectPipelineError,
     SequenceTracker,
 )
-from pfd.drivers.kinect_sources import binding_error, depth_to_metres, pipeline_order
+from pfd.drivers.kinect_sources import binding_error, pipeline_order
+from pfd.formats.depth_files import depth_to_metres
 from pfd.errors import (
     ConfigError,
     DataFormatError,
@@ -44,7 +45,7 @@ from pfd.errors import (
 )
 from pfd.perception.close_range import nearest_blob
 from pfd.perception.detector import detect_people
-from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
+from pfd.formats.pcd import depth_frame_from_pcd, read_pcd
 from pfd.sim_drivers.fake_pylibfreenect2 import (
     MAX_MM,
     MIN_MM,

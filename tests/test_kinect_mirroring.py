@@ -20,10 +20,10 @@ from pfd.config import PfdConfig, with_overrides
 from pfd.diag.kinect import diagnose_kinect
 from pfd.core.readings import KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
 from pfd.drivers.kinect import KinectCamera
-from pfd.perception.captures import Capture, read_manifest
+from pfd.formats.captures import Capture, read_manifest
 from pfd.perception.detector import detect
 from pfd.perception.floor import Floor
-from pfd.perception.pcd import PointCloud
+from pfd.formats.pcd import PointCloud
 from pfd.sim_drivers.fake_pylibfreenect2 import FakeFreenect2, installed, v2_depth_from_cloud
 
 REAL = Path(__file__).parent / "data" / "real" / "frames.json"

@@ -16,7 +16,8 @@ from pfd.config import RobotConfig
 from pfd.errors import DataFormatError
 from pfd.geometry import distances_to_polyline
 from pfd.navigation.map_tools import map_png, map_summary
-from pfd.navigation.occupancy_map import OccupancyMap, load_map, render_course, save_map
+from pfd.formats.map_server import OccupancyMap, load_map, save_map
+from pfd.navigation.site_map import render_course
 from pfd.sim_drivers.course import course_from_dict, load_course
 
 grids = hnp.arrays(np.int8, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=12), elements=st.sampled_from([-1, 0, 100]))

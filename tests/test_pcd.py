@@ -11,7 +11,7 @@ import pytest
 
 from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.errors import DataFormatError
-from pfd.perception.pcd import PointCloud, depth_frame_from_pcd, parse_pcd, read_pcd
+from pfd.formats.pcd import PointCloud, depth_frame_from_pcd, parse_pcd, read_pcd
 
 PERSON_PCD = Path(__file__).parent / "data" / "person.pcd"
 

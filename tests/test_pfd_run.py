@@ -19,7 +19,7 @@ from pfd.config import PfdConfig, render_toml, with_overrides
 from pfd.daemon.recording import read_recording
 from pfd.daemon.status import StatusUnavailableError, read_status
 from pfd.evaluation.emulated import FAST_HOMING, EmulatedWorld
-from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
+from pfd.formats.pcd import depth_frame_from_pcd, read_pcd
 from pfd.sim_drivers.course import load_course
 
 CAPTURE = Path(__file__).parent / "data" / "person.pcd"

@@ -15,7 +15,7 @@ import pytest
 
 from pfd.config import DetectorConfig
 from pfd.evaluation.detection_scores import ScoreTotals, score_frame, total
-from pfd.perception.captures import read_captures
+from pfd.formats.captures import read_captures
 from pfd.perception.detector import detect
 from pfd.perception.floor import Floor
 

@@ -15,7 +15,8 @@ import numpy as np
 from pfd.config import PfdConfig
 from pfd.errors import ConfigError
 from pfd.geometry import Pose2D
-from pfd.navigation.occupancy_map import OccupancyMap, load_map, render_course
+from pfd.formats.map_server import OccupancyMap, load_map
+from pfd.navigation.site_map import render_course
 from pfd.navigation.site import Site
 
 _ORIGIN_TOLERANCE = 1e-6  # m (and rad): origins are written with a few decimals

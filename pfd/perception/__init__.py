@@ -1,9 +1,8 @@
-"""Perception: depth captures, the floor, depth-only person detection and single-person tracking (pure, no clock)."""
+"""Perception: the floor, depth-only person detection and single-person tracking (pure, no clock)."""
 
 from pfd.perception.close_range import Blob, BlobBox, nearest_blob
 from pfd.perception.detector import Detections, PersonDetection, Rejection, detect, detect_people
 from pfd.perception.floor import Floor, fit_floor
-from pfd.perception.pcd import PointCloud, depth_frame_from_pcd, parse_pcd, read_pcd
 from pfd.perception.tracker import PersonTracker, TrackState
 
 __all__ = [
@@ -13,14 +12,10 @@ __all__ = [
     "Floor",
     "PersonDetection",
     "PersonTracker",
-    "PointCloud",
     "Rejection",
     "TrackState",
-    "depth_frame_from_pcd",
     "detect",
     "detect_people",
     "fit_floor",
     "nearest_blob",
-    "parse_pcd",
-    "read_pcd",
 ]

@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pfd.core.readings import KINECT_V2_DEPTH, CameraIntrinsics
-from pfd.perception.pcd import PointCloud, read_pcd
+from pfd.formats.pcd import PointCloud, read_pcd
 
 MODULE_NAME = "pylibfreenect2"
 WIDTH, HEIGHT = 512, 424

@@ -6,7 +6,7 @@ A capture path is any of:
 - a 16-bit greyscale PNG of depth in millimetres, 0 = no depth (the usual storage of depth images); a PNG
   carries no intrinsics, so they are given (``--intrinsics FILE.json``) or come from a manifest;
 - a folder of ``.npy`` frames in metres with ``intrinsics.json``, or of ``.pcd`` files: the replay camera's
-  format, read by :func:`pfd.drivers.kinect_sources.replay_files`;
+  format, read by :func:`pfd.formats.depth_files.replay_files`;
 - a ``frames.json`` manifest (or a folder holding one): per frame a depth file, its intrinsics, an
   estimate of the camera's height and tilt, and optionally the people in view (ground truth).
 
@@ -30,7 +30,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH, CameraIntrinsics, DepthFrame
-from pfd.drivers.kinect_sources import (
+from pfd.formats.depth_files import (
     depth_to_metres,
     intrinsics_from_json,
     json_number,
@@ -40,8 +40,8 @@ from pfd.drivers.kinect_sources import (
     replay_files,
 )
 from pfd.errors import ConfigError, DataFormatError
+from pfd.formats.pcd import depth_frame_from_pcd, read_pcd
 from pfd.log import get_logger
-from pfd.perception.pcd import depth_frame_from_pcd, read_pcd
 
 log = get_logger("captures")
 
