@@ -20,12 +20,11 @@ from pathlib import Path
 
 from pfd.config import PfdConfig, with_overrides
 from pfd.evaluation.emulated import FAST_HOMING, EmulatedBench
+from pfd.evaluation.fault_runs import BenchRecord, run_bench
 from pfd.evaluation.faults import (
     CATALOGUE,
-    BenchRecord,
     fault,
     recovery,
-    run_bench,
     stale_episodes,
     zero_at,
 )

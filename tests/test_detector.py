@@ -417,10 +417,11 @@ def test_a_decimated_frame_is_read_as_the_sensor_pixels_it_holds() -> None:
     """A frame rendered at every 2nd pixel (decimation 2) gives what the full frame gives at stride 2."""
     from pfd.core.readings import KINECT_V2_DEPTH
     from pfd.geometry import Pose2D
+    from pfd.sim_drivers.people import standing_people
     from pfd.sim_drivers.raycast import Prisms, Scene, render_depth
 
     box = Prisms.from_polygons([np.array([[1.4, -0.9], [1.8, -0.9], [1.8, -0.5], [1.4, -0.5]])], [0.0], [0.7])
-    scene = Scene(box).with_people(np.array([[2.5, 0.3], [3.2, -0.6]]))
+    scene = Scene(box, standing_people(np.array([[2.5, 0.3], [3.2, -0.6]])))
     full = DepthFrame(0.0, render_depth(Pose2D(), 1.3, KINECT_V2_DEPTH, scene, 1), KINECT_V2_DEPTH)
     half = DepthFrame(0.0, render_depth(Pose2D(), 1.3, KINECT_V2_DEPTH, scene, 2), KINECT_V2_DEPTH.scaled(2), decimation=2)
     cfg = DetectorConfig(stride=2)

@@ -16,9 +16,9 @@ import pytest
 
 from pfd.config import PfdConfig, load_config, with_overrides
 from pfd.evaluation.emulated import FAST_HOMING, EmulatedBench
+from pfd.evaluation.fault_runs import BenchRecord, run_bench
 from pfd.evaluation.faults import (
     CATALOGUE,
-    BenchRecord,
     CommandWatch,
     Fault,
     FaultEpisode,
@@ -30,7 +30,6 @@ from pfd.evaluation.faults import (
     fresh,
     longest_gap,
     recovery,
-    run_bench,
     stale_episodes,
     stale_limit,
     telegram_share,

@@ -15,7 +15,7 @@ from pfd.core.readings import KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.geometry import Pose2D, point_in_polygon
 from pfd.sim_drivers.course import load_course
 from pfd.config import PfdConfig
-from pfd.sim_drivers.people import DEFAULT_HEIGHT, HIP_WIDTH, LEG_RADIUS, PART_NAMES, PARTS, Crowd
+from pfd.sim_drivers.people import DEFAULT_HEIGHT, HIP_WIDTH, LEG_RADIUS, PART_NAMES, PARTS, Crowd, standing_people
 from pfd.sim_drivers.raycast import (
     DARK_CLOTHING_DROPOUT,
     EDGE_JUMP,
@@ -44,7 +44,7 @@ def box(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
 
 def scene_of(boxes: list[tuple[np.ndarray, float]], people: list[tuple[float, float]] = ()) -> Scene:
     prisms = Prisms.from_polygons([b for b, _ in boxes], 0.0, [h for _, h in boxes])
-    return Scene(prisms).with_people(np.array(people, dtype=float).reshape(-1, 2))
+    return Scene(prisms, standing_people(np.array(people, dtype=float).reshape(-1, 2)))
 
 
 def test_box_at_known_distance_gives_exact_range() -> None:

@@ -6,10 +6,10 @@ datagrams). Emulator-side faults are sent to the world process (:meth:`EmulatedW
 :class:`WorldFaults` and reports when each began and ended; the camera's fault acts in the daemon's process,
 on the camera binding's emulator (:class:`FrameSilence`). Every time is on the loop clock.
 
-:func:`run_bench` drives one run: it injects the fault at its time, records every tick's reading ages and
-commands (:class:`TickSample`) and every log event with its loop time, and ends the run once recovery has
-had its time; the base emulator's drive targets come back from the world process (:class:`CommandWatch`).
-The functions at the end judge a run's record: ticks that moved on stale data, the delay from a stale
+:func:`pfd.evaluation.fault_runs.run_bench` drives one run: it injects the fault at its time, records every
+tick's reading ages and commands (:class:`TickSample`) and every log event with its loop time, and ends the
+run once recovery has had its time; the base emulator's drive targets come back from the world process
+(:class:`CommandWatch`). The functions at the end judge a run's record: ticks that moved on stale data, the delay from a stale
 reading to a zero command, the time to recover.
 """
 
@@ -19,29 +19,24 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
 from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
-import structlog
-
 from pfd.config import PfdConfig
-from pfd.daemon.loop import LoopStats
-from pfd.daemon.service import run_service
 from pfd.log import get_logger
-from pfd.pipeline import FollowPipeline, TickInputs, TickOutputs
+from pfd.pipeline import TickInputs, TickOutputs
 from pfd.sim_drivers.fake_pylibfreenect2 import FakeFreenect2, FrameMap
 from pfd.sim_drivers.s300_emulator import FULL_SCAN_BYTES
 
 if TYPE_CHECKING:
-    from pfd.evaluation.emulated import EmulatedBench
     from pfd.sim_drivers.biclops_emulator import PtyBiclopsEmulator
     from pfd.sim_drivers.robulab_emulator import UdpPureEmulator
     from pfd.sim_drivers.s300_emulator import PtyS300Emulator
 
 log = get_logger("faults")
+
 
 @dataclass(frozen=True)
 class FaultKind:
@@ -233,17 +228,7 @@ class FrameSilence:
         module.SyncMultiFrameListener = QuietListener
 
 
-# --- One run and its record ----------------------------------------------------------------------------
-
-
-class ObservedPipeline(FollowPipeline):
-    """The pipeline, keeping the inputs of its latest tick (what the loop holds as ``last_inputs``)."""
-
-    last_inputs: TickInputs | None = None
-
-    def step(self, inp: TickInputs) -> TickOutputs:
-        self.last_inputs = inp
-        return super().step(inp)
+# --- One tick, as the judges see it ---------------------------------------------------------------------
 
 
 class TickSample(NamedTuple):
@@ -283,121 +268,6 @@ FOLLOWING_V = 0.05
 
 def following(sample: TickSample) -> bool:
     return sample.tracking and not sample.stop_reason and sample.v > FOLLOWING_V
-
-
-@dataclass
-class BenchRecord:
-    """What one bench run saw: every tick, every log event (stamped ``t``), the loop's counters, each
-    device's health at the end, and the base emulator's drive targets from the injection (or the start) on."""
-
-    cfg: PfdConfig
-    episode: FaultEpisode | None
-    samples: list[TickSample]
-    events: list[dict[str, Any]]
-    stats: LoopStats
-    health: dict[str, Any]
-    commands: list[BaseCommand]
-
-
-_LEVELS = {"warn": "warning", "exception": "error"}
-
-
-@contextmanager
-def recorded_logs(clock: Callable[[], float]) -> Iterator[list[dict[str, Any]]]:
-    """Every log event while in the block, stamped ``t`` on ``clock``, instead of printed.
-
-    Like :func:`structlog.testing.capture_logs`, the configured processor list is changed in place (bound
-    loggers hold on to it) and restored afterwards.
-    """
-    events: list[dict[str, Any]] = []
-
-    def keep(logger: Any, method: str, event: dict[str, Any]) -> dict[str, Any]:
-        events.append({**event, "t": clock(), "log_level": _LEVELS.get(method, method)})
-        raise structlog.DropEvent
-
-    processors = structlog.get_config()["processors"]
-    saved = list(processors)
-    processors[:] = [keep]
-    structlog.configure(processors=processors)
-    try:
-        yield events
-    finally:
-        processors[:] = saved
-        structlog.configure(processors=processors)
-
-
-REPORT_GRACE_S = 1.0
-"""A world that has not reported a fault's end this long after it was due ends the run anyway."""
-
-
-DEVICE_NAMES = ("pan", "laser", "camera", "base")
-"""The keys of :attr:`BenchRecord.health`, in the order of :meth:`Devices.all <pfd.daemon.loop.Devices.all>`."""
-
-
-class _Schedule:
-    """The after-tick hook of a run: records the tick, injects the fault when due, says when to end."""
-
-    def __init__(self, bench: EmulatedBench, pipeline: ObservedPipeline, fault: Fault | None, at_s: float, recovery_s: float,
-                 on_tick: Callable[[TickSample], None] | None) -> None:  # fmt: skip
-        self.bench, self.pipeline, self.fault, self.recovery_s, self.on_tick = bench, pipeline, fault, recovery_s, on_tick
-        self.inject_at = bench.walking_at + at_s
-        self.samples: list[TickSample] = []
-        self.episode: FaultEpisode | None = None
-        self._end_logged = False
-
-    def __call__(self, out: TickOutputs) -> bool:
-        inp = self.pipeline.last_inputs
-        if inp is not None:
-            self.samples.append(tick_sample(inp, out))
-            if self.on_tick is not None:
-                self.on_tick(self.samples[-1])
-        if self.fault is not None and self.episode is None and out.t >= self.inject_at:
-            self.episode = self.bench.inject(self.fault)
-            log.info("fault injected", fault=self.fault.name, duration_s=self.fault.duration_s, share=self.fault.share or None)
-        episode = self.episode
-        if episode is not None and episode.ended_at is not None and out.t >= episode.ended_at and not self._end_logged:
-            self._end_logged = True
-            log.info("fault ended", fault=episode.fault.name, lasted_s=round(episode.ended_at - (episode.applied_at or episode.injected_at), 3))
-        return self.bench.running(out) and out.t < self._end()
-
-    def _end(self) -> float:
-        """Loop time at which the run ends: ``recovery_s`` after the fault's end (never without a fault)."""
-        if self.fault is None:
-            return math.inf
-        episode = self.episode
-        if episode is not None and episode.ended_at is not None:
-            return episode.ended_at + self.recovery_s
-        due = (self.inject_at if episode is None else episode.injected_at) + self.fault.duration_s
-        return due + REPORT_GRACE_S + self.recovery_s
-
-
-async def run_bench(
-    bench: EmulatedBench,
-    fault: Fault | None,
-    *,
-    at_s: float = 2.0,
-    recovery_s: float = 3.0,
-    on_tick: Callable[[TickSample], None] | None = None,
-    handle_signals: bool = False,
-) -> BenchRecord:
-    """Start ``bench``, run the daemon on it with ``fault`` injected ``at_s`` after the person starts
-    walking, until ``recovery_s`` after the fault's end (without a fault: until the world is done or a
-    signal stops the daemon); then stop the bench. ``on_tick`` sees each tick's sample as it is taken."""
-    with recorded_logs(bench.clock.now) as events:
-        try:
-            await bench.start()
-            pipeline = ObservedPipeline(bench.cfg)
-            schedule = _Schedule(bench, pipeline, fault, at_s, recovery_s, on_tick)
-            control = await run_service(
-                bench.devices, pipeline, bench.cfg, bench.clock, after_tick=schedule, handle_signals=handle_signals
-            )
-            episode = schedule.episode
-            commands = await bench.world.base_commands(episode.injected_at if episode is not None else 0.0)
-            # each driver has its own health() report; the device interfaces declare none
-            health = {name: cast(Any, device).health() for name, device in zip(DEVICE_NAMES, bench.devices.all())}
-        finally:
-            await bench.stop()
-    return BenchRecord(bench.cfg, episode, schedule.samples, events, control.stats, health, commands)
 
 
 # --- Judging a run -------------------------------------------------------------------------------------

@@ -290,13 +290,6 @@ class Scene:
     prisms: Prisms
     parts: Ellipses = NO_ELLIPSES
 
-    def with_people(self, positions: ArrayLike, headings: ArrayLike = 0.0, heights: ArrayLike | None = None) -> Scene:
-        """The same static prisms with people standing still at ``positions`` (N, 2), facing ``headings``
-        (rad), of ``heights`` (m; default :data:`pfd.sim_drivers.people.DEFAULT_HEIGHT`)."""
-        from pfd.sim_drivers.people import standing_people  # the person model builds on these primitives
-
-        return Scene(self.prisms, standing_people(positions, headings, heights))
-
 def _signed_area(poly: FloatArray) -> float:
     x, y = poly[:, 0], poly[:, 1]
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
