@@ -216,8 +216,12 @@ def reference_contacts(world: World) -> tuple[set[int], set[int]]:
     r = world.cfg.robot
     pose = world.robot_pose
     corners = pose.apply([[r.front, r.width / 2], [-r.rear, r.width / 2], [-r.rear, -r.width / 2], [r.front, -r.width / 2]])
+    here = np.array([pose.x, pose.y])
+    reach = float(np.max(np.hypot(*(corners - here).T)))  # no shape farther than this from Pm can touch the robot
     statics = set()
     for i, (_, poly, _) in enumerate(world.course.footprints()):
+        if np.min(np.hypot(*(poly - here).T)) > reach + np.max(np.hypot(*(poly - poly.mean(axis=0)).T)) * 2:
+            continue  # every vertex, and so the whole polygon, is out of reach
         edges = np.roll(poly, -1, axis=0) - poly
         normals = np.column_stack([edges[:, 1], -edges[:, 0]])  # outward for counter-clockwise polygons
         apart = any((corners @ n).min() >= n @ p for n, p in zip(normals, poly))
@@ -231,6 +235,8 @@ def reference_contacts(world: World) -> tuple[set[int], set[int]]:
     parts = world.scene().parts
     angle = np.linspace(0.0, 2 * np.pi, 4096, endpoint=False)
     for i in np.flatnonzero(world.crowd.footprint):
+        if math.hypot(parts.cx[i] - pose.x, parts.cy[i] - pose.y) > reach + max(parts.a[i], parts.b[i]):
+            continue  # the whole ellipse is out of reach
         u, v = np.array([parts.ux[i], parts.uy[i]]), np.array([-parts.uy[i], parts.ux[i]])
         centre = np.array([parts.cx[i], parts.cy[i]])
         outline = centre + parts.a[i] * np.cos(angle)[:, None] * u + parts.b[i] * np.sin(angle)[:, None] * v
