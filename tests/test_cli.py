@@ -71,6 +71,7 @@ def test_trial_writes_json_and_plots(capsys, tmp_path):
     assert "Robot path length to person path length ratio [%]" in capsys.readouterr().out
 
 
+@pytest.mark.realtime
 def test_sim_runs_the_daemon_and_prints_metrics(capsys, tmp_path):
     plot = tmp_path / "sim.png"
     assert main(["sim", "--course", "short", "--speed-up", "4", "--plot", str(plot)]) == 0
@@ -142,6 +143,7 @@ def test_a_malformed_map_is_one_line_and_exit_2(capsys, tmp_path):
 
 
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+@pytest.mark.realtime
 def test_a_sim_stopped_by_a_signal_says_so_and_exits_128_plus_the_signal(capsys, monkeypatch, sig, code):
     """Once it exited 0 and printed the metrics as if the course had been done."""
     from pfd.evaluation.trials import TrialRecorder

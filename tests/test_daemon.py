@@ -67,7 +67,8 @@ async def _run_ticks(loop, stop, n):
     await loop.run(stop)
 
 
-def test_sigterm_stops_the_base_and_parks_the_pan(cfg, short_course):
+@pytest.mark.realtime
+def test_sigterm_stops_the_base_and_parks_the_pan_after_100_ticks_on_an_idle_machine(cfg, short_course):
     bench, devices = build_bench(short_course, cfg, 0)
     moving = []
 
@@ -87,6 +88,7 @@ def test_sigterm_stops_the_base_and_parks_the_pan(cfg, short_course):
     assert abs(bench.world.pan_angle) < 1e-6
 
 
+@pytest.mark.realtime
 def test_pfd_sim_stopped_by_sigterm_reports_what_ran_and_exits_143():
     """Stopped before the course was done, the run says so and exits 128 + SIGTERM (it once exited 0,
     its figures printed as if it had finished)."""

@@ -52,7 +52,8 @@ def _check_against_twins(course, cfg, seed, tmp_path):
     return result, twins, stats, cpu
 
 
-def test_short_course_with_every_real_driver(cfg, tmp_path):
+@pytest.mark.realtime
+def test_short_course_with_every_real_driver_on_time_on_an_idle_machine(cfg, tmp_path):
     _check_against_twins(load_course("short"), cfg, 0, tmp_path)
 
 

@@ -62,7 +62,8 @@ def emulated_robot(tmp_path):
         loop.close()
 
 
-def test_pfd_run_tells_systemd_serves_its_status_and_stops_on_sigterm(emulated_robot, tmp_path):
+@pytest.mark.realtime
+def test_pfd_run_tells_systemd_serves_its_status_and_stops_on_sigterm_watchdog_every_half_second_on_an_idle_machine(emulated_robot, tmp_path):
     config, cfg = emulated_robot
     systemd = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     systemd.bind(str(tmp_path / "notify"))
@@ -131,6 +132,7 @@ def test_pfd_run_with_a_bad_map_stops_at_start_with_one_line_and_status_2(tmp_pa
     assert len(lines) == 1 and lines[0].startswith("pfd: error: ") and "missing.yaml" in lines[0]
 
 
+@pytest.mark.realtime
 def test_pfd_run_killed_while_recording_leaves_a_recording_up_to_its_last_flush(emulated_robot, tmp_path):
     """kill -9 (no chance to close the file): the recording opens and holds every tick up to the last flush."""
     config, cfg = emulated_robot
