@@ -2,7 +2,17 @@
 
 import json
 
-from pfd.evaluation.trials import METRICS, format_table, report, run_trial
+import pytest
+
+from pfd.config import load_config
+from pfd.evaluation.trials import METRICS, TrialResult, format_table, report, run_trial
+from pfd.sim_drivers.course import load_course
+
+
+@pytest.fixture(scope="module")
+def followed() -> TrialResult:
+    """One trial on the short course, for the tests of what is made of a result (a trial's figures are checked by the first test)."""
+    return run_trial(load_course("short"), load_config(None), seed=1)
 
 
 def test_short_course_trial_follows_the_person(cfg, short_course):
@@ -15,8 +25,8 @@ def test_short_course_trial_follows_the_person(cfg, short_course):
     assert r.sim_time_s < 30.0  # ended by the settle rule, not the time limit
 
 
-def test_report_json_shape(cfg, short_course):
-    r = run_trial(short_course, cfg, seed=1)
+def test_report_json_shape(short_course, followed):
+    r = followed
     doc = json.loads(json.dumps(report("path-following", short_course, [r, r])))
     assert doc["algorithm"] == "path-following" and doc["course"] == "short"
     assert set(doc["trials"][0]) == {"seed", *METRICS}
@@ -27,7 +37,7 @@ def test_report_json_shape(cfg, short_course):
     assert "Path-completion success ratio [%]" in table and "Path error" in table
 
 
-def test_a_trial_whose_robot_never_joined_the_path_has_no_path_error_not_zero(cfg, short_course):
+def test_a_trial_whose_robot_never_joined_the_path_has_no_path_error_not_zero(cfg, short_course, followed):
     """A failed trial once reported 0.00 cm, which pulled a table's averages down; now its path error is
     not measured: left out of the figures, said under the table, and null in the JSON (which has no NaN)."""
     import math
@@ -38,7 +48,6 @@ def test_a_trial_whose_robot_never_joined_the_path_has_no_path_error_not_zero(cf
 
     start = short_course.robot_pose.position
     never = trial_result(short_course, cfg, 1, np.array([start, start]), short_course.person.path, loss_of_track_events=0, collisions=0, sim_time_s=5.0, wall_time_s=0.1)
-    followed = run_trial(short_course, cfg, seed=0)
     assert math.isnan(never.path_error_mean_m) and math.isnan(never.path_error_max_m) and "not measured" in never.path_error_text()
     table = format_table("path-following", short_course, [followed, never])
     mean_row = next(line for line in table.splitlines() if line.startswith("Path error, mean per trial"))
