@@ -22,8 +22,8 @@ import numpy as np
 
 from pfd.config import PfdConfig, with_overrides
 from pfd.daemon.service import run_service
-from pfd.drivers import pure_codec as pc
-from pfd.drivers.robulab import PureClient
+from pfd.drivers.pure import codec as pc
+from pfd.drivers.pure.client import PureClient
 from pfd.evaluation.emulated import EmulatedBench
 from pfd.evaluation.emulated_world import drive_properties
 from pfd.pipeline import FollowPipeline

@@ -12,7 +12,7 @@ import pytest
 from pfd.cli import main
 from pfd.config import with_overrides
 from pfd.daemon.loop import ControlLoop, read_inputs
-from pfd.drivers.pure_codec import PureDecodeError
+from pfd.drivers.pure.codec import PureDecodeError
 from pfd.errors import ConfigError, CourseError, DeviceStatusError, MotionError
 from pfd.evaluation.trials import build_bench, run_trial
 from pfd.navigation.map_setup import navigation_map, start_pose

@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pfd.drivers import pure_codec as pc
-from pfd.drivers.pure_codec import Action, DriveState, PureDecodeError
+from pfd.drivers.pure import codec as pc
+from pfd.drivers.pure.codec import Action, DriveState, PureDecodeError
 from pfd.errors import DeviceError, DeviceInitError
 
 H = bytes.fromhex

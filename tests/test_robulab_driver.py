@@ -16,8 +16,9 @@ from virtual_loop import run_virtual
 
 from pfd.config import PfdConfig, with_overrides
 from pfd.diag.robulab import diagnose, diagnose_robulab
-from pfd.drivers.pure_codec import BatteryState
-from pfd.drivers.robulab import DatagramEndpoint, RobulabBase, Trace
+from pfd.drivers.pure.codec import BatteryState
+from pfd.drivers.pure.client import DatagramEndpoint, Trace
+from pfd.drivers.robulab import RobulabBase
 from pfd.errors import DeviceTimeoutError
 from pfd.sim_drivers.loopback import DatagramNetwork
 from pfd.sim_drivers.robulab_emulator import (

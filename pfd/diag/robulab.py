@@ -12,7 +12,7 @@ from dataclasses import asdict
 from typing import Any
 
 from pfd.config import PfdConfig
-from pfd.drivers import pure_codec as pc
+from pfd.drivers.pure import codec as pc
 from pfd.drivers.robulab import RobulabBase
 
 RTT_REQUESTS = 20

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any, Protocol
 
-from pfd.drivers.pure_tables import Action, Result
+from pfd.drivers.pure.tables import Action, Result
 
 __all__ = [
     "ROBULAB10_INSTANCE_MAP",

@@ -66,7 +66,7 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
-    from pfd.drivers.robulab import DatagramEndpoint  # the driver's type for where a socket comes from
+    from pfd.drivers.pure.client import DatagramEndpoint  # the driver's type for where a socket comes from
 
 _log = get_logger("robulab_emulator")
 

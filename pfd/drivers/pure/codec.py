@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
 from typing import Literal, NamedTuple
 
-from pfd.drivers.pure_tables import Action as Action  # re-exported: the codec speaks in these
-from pfd.drivers.pure_tables import Result as Result
+from pfd.drivers.pure.tables import Action as Action  # re-exported: the codec speaks in these
+from pfd.drivers.pure.tables import Result as Result
 from pfd.errors import DeviceError, DeviceInitError
 
 NOTIFICATION_ID = 0xFF

@@ -1,0 +1,1 @@
+"""Robosoft's PURE protocol over UDP: its tables, the sans-IO codec and the client."""
