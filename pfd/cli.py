@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(run)
     run.add_argument("--algorithm", choices=ALGORITHMS, default=None, help="person-following strategy (default: from the config)")
     run.add_argument("--record", action="store_true", help="record every tick to telemetry.directory (MCAP)")
-    run.add_argument("--live", action="store_true", help='serve the live view to Foxglove on telemetry.live_host:live_port (needs pip install "pfd[viz]")')
+    run.add_argument("--live", action="store_true", help='serve the live view to Foxglove on telemetry.live_host:live_port')
     run.add_argument("--dry-run", action="store_true", help="everything but motion: the base and the pan are sent zeros (the pan still homes at start)")
     run.add_argument("--status-socket", metavar="PATH", help="where `pfd status` finds the daemon (default: service.status_socket)")
 
@@ -103,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     sim.add_argument("--plot", metavar="FILE", help="save a plot of the run (PNG)")
     sim.add_argument("--record", metavar="DIR", help="record the run (MCAP, with the ground truth) in DIR, for Foxglove and `pfd replay`")
-    sim.add_argument("--live", action="store_true", help='serve the live view to Foxglove on telemetry.live_host:live_port (needs pip install "pfd[viz]")')
+    sim.add_argument("--live", action="store_true", help='serve the live view to Foxglove on telemetry.live_host:live_port')
     sim.add_argument(
         "--devices",
         choices=("twins", "emulated"),

@@ -422,7 +422,7 @@ class TelemetryConfig(Section):
     flush_interval_s: float = _float(1.0, "the file is complete on disk up to at most this long ago (s)", ge=0.05, le=60)
     rotate_mb: float = _float(512.0, "a new file is started beyond this size (MiB)", ge=0.1, le=100000)
     compression: Literal["zstd", "lz4", "none"] = Field("zstd", description="chunk compression")
-    live: bool = Field(False, description='serve the live view to Foxglove over a WebSocket (needs pip install "pfd[viz]")')
+    live: bool = Field(False, description='serve the live view to Foxglove over a WebSocket')
     live_host: str = Field("127.0.0.1", description="address the live view binds to (127.0.0.1: this computer only; use an SSH tunnel)")
     live_port: int = Field(8765, description="its port (0: any free port)", ge=0, le=65535)
     live_allow_remote: bool = Field(

@@ -1,6 +1,5 @@
 """The live view: the telemetry's messages on a Foxglove WebSocket server bound to this computer."""
 
-import builtins
 import socket
 
 import pytest
@@ -14,7 +13,7 @@ from pfd.errors import ConfigError
 from pfd.evaluation.trials import build_bench
 from pfd.pipeline import FollowPipeline
 
-foxglove = pytest.importorskip("foxglove")  # the test extra installs it
+import foxglove
 
 
 def test_the_live_view_serves_what_the_telemetry_makes_without_writing_a_file(cfg, short_course, tmp_path):
@@ -43,21 +42,9 @@ def test_the_live_view_serves_what_the_telemetry_makes_without_writing_a_file(cf
     assert {"/pfd/tick", "/pfd/scan", "/tf", "/pfd/scene"} <= set(topics)
     assert counts["/pfd/tick"] == 90
     scan = topics["/pfd/scan"]
-    assert scan.message_encoding == "json" and schemas[scan.schema_id].name == "foxglove.LaserScan"
-    assert schemas[scan.schema_id].encoding == "jsonschema"
-
-
-def test_without_the_sdk_the_live_view_is_one_clear_line(cfg, monkeypatch):
-    real_import = builtins.__import__
-
-    def no_sdk(name, *args, **kwargs):
-        if name == "foxglove":
-            raise ImportError("No module named 'foxglove'")
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", no_sdk)
-    with pytest.raises(ConfigError, match=r'telemetry.live: the live view needs the foxglove-sdk package: pip install "pfd\[viz\]"'):
-        LiveView(cfg)
+    assert scan.message_encoding == "protobuf" and schemas[scan.schema_id].name == "foxglove.LaserScan"
+    assert schemas[scan.schema_id].encoding == "protobuf"
+    assert topics["/pfd/tick"].message_encoding == "json" and schemas[topics["/pfd/tick"].schema_id].encoding == "jsonschema"
 
 
 def test_a_port_in_use_is_refused_clearly(cfg):
@@ -66,4 +53,4 @@ def test_a_port_in_use_is_refused_clearly(cfg):
         taken.listen()
         port = taken.getsockname()[1]
         with pytest.raises(ConfigError, match=f"telemetry.live_port: cannot serve the live view on 127.0.0.1:{port}"):
-            LiveView(with_overrides(cfg, telemetry={"live_port": port}))
+            LiveView(with_overrides(cfg, telemetry={"live_port": port}), foxglove.Context())

@@ -81,9 +81,10 @@ def test_pfd_replay_refuses_a_course_other_than_the_recordings(cfg, short_course
     assert main(["replay", str(tmp_path), "--course", "short"]) == 0  # the same course, named again: fine
 
 
-def _rewritten(source, target, metadata=None, message=None):
-    """``source`` written again with its pfd metadata replaced by ``metadata(old)`` and each message's data
-    by ``message(topic, data)``: a well-formed recording that says something pfd never wrote."""
+def _rewritten(source, target, metadata=None, message=None, encoding=None):
+    """``source`` written again with its pfd metadata replaced by ``metadata(old)``, each message's data
+    by ``message(topic, data)`` and each channel's encoding by ``encoding(topic, old)``: a well-formed recording
+    that says something pfd never wrote."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
@@ -102,7 +103,8 @@ def _rewritten(source, target, metadata=None, message=None):
             if schema.id not in schemas:
                 schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
+                enc = encoding(channel.topic, channel.message_encoding) if encoding else channel.message_encoding
+                channels[channel.id] = w.register_channel(channel.topic, enc, schemas[schema.id])
             data = message(channel.topic, msg.data) if message else msg.data
             w.add_message(channels[channel.id], msg.log_time, data, msg.publish_time)
         w.finish()
@@ -117,13 +119,15 @@ def _rewritten(source, target, metadata=None, message=None):
         (lambda m: {**m, "config": "[follower]\nk0 = -3\n"}, None, "follower.k0"),
         (lambda m: {**m, "seed": "seven"}, None, "seed 'seven' is not a number"),
         (None, lambda topic, data: b"{not json" if topic == "/pfd/tick" else data, "a /pfd/tick message that is not JSON"),
-        (None, lambda topic, data: b"[1, 2]" if topic == "/pfd/scan" else data, "a /pfd/scan message that is not a JSON object"),
-        (None, lambda topic, data: data.replace(b'"range_max":', b'"range_max":NaN,"w":') if topic == "/pfd/scan" else data, "pfd writes no NaN or Infinity"),
+        (None, lambda topic, data: b"[1, 2]" if topic == "/pfd/scan/info" else data, "a /pfd/scan/info message that is not a JSON object"),
+        (None, lambda topic, data: data.replace(b'"range_max":', b'"range_max":NaN,"w":') if topic == "/pfd/scan/info" else data, "pfd writes no NaN or Infinity"),
         (None, lambda topic, data: data.replace(b'"odometry"', b'"odometer"') if topic == "/pfd/tick" else data, "a /pfd/tick message pfd did not write (KeyError"),
-        (None, lambda topic, data: data.replace(b'"ranges":[', b'"ranges":"x",[') if topic == "/pfd/scan" else data, "not JSON"),
-        (None, lambda topic, data: data.replace(b'"range_max":', b'"range_max":"far","x":') if topic == "/pfd/scan" else data, "a /pfd/scan message pfd did not write"),
+        (None, lambda topic, data: data.replace(b'"fault":', b'"fault":"x",[') if topic == "/pfd/scan/info" else data, "not JSON"),
+        (None, lambda topic, data: data.replace(b'"range_max":', b'"range_max":"far","x":') if topic == "/pfd/scan/info" else data, "a /pfd/scan/info message pfd did not write"),
         (None, lambda topic, data: data.replace(b'"pan_rate":', b'"pan_rate":"fast","y":') if topic == "/pfd/tick" else data, "a /pfd/tick message pfd did not write"),
         (None, lambda topic, data: data.replace(b'"x":', b'"x":"here","z":', 1) if topic == "/pfd/tick" else data, "a /pfd/tick message pfd did not write"),
+        (None, lambda topic, data: data[:-3] if topic == "/pfd/scan" else data, "a /pfd/scan message that is not a foxglove.LaserScan"),
+        (None, lambda topic, data: b"" if topic == "/pfd/scan/info" else data, "a /pfd/scan/info message that is not JSON"),
     ],
 )
 def test_a_well_formed_recording_that_pfd_did_not_write_is_one_line(cfg, short_course, tmp_path, capsys, metadata, message, says):
@@ -137,3 +141,15 @@ def test_a_well_formed_recording_that_pfd_did_not_write_is_one_line(cfg, short_c
     assert main(["replay", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and says in err and str(bad) in err and "Traceback" not in err, err
+
+
+def test_a_recording_with_json_scans_is_refused_in_one_line(cfg, short_course, tmp_path, capsys):
+    """pfd once wrote its scans and images as JSON: this reader reads Foxglove's protobuf schemas, and says so."""
+    (tmp_path / "run").mkdir()
+    _record(short_course, cfg, tmp_path / "run", 1.0)
+    (original,) = (tmp_path / "run").glob("*.mcap")
+    old = _rewritten(original, tmp_path / "old.mcap", encoding=lambda topic, enc: "json" if topic == "/pfd/scan" else enc)
+    capsys.readouterr()
+    assert main(["replay", str(old)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "its /pfd/scan messages are json, not protobuf (foxglove.LaserScan)" in err, err

@@ -19,16 +19,18 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
+from google.protobuf.message import Message as ProtobufMessage
+from google.protobuf.unknown_fields import UnknownFieldSet
+from mcap.decoder import DecoderFactory
 from mcap.reader import SeekingReader, make_reader
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
 from pfd.config import PfdConfig, load_config, render_toml, with_overrides
-from pfd.daemon.foxglove_schemas import SCHEMAS
+from pfd.daemon.telemetry_schemas import SCHEMAS
 from pfd.daemon.loop import ControlLoop
 from pfd.daemon.recording import RecordedTick, read_recording
 from pfd.daemon.telemetry import TelemetryWriter
-from pfd.daemon.telemetry_messages import CHANNELS, TOPIC_SCAN, TOPIC_TICK
+from pfd.daemon.telemetry_messages import CHANNELS, ENCODINGS, TOPIC_SCAN, TOPIC_SCAN_INFO, TOPIC_TICK
 from pfd.drivers.interfaces import BaseStatus, LaserScan, Odometry, PanState
 from pfd.errors import ConfigError, DataFormatError
 from pfd.evaluation.trials import build_bench, build_pipeline
@@ -173,27 +175,50 @@ def test_a_replay_with_the_recorded_detections_decides_the_same(sim_ticks: list[
         assert (out.v, out.omega, out.pan_rate, out.mode) == (tick.outputs["v"], tick.outputs["omega"], tick.outputs["pan_rate"], tick.outputs["mode"])
 
 
-def _schemas_and_messages(path: Path) -> tuple[dict[str, dict], list[tuple[str, str, dict]]]:
-    """The schemas of each topic, and every message as (topic, schema name, decoded JSON)."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    messages = []
+class _JsonDecoderFactory(DecoderFactory):
+    def decoder_for(self, message_encoding: str, schema: object) -> object:
+        return json.loads if message_encoding == "json" else None
+
+
+def _read(path: Path, topics: list[str] | None = None) -> list[tuple[str, int, object]]:
+    """(topic, log time, message) of every message, decoded by readers other than pfd's and foxglove-sdk's:
+    mcap's own reader, with mcap-protobuf-support building the protobuf classes from the descriptors the file
+    holds, and json for pfd's channels."""
     with open(path, "rb") as f:
-        for record in StreamReader(f).records:
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
-                channel = channels[record.channel_id]
-                messages.append((channel.topic, schemas[channel.schema_id].name, json.loads(record.data)))
-    by_topic = {c.topic: json.loads(schemas[c.schema_id].data) for c in channels.values()}
-    for c in channels.values():
-        assert c.message_encoding == "json" and schemas[c.schema_id].encoding == "jsonschema"
-    return by_topic, messages
+        reader = make_reader(f, decoder_factories=[ProtobufDecoderFactory(), _JsonDecoderFactory()])
+        return [(c.topic, m.log_time, decoded) for _, c, m, decoded in reader.iter_decoded_messages(topics=topics)]
 
 
-def test_every_message_validates_against_the_schema_published_with_it(sim_ticks: list[Tick], tmp_path: Path) -> None:
+FOXGLOVE_PROTOBUF_FILES = {
+    "foxglove.LaserScan": "foxglove/LaserScan.proto",
+    "foxglove.RawImage": "foxglove/RawImage.proto",
+    "foxglove.CameraCalibration": "foxglove/CameraCalibration.proto",
+    "foxglove.FrameTransforms": "foxglove/FrameTransforms.proto",
+    "foxglove.SceneUpdate": "foxglove/SceneUpdate.proto",
+    "foxglove.Log": "foxglove/Log.proto",
+}
+"""Where Foxglove publishes each schema pfd writes (foxglove-sdk's schemas/proto/foxglove/): a reader knows the
+channel by its schema name, and the descriptor must be Foxglove's own file of it."""
+
+
+def _no_unknown_fields(message: object) -> None:
+    """Every byte of the message was a field of its schema, down to the nested messages."""
+    assert len(UnknownFieldSet(message)) == 0  # type: ignore[arg-type]
+    for field, value in message.ListFields():  # type: ignore[attr-defined]
+        if field.message_type is None:
+            continue
+        for item in [value] if isinstance(value, ProtobufMessage) else value:
+            _no_unknown_fields(item)
+
+
+def test_every_message_is_valid_for_an_independent_reader(sim_ticks: list[Tick], tmp_path: Path) -> None:
+    """Foxglove's own TypeScript reader and schemas once found 841 of 3,154 messages of a short run invalid
+    (JSON scans with null ranges, scene entities without their primitive arrays): now Foxglove's channels are
+    protobuf in Foxglove's own schemas, and pfd's JSON satisfies the JSON Schema published with it."""
+    from mcap.records import Schema as McapSchema
+    from mcap.stream_reader import StreamReader
+    from google.protobuf.descriptor_pb2 import FileDescriptorSet
+
     cfg = _cfg(tmp_path)
     writer = TelemetryWriter(cfg, wall_clock=lambda: WALL_START)
     with writer:
@@ -201,57 +226,84 @@ def test_every_message_validates_against_the_schema_published_with_it(sim_ticks:
         for k, (inp, out) in enumerate(sim_ticks[45:105]):
             writer.write_tick(inp, out)
             writer.write_truth(inp.t, Pose2D(0.1 * k, 0.0, 0.0), None if k % 2 else (1.0, 2.0))
-    published, messages = _schemas_and_messages(writer.files[0])
-    assert {topic: SCHEMAS[schema["title"]]["title"] for topic, schema in published.items()} == CHANNELS
+    path = writer.files[0]
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    schemas = {s.id: s for s in summary.schemas.values()}
+    published = {c.topic: (c.message_encoding, schemas[c.schema_id]) for c in summary.channels.values()}
+    assert {topic: schema.name for topic, (_, schema) in published.items()} == CHANNELS
     validators = {}
-    for topic, schema in published.items():
-        jsonschema.Draft202012Validator.check_schema(schema)
-        assert schema == SCHEMAS[CHANNELS[topic]]
-        validators[topic] = jsonschema.Draft202012Validator(schema)
-    seen = set()
-    for topic, name, msg in messages:
-        assert name == CHANNELS[topic]
-        validators[topic].validate(msg)
-        seen.add(topic)
-    assert seen == set(CHANNELS)
+    for topic, (encoding, schema) in published.items():
+        assert encoding == ENCODINGS[topic]
+        if encoding == "protobuf":
+            assert schema.encoding == "protobuf"
+            files = {fd.name for fd in FileDescriptorSet.FromString(schema.data).file}
+            assert FOXGLOVE_PROTOBUF_FILES[schema.name] in files
+        else:
+            assert schema.encoding == "jsonschema" and schema.name.startswith("pfd.")
+            document = json.loads(schema.data)
+            jsonschema.Draft202012Validator.check_schema(document)
+            assert document == SCHEMAS[schema.name]
+            validators[topic] = jsonschema.Draft202012Validator(document)
+    raw = {}
+    with open(path, "rb") as f:
+        for record in StreamReader(f).records:
+            if isinstance(record, McapSchema):
+                continue
+            if type(record).__name__ == "Message":
+                raw.setdefault(record.channel_id, []).append(record.data)
+    by_topic = {c.topic: raw.get(c.id, []) for c in summary.channels.values()}
+    seen: dict[str, int] = {}
+    for topic, _, message in _read(path):
+        k = seen.get(topic, 0)
+        seen[topic] = k + 1
+        if topic in validators:
+            validators[topic].validate(message)
+        else:
+            _no_unknown_fields(message)
+            assert message.SerializeToString(deterministic=True) == by_topic[topic][k]  # type: ignore[attr-defined]
+    assert set(seen) == set(CHANNELS)
+    assert seen == {topic: len(messages) for topic, messages in by_topic.items()}
 
 
 def test_log_times_are_the_first_ticks_wall_clock_plus_loop_time(sim_ticks: list[Tick], tmp_path: Path) -> None:
     writer = _record(_cfg(tmp_path), sim_ticks[:40])
     t0 = sim_ticks[0][0].t
-    with open(writer.files[0], "rb") as f:
-        reader = make_reader(f)
-        ticks = [(msg.log_time, json.loads(msg.data)) for _, _, msg in reader.iter_messages(topics=[TOPIC_TICK])]
+    ticks = _read(writer.files[0], [TOPIC_TICK])
     assert len(ticks) == 40
-    for log_time, tick in ticks:
-        assert log_time == round(WALL_START * 1e9) + round((tick["t"] - t0) * 1e9)
-    first = _scans(writer.files[0])[0][1]
-    assert first["timestamp"]["sec"] * 10**9 + first["timestamp"]["nsec"] == round(WALL_START * 1e9) + round((first["t"] - t0) * 1e9)
-
-
-def _scans(path: Path) -> list[tuple[int, dict]]:
-    with open(path, "rb") as f:
-        return [(msg.log_time, json.loads(msg.data)) for _, _, msg in make_reader(f).iter_messages(topics=[TOPIC_SCAN])]
+    for _, log_time, tick in ticks:
+        assert log_time == round(WALL_START * 1e9) + round((tick["t"] - t0) * 1e9)  # type: ignore[index]
+    (_, _, info), (_, _, first) = _read(writer.files[0], [TOPIC_SCAN_INFO, TOPIC_SCAN])[:2]
+    assert first.timestamp.seconds * 10**9 + first.timestamp.nanos == round(WALL_START * 1e9) + round((info["t"] - t0) * 1e9)  # type: ignore[attr-defined, index]
 
 
 def test_depth_images_are_subsampled_and_calibrated_for_foxglove(sim_ticks: list[Tick], tmp_path: Path) -> None:
     writer = _record(_cfg(tmp_path, depth_stride=4), sim_ticks[:40])
-    with open(writer.files[0], "rb") as f:
-        messages = [(c.topic, json.loads(m.data)) for _, c, m in make_reader(f).iter_messages(topics=["/pfd/depth", "/pfd/depth/calibration"])]
+    messages = _read(writer.files[0], ["/pfd/depth", "/pfd/depth/calibration", "/pfd/detections"])
     frames = {inp.frame.sequence: inp.frame for inp, _ in sim_ticks[:40] if inp.frame is not None}
-    images = [m for topic, m in messages if topic == "/pfd/depth"]
+    images = [m for topic, _, m in messages if topic == "/pfd/depth"]
     # The intrinsics never change; they are repeated with each key tick (telemetry_messages.KEY_TICK_S), so a
     # reader that starts after a damaged chunk, or a viewer that seeks, has them: 40 frames at 30 Hz, two.
-    calibrations = [m for topic, m in messages if topic == "/pfd/depth/calibration"]
-    assert len(calibrations) == 2 and all({**c, "timestamp": None} == {**calibrations[0], "timestamp": None} for c in calibrations)
+    calibrations = [m for topic, _, m in messages if topic == "/pfd/depth/calibration"]
+    for c in calibrations:
+        c.ClearField("timestamp")  # type: ignore[attr-defined]
+    assert len(calibrations) == 2 and calibrations[0] == calibrations[1]
     calibration = calibrations[0]
     assert len(images) == 3  # 40 frames at 30 Hz, images at 2 Hz
-    frame = frames[images[0]["sequence"]]
+    image = images[0]
+    position = next(i for i, (topic, _, _) in enumerate(messages) if topic == "/pfd/depth")
+    topic, _, frame_info = messages[position - 1]  # the frame's detections go just before its image
+    assert topic == "/pfd/detections" and frame_info["image_stride"] == 4  # type: ignore[index]
+    stamp = frame_info["timestamp"]  # type: ignore[index]
+    assert stamp["sec"] * 10**9 + stamp["nsec"] == image.timestamp.seconds * 10**9 + image.timestamp.nanos  # type: ignore[attr-defined]
+    frame = frames[frame_info["sequence"]]  # type: ignore[index]
     k = frame.intrinsics.scaled(4)
-    assert (images[0]["encoding"], images[0]["width"], images[0]["height"]) == ("32FC1", k.width, k.height)
-    assert images[0]["step"] == 4 * k.width and images[0]["frame_id"] == calibration["frame_id"] == "kinect_optical"
-    assert (calibration["width"], calibration["height"]) == (k.width, k.height)
-    assert calibration["K"] == [k.fx, 0.0, k.cx - k.pixel_offset, 0.0, k.fy, k.cy - k.pixel_offset, 0.0, 0.0, 1.0]
+    assert (image.encoding, image.width, image.height) == ("32FC1", k.width, k.height)  # type: ignore[attr-defined]
+    assert image.step == 4 * k.width and image.frame_id == calibration.frame_id == "kinect_optical"  # type: ignore[attr-defined]
+    assert np.array_equal(np.frombuffer(image.data, dtype="<f4").reshape(k.height, k.width), frame.depth_m[::4, ::4], equal_nan=True)  # type: ignore[attr-defined]
+    assert (calibration.width, calibration.height) == (k.width, k.height)  # type: ignore[attr-defined]
+    assert list(calibration.K) == [k.fx, 0.0, k.cx - k.pixel_offset, 0.0, k.fy, k.cy - k.pixel_offset, 0.0, 0.0, 1.0]  # type: ignore[attr-defined]
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
@@ -419,23 +471,30 @@ def _still(t: float, scan: LaserScan) -> Tick:
     return inp, out
 
 
-def test_uniform_beams_are_not_listed_and_beams_without_return_come_back_infinite(tmp_path: Path) -> None:
+def test_uniform_beams_are_not_listed_and_beams_without_return_are_infinite(tmp_path: Path) -> None:
+    """A beam with no return is +inf in the foxglove.LaserScan: Foxglove's schema has ranges as float64[]
+    ("Distance of detections from origin", https://docs.foxglove.dev/docs/visualization/message-schemas/laser-scan),
+    a number, which protobuf's double holds at infinity and JSON could not (pfd once wrote null there); +inf
+    is the convention of the ROS LaserScan that Foxglove's reads beside it for "nothing within range" (REP 117)."""
     angles = np.linspace(-2.0, 2.0, 401)
     ranges = np.full(401, 3.25)
     ranges[::3] = np.inf
+    ranges[1] = np.nan  # a reading that is not a number is a beam without return too
     ticks = [_still(0.1 * k, LaserScan(0.1 * k, angles, ranges, 29.5, sequence=k)) for k in range(5)]
     writer = _record(_cfg(tmp_path), ticks)
-    scans = _scans(writer.files[0])
-    assert all(scan["angles_uniform"] and "angles" not in scan for _, scan in scans)
-    assert scans[0][1]["ranges"][:3] == [None, 3.25, 3.25]
+    infos = [m for _, _, m in _read(writer.files[0], [TOPIC_SCAN_INFO])]
+    assert len(infos) == 5 and all(info["angles_uniform"] and "angles" not in info for info in infos)  # type: ignore[index, operator]
+    scans = [m for _, _, m in _read(writer.files[0], [TOPIC_SCAN])]
+    assert list(scans[0].ranges)[:4] == [math.inf, math.inf, 3.25, math.inf]  # type: ignore[attr-defined]
+    assert (scans[0].start_angle, scans[0].end_angle) == (-2.0, 2.0)  # type: ignore[attr-defined]
+    ranges[1] = np.inf  # what comes back
     for got, (inp, _) in zip(read_recording(writer.files[0]).ticks(), ticks, strict=True):
         _same_inputs(got.inputs, inp, 1)
         assert math.isnan(got.inputs.base.battery_v)  # type: ignore[union-attr]
 
 
-def _scene_updates(path: Path) -> list[dict]:
-    with open(path, "rb") as f:
-        return [json.loads(msg.data) for _, _, msg in make_reader(f).iter_messages(topics=["/pfd/scene"])]
+def _scene_updates(path: Path) -> list:
+    return [m for _, _, m in _read(path, ["/pfd/scene"])]
 
 
 def test_the_scene_changes_only_when_the_person_or_the_path_does(tmp_path: Path) -> None:
@@ -457,8 +516,8 @@ def test_the_scene_changes_only_when_the_person_or_the_path_does(tmp_path: Path)
         tick(5, None, path=[[3.0, 3.0], [3.1, 3.0]], replanned=True),
     ]
     updates = _scene_updates(_record(_cfg(tmp_path), ticks).files[0])
-    summary = [([(e["id"], len(e["cylinders"]), [(p["x"], p["y"]) for line in e["lines"] for p in line["points"]]) for e in u["entities"]],
-                [d["id"] for d in u["deletions"]]) for u in updates]
+    summary = [([(e.id, len(e.cylinders), [(p.x, p.y) for line in e.lines for p in line.points]) for e in u.entities],
+                [d.id for d in u.deletions]) for u in updates]
     assert summary == [
         ([("person", 1, []), ("path-0", 0, [(0.0, 0.0), (0.5, 0.0)])], []),
         ([("path-1", 0, [(0.5, 0.0), (0.52, 0.0)])], []),  # the new stretch, joined to the last one
@@ -466,7 +525,7 @@ def test_the_scene_changes_only_when_the_person_or_the_path_does(tmp_path: Path)
         ([], ["person"]),
         ([("path-2", 0, [(3.0, 3.0), (3.1, 3.0)])], ["path-0", "path-1"]),  # a new plan replaces the path
     ]
-    assert updates[2]["entities"][0]["cylinders"][0]["color"] != updates[0]["entities"][0]["cylinders"][0]["color"]
+    assert updates[2].entities[0].cylinders[0].color != updates[0].entities[0].cylinders[0].color
 
 
 def test_events_and_ground_truth_read_back(tmp_path: Path) -> None:

@@ -1,9 +1,12 @@
 """Reading pfd's MCAP recordings back: every tick's inputs as the pipeline saw them, events, ground truth.
 
 A replay feeds :attr:`RecordedTick.inputs` to a fresh pipeline, with the recorded detections in place of
-the detector. Inputs are rebuilt exactly: the same floats, arrays, sequence numbers and times. A depth
-frame carries the recorded image when one was written for it (subsampled by the recording's stride, with
-intrinsics and decimation to match), else a zero-size image with the frame's own intrinsics.
+the detector. Inputs are rebuilt exactly: the same floats, arrays, sequence numbers and times. A scan is its
+``foxglove.LaserScan`` (protobuf: the ranges as float64) with the ``pfd.ScanInfo`` written just before it; a
+depth frame carries the recorded image when one was written for it (a ``foxglove.RawImage`` subsampled by the
+recording's stride, with intrinsics and decimation to match), else a zero-size image with the frame's own
+intrinsics. Protobuf messages are decoded with foxglove-sdk's own descriptors of Foxglove's schemas, once
+the channel says it holds that schema in that encoding.
 
 A file whose writer was killed has no footer: it is read up to its last complete chunk and the recording
 says it was :attr:`Recording.truncated`. Files are read in order, record by record, so a recording of any
@@ -12,7 +15,6 @@ length is never held in memory.
 
 from __future__ import annotations
 
-import base64
 import json
 import math
 import os
@@ -25,6 +27,8 @@ from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 import zstandard
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata
@@ -32,13 +36,17 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import MCAP0_MAGIC
 
 from pfd.config import PfdConfig, config_from_dict, parse_toml_text
-from pfd.daemon.foxglove_schemas import LOG_LEVELS
 from pfd.daemon.telemetry import FILE_PATTERN, METADATA_NAME
 from pfd.daemon.telemetry_messages import (
+    CHANNELS,
+    ENCODINGS,
+    LOG_LEVELS,
+    PROTOBUF_SCHEMAS,
     TOPIC_DEPTH,
     TOPIC_DETECTIONS,
-    TOPIC_EVENTS,
+    TOPIC_EVENT_DETAIL,
     TOPIC_SCAN,
+    TOPIC_SCAN_INFO,
     TOPIC_TICK,
     TOPIC_TRUTH,
 )
@@ -57,7 +65,18 @@ from pfd.pipeline import TickInputs
 _DAMAGED = (McapError, struct.error, ValueError, RuntimeError, zstandard.ZstdError)
 """What reading a cut or damaged record raises (RuntimeError: lz4; ValueError: a CRC mismatch)."""
 
-_LEVEL_NAMES = {value: name for name, value in LOG_LEVELS.items()}
+
+
+def _protobuf_class(schema: Any) -> Any:
+    """The protobuf message class of a foxglove-sdk schema (its FileDescriptorSet)."""
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(file)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
+_DECODERS = {topic: _protobuf_class(PROTOBUF_SCHEMAS[topic].get_schema()) for topic in (TOPIC_SCAN, TOPIC_DEPTH)}
+"""The protobuf topics a reader decodes: the scan's ranges and the depth images."""
 
 
 @dataclass(frozen=True)
@@ -161,7 +180,7 @@ def _messages(path: Path, topics: set[str], outcome: _Outcome) -> Iterator[tuple
     with open(path, "rb") as f:
         summary = _summary(f)
         if summary is not None and summary.chunk_indexes:
-            yield from _indexed_messages(f, summary, topics, outcome)
+            yield from _indexed_messages(path, f, summary, topics, outcome)
             return
         f.seek(0)
         channels: dict[int, str] = {}
@@ -172,7 +191,7 @@ def _messages(path: Path, topics: set[str], outcome: _Outcome) -> Iterator[tuple
                     if topic in topics:
                         yield topic, record.data
                 elif isinstance(record, Channel):
-                    channels[record.id] = record.topic
+                    channels[record.id] = _checked(path, record).topic
                 elif isinstance(record, Footer):
                     return
         except _DAMAGED:
@@ -196,8 +215,8 @@ def _summary(f: BinaryIO) -> Any:
         return None
 
 
-def _indexed_messages(f: BinaryIO, summary: Any, topics: set[str], outcome: _Outcome) -> Iterator[tuple[str, bytes]]:
-    channels = {c.id: c.topic for c in summary.channels.values()}
+def _indexed_messages(path: Path, f: BinaryIO, summary: Any, topics: set[str], outcome: _Outcome) -> Iterator[tuple[str, bytes]]:
+    channels = {c.id: _checked(path, c).topic for c in summary.channels.values()}
     for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
         try:
             f.seek(index.chunk_start_offset)
@@ -214,10 +233,24 @@ def _indexed_messages(f: BinaryIO, summary: Any, topics: set[str], outcome: _Out
                 yield channels[record.channel_id], record.data
 
 
-def _scan_ranges(values: list[float | None]) -> FloatArray:
-    ranges = np.array(values, dtype=float)  # null (no return) becomes NaN ...
-    ranges[np.isnan(ranges)] = math.inf  # ... and is inf in a LaserScan
-    return ranges
+def _checked(path: Path, channel: Channel) -> Channel:
+    """A channel of one of pfd's topics in the encoding pfd writes it in (recordings by a pfd from before
+    Foxglove's protobuf schemas had JSON scans and images: this reader does not read them)."""
+    want = ENCODINGS.get(channel.topic)
+    if want is not None and channel.message_encoding != want:
+        raise DataFormatError(
+            f"{path}: its {channel.topic} messages are {channel.message_encoding or 'unencoded'}, not {want} "
+            f"({CHANNELS[channel.topic]}): not a recording this version of pfd reads"
+        )
+    return channel
+
+
+def _stamp_ns(stamp: dict[str, int]) -> int:
+    return int(stamp["sec"]) * 1_000_000_000 + int(stamp["nsec"])
+
+
+def _protobuf_ns(stamp: Any) -> int:
+    return int(stamp.seconds) * 1_000_000_000 + int(stamp.nanos)
 
 
 def _with_bodies(people: FloatArray, bodies: list[list[float | None]] | None) -> FloatArray:
@@ -233,6 +266,15 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+class _ScanInfo(NamedTuple):
+    stamp: int  # ns, as in the foxglove.LaserScan it goes with
+    t: float
+    sequence: int
+    range_max: float
+    fault: str
+    angles_uniform: bool
+
+
 class _Rebuilder:
     """Rebuilds one file's readings in the order they were written; ticks refer to the latest ones."""
 
@@ -241,47 +283,68 @@ class _Rebuilder:
         self.resuming = resuming
         """After a damaged chunk: readings not yet complete are waited for, ticks until then passed over."""
         self._angles: FloatArray | None = None
+        self._scan_info: _ScanInfo | None = None
         self._scan: LaserScan | None = None
         self._frame: DepthFrame | None = None
+        self._frame_stamp = -1
+        self._image_stride: int | None = None  # of the image due after the frame's detections
         self._people: list[list[float]] | None = None
         self._bodies: list[list[float | None]] | None = None
 
-    def scan(self, m: dict[str, Any]) -> None:
-        ranges = _readonly(_scan_ranges(m["ranges"]))
-        if m["angles_uniform"]:
-            angles = _readonly(np.linspace(m["start_angle"], m["end_angle"], len(ranges)))
+    def scan_info(self, m: dict[str, Any]) -> None:
+        """What the next foxglove.LaserScan needs to be pfd's scan again."""
+        if "angles" in m:
+            self._angles = _readonly(np.array(m["angles"], dtype=float))
+        info = _ScanInfo(_stamp_ns(m["timestamp"]), float(m["t"]), int(m["sequence"]), float(m["range_max"]), str(m["fault"]), bool(m["angles_uniform"]))
+        self._scan_info = info
+
+    def scan(self, m: Any) -> None:
+        info, self._scan_info = self._scan_info, None
+        ranges = _readonly(np.array(m.ranges, dtype=float))
+        if info is None or info.stamp != _protobuf_ns(m.timestamp):
+            if self.resuming:
+                self._scan = None  # its pfd.ScanInfo was in the chunk passed over
+                return
+            raise DataFormatError(f"{self.path}: a {TOPIC_SCAN} message without the {TOPIC_SCAN_INFO} that goes with it")
+        if info.angles_uniform:
+            angles = _readonly(np.linspace(m.start_angle, m.end_angle, len(ranges)))
         else:
-            if "angles" in m:
-                self._angles = _readonly(np.array(m["angles"], dtype=float))
             if self._angles is None or len(self._angles) != len(ranges):
                 if self.resuming:
                     self._scan = None  # its angles were in the chunk passed over: wait for a scan that repeats them
                     return
-                raise DataFormatError(f"{self.path}: scan {m['sequence']} has no beam angles to go with its ranges")
+                raise DataFormatError(f"{self.path}: scan {info.sequence} has no beam angles to go with its ranges")
             angles = self._angles
-        self._scan = LaserScan(float(m["t"]), angles, ranges, float(m["range_max"]), int(m["sequence"]), str(m["fault"]))
+        self._scan = LaserScan(info.t, angles, ranges, info.range_max, info.sequence, info.fault)
 
     def detections(self, m: dict[str, Any]) -> None:
         empty = _readonly(np.zeros((0, 0), dtype=np.float32))
         intrinsics = CameraIntrinsics(**{k: float(v) if k not in ("width", "height") else int(v) for k, v in m["intrinsics"].items()})
         self._frame = DepthFrame(float(m["t"]), empty, intrinsics, int(m["sequence"]), str(m["source"]), int(m["decimation"]))
+        self._frame_stamp = _stamp_ns(m["timestamp"])
+        stride = m["image_stride"]
+        self._image_stride = None if stride is None else int(stride)
         self._people = m["people"]
-        self._bodies = m.get("bodies")
+        self._bodies = m["bodies"]
 
-    def depth(self, m: dict[str, Any]) -> None:
-        frame = self._frame
-        if frame is None or (frame.sequence, frame.t) != (m["sequence"], m["t"]):
+    def depth(self, m: Any) -> None:
+        frame, stride = self._frame, self._image_stride
+        if frame is None or stride is None or _protobuf_ns(m.timestamp) != self._frame_stamp:
             return  # the image of a frame whose identity was not kept
-        stride = m["stride"]
-        raw = np.frombuffer(base64.b64decode(m["data"]), dtype="<f4").reshape(m["height"], m["width"])
+        if m.encoding != "32FC1" or m.step != 4 * m.width:
+            raise ValueError(f"a {m.encoding} image of step {m.step} for width {m.width}; pfd writes 32FC1")
+        raw = np.frombuffer(m.data, dtype="<f4").reshape(m.height, m.width)
         image = _readonly(raw.astype(np.float32))
         self._frame = DepthFrame(frame.t, image, frame.intrinsics.scaled(stride), frame.sequence, frame.source, frame.decimation * stride)
+        self._image_stride = None
 
-    def take(self, topic: str, m: dict[str, Any]) -> RecordedTick | None:
+    def take(self, topic: str, m: Any) -> RecordedTick | None:
         """Feed one message; the tick it is, once rebuilt (None for the readings ticks refer to)."""
         if topic == TOPIC_TICK:
             return self.tick(m)
-        if topic == TOPIC_SCAN:
+        if topic == TOPIC_SCAN_INFO:
+            self.scan_info(m)
+        elif topic == TOPIC_SCAN:
             self.scan(m)
         elif topic == TOPIC_DETECTIONS:
             self.detections(m)
@@ -326,6 +389,12 @@ class _Rebuilder:
         return reading
 
 
+def _event(m: dict[str, Any]) -> RecordedEvent:
+    if m["level"] not in LOG_LEVELS:
+        raise ValueError(f"level {m['level']!r}")
+    return RecordedEvent(float(m["t"]), m["level"], str(m["message"]), dict(m["fields"]))
+
+
 class Recording:
     """A recorded run: one file, or the files it was rotated into, in order."""
 
@@ -350,11 +419,19 @@ class Recording:
         source = f"{self.files[0]} (recorded configuration)"
         return config_from_dict(parse_toml_text(self.config_toml, source), source)
 
-    def _decoded(self, topics: set[str], outcome: _Outcome | None = None) -> Iterator[tuple[Path, str, dict[str, Any]]]:
+    def _decoded(self, topics: set[str], outcome: _Outcome | None = None) -> Iterator[tuple[Path, str, Any]]:
+        """(file, topic, message): a dict of a JSON message, a protobuf message of a Foxglove one."""
         for path in self.files:
             for topic, data in _messages(path, topics, outcome if outcome is not None else _Outcome()):
                 if topic == GAP:
                     yield path, GAP, {}
+                    continue
+                decoder = _DECODERS.get(topic)
+                if decoder is not None:
+                    try:
+                        yield path, topic, decoder.FromString(data)
+                    except DecodeError:
+                        raise DataFormatError(f"{path}: a {topic} message that is not a {CHANNELS[topic]}") from None
                     continue
                 try:
                     message = json.loads(data, parse_constant=_no_constant)
@@ -367,7 +444,7 @@ class Recording:
     def ticks(self) -> Iterator[RecordedTick]:
         """Every readable tick, in order."""
         rebuilder: _Rebuilder | None = None
-        for path, topic, m in self._decoded({TOPIC_SCAN, TOPIC_DETECTIONS, TOPIC_DEPTH, TOPIC_TICK}):
+        for path, topic, m in self._decoded({TOPIC_SCAN_INFO, TOPIC_SCAN, TOPIC_DETECTIONS, TOPIC_DEPTH, TOPIC_TICK}):
             if rebuilder is None or rebuilder.path != path:
                 rebuilder = _Rebuilder(path)  # every file starts with the readings its first tick refers to
             if topic == GAP:
@@ -387,12 +464,12 @@ class Recording:
     def events(self) -> list[RecordedEvent]:
         """The daemon's events: state changes, faults, recoveries."""
         return [
-            self._parsed(path, TOPIC_EVENTS, m, lambda m: RecordedEvent(m["t"], _LEVEL_NAMES[m["level"]], m["message"], m["fields"]))
-            for path, topic, m in self._decoded({TOPIC_EVENTS}) if topic != GAP
+            self._parsed(path, TOPIC_EVENT_DETAIL, m, _event)
+            for path, topic, m in self._decoded({TOPIC_EVENT_DETAIL}) if topic != GAP
         ]  # fmt: skip
 
     @staticmethod
-    def _parsed(path: Path, topic: str, m: dict[str, Any], make: Callable[[dict[str, Any]], Any]) -> Any:
+    def _parsed(path: Path, topic: str, m: Any, make: Callable[[Any], Any]) -> Any:
         try:
             return make(m)
         except (KeyError, TypeError, ValueError, IndexError) as exc:  # well-formed, but not what pfd writes

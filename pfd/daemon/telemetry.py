@@ -1,8 +1,8 @@
 """MCAP telemetry: every control tick's readings and decisions, for Foxglove and for `pfd replay`.
 
 The loop calls :meth:`TelemetryWriter.write_tick` once per tick. That call only hands the tick's
-(immutable) readings and outputs to a writer thread through a bounded queue: turning a 541-beam scan and a
-depth image into JSON, compressing chunks and writing the disk take milliseconds, which the loop cannot
+(immutable) readings and outputs to a writer thread through a bounded queue: building a 541-beam scan and a
+depth image into messages, compressing chunks and writing the disk take milliseconds, which the loop cannot
 spend. When the queue is full the tick is dropped and counted, never waited for; the next tick written
 then repeats the scan and frame it refers to, so the file stays consistent.
 
@@ -12,9 +12,11 @@ writer thread ends the chunk and flushes it to the disk every ``flush_interval_s
 leaves a file readable up to that point, and starts a new file past ``rotate_mb``; every file starts with
 the readings its first tick refers to, so each one replays on its own.
 
-Messages are JSON with Foxglove's schemas (:mod:`pfd.daemon.foxglove_schemas`), made by
-:mod:`pfd.daemon.telemetry_messages`. Log times are the wall-clock time of the first tick plus the loop
-time elapsed since, so Foxglove shows real dates; the loop time ``t`` is in every message as well.
+Messages are made by :mod:`pfd.daemon.telemetry_messages` (Foxglove's protobuf schemas through foxglove-sdk,
+and pfd's own JSON ones) and logged to foxglove-sdk channels in a context of the recording's own; its sinks
+are the current file (foxglove-sdk's MCAP writer) and the live view, so both get the same messages, encoded
+once. Log times are the wall-clock time of the first tick plus the loop time elapsed since, so Foxglove shows
+real dates; the loop time ``t`` is in pfd's messages as well.
 """
 
 from __future__ import annotations
@@ -33,22 +35,19 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, BinaryIO, Protocol
 
-from mcap.writer import CompressionType, Writer
+import foxglove
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from pfd import __version__
 from pfd.config import PfdConfig, TelemetryConfig, render_toml
-from pfd.daemon.foxglove_schemas import (
-    LOG_LEVELS,
-    schema_bytes,
-)
 from pfd.daemon.telemetry_messages import (
-    CHANNELS,
-    TOPIC_EVENTS,
+    LOG_LEVELS,
     TOPIC_TRUTH,
     Encoder,
     Epoch,
     Message,
-    log_message,
+    event_messages,
+    open_channels,
     truth_message,
 )
 from pfd.errors import ConfigError
@@ -66,15 +65,13 @@ FILE_PATTERN = "pfd-*.mcap"
 QUEUE_SECONDS = 2.0
 """The writer thread may fall this far behind the loop before ticks are dropped."""
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_COMPRESSION = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}
 _MAX_CHUNK = 1 << 20
 _MIN_CHUNK = 4096
 _CLOSE_TIMEOUT_S = 10.0
 
 class LiveSink(Protocol):
-    """Where the writer thread also sends every message (the live view)."""
-
-    def publish(self, messages: list[Message]) -> None: ...
+    """The live view: a sink of the recording's context, stopped when the recording ends."""
 
     def close(self) -> None: ...
 
@@ -100,9 +97,6 @@ class _NoFiles:
     closed_bytes = size = 0
     rotate_bytes = math.inf
 
-    def write(self, topic: str, log_ns: int, data: bytes) -> None:
-        pass
-
     def flush(self) -> None:
         pass
 
@@ -127,11 +121,22 @@ def _make_private_folder(directory: Path) -> None:
         os.chmod(d, FOLDER_MODE)  # mkdir's mode goes through the umask
 
 
-class _Files:
-    """The files of one recording: named, opened, flushed, rotated and closed on the writer thread."""
+def _sdk_io(step: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """A foxglove-sdk MCAP call; the SDK reports a failed write of the file as a RuntimeError: an OSError here,
+    which stops the recording (and never the loop)."""
+    try:
+        return step(*args, **kwargs)
+    except RuntimeError as exc:
+        raise OSError(str(exc).removeprefix("FoxgloveError: ")) from exc
 
-    def __init__(self, directory: Path, tel: TelemetryConfig, metadata: dict[str, str], start: float) -> None:
+
+class _Files:
+    """The files of one recording: named, opened, flushed, rotated and closed on the writer thread; each is a
+    foxglove-sdk MCAP writer on the recording's context while it is the current one."""
+
+    def __init__(self, directory: Path, tel: TelemetryConfig, metadata: dict[str, str], start: float, context: Any) -> None:
         self.directory = directory
+        self._context = context
         self._stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(start))
         self._metadata = metadata
         self._compression = _COMPRESSION[tel.compression]
@@ -141,8 +146,7 @@ class _Files:
         self.closed_bytes = 0
         self._name_index = 0
         self._file: BinaryIO | None = None
-        self._writer: Writer | None = None
-        self._channels: dict[str, int] = {}
+        self._writer: Any = None
 
     def open_next(self) -> None:
         """Start the next file; its header and metadata reach the disk at once."""
@@ -156,11 +160,15 @@ class _Files:
                 continue
             os.fchmod(f.fileno(), RECORDING_MODE)
             break
-        writer = Writer(f, chunk_size=self._chunk_size, compression=self._compression)
-        writer.start(library=f"pfd {__version__}")
-        writer.add_metadata(METADATA_NAME, {**self._metadata, "part": str(len(self.paths))})
-        f.flush()
-        self._file, self._writer, self._channels = f, writer, {}
+        try:
+            options = MCAPWriteOptions(compression=self._compression, chunk_size=self._chunk_size, profile="", compression_threads=0)
+            writer = _sdk_io(foxglove.open_mcap, f, context=self._context, writer_options=options)
+            _sdk_io(writer.write_metadata, METADATA_NAME, {**self._metadata, "part": str(len(self.paths))})
+            f.flush()
+        except BaseException:
+            f.close()
+            raise
+        self._file, self._writer = f, writer
         self.paths.append(path)
 
     @property
@@ -168,19 +176,11 @@ class _Files:
         """Bytes of the current file written so far (the chunk being built is not counted)."""
         return self._file.tell() if self._file is not None else 0
 
-    def write(self, topic: str, log_ns: int, data: bytes) -> None:
-        assert self._writer is not None
-        channel = self._channels.get(topic)
-        if channel is None:
-            name = CHANNELS[topic]
-            schema = self._writer.register_schema(name, "jsonschema", schema_bytes(name))
-            channel = self._channels[topic] = self._writer.register_channel(topic, "json", schema)
-        self._writer.add_message(channel, log_ns, data, log_ns)
-
     def flush(self) -> None:
         """End the chunk and push it through the OS to the disk."""
         if self._writer is not None and self._file is not None:
-            self._writer.flush()
+            _sdk_io(self._writer.flush)
+            self._file.flush()
             os.fsync(self._file.fileno())
 
     def close_current(self) -> None:
@@ -190,7 +190,7 @@ class _Files:
         f, writer = self._file, self._writer
         self._file = self._writer = None
         try:
-            writer.finish()
+            _sdk_io(writer.close)
             f.flush()
             os.fsync(f.fileno())
             self.closed_bytes += f.tell()
@@ -235,9 +235,10 @@ class TelemetryWriter:
         wall_clock: Callable[[], float] = time.time,
         clock: Callable[[], float] = time.monotonic,
         files: bool = True,
-        live: LiveSink | None = None,
+        live: bool = False,
     ) -> None:
-        """``files`` False writes nothing to the disk (for ``live`` alone); ``live`` also gets every message."""
+        """``files`` False writes nothing to the disk (for ``live`` alone); ``live`` serves every message to
+        Foxglove as well (:class:`pfd.daemon.live_view.LiveView`)."""
         tel = cfg.telemetry
         self._clock = clock
         self._flush_interval = tel.flush_interval_s
@@ -253,13 +254,21 @@ class TelemetryWriter:
         if clash:
             raise ValueError(f"metadata keys {clash} are pfd's own")
         directory = Path(directory if directory is not None else tel.directory)
-        self._files: _Files | _NoFiles = _Files(directory, tel, {**metadata, **meta}, start) if files else _NoFiles()
-        self._live = live
+        self._context = foxglove.Context()  # the recording's own: its sinks get these channels and no others
+        self._live: LiveSink | None = None
+        if live:
+            from pfd.daemon.live_view import LiveView
+
+            self._live = LiveView(cfg, self._context)
+        self._channels = open_channels(self._context)
+        self._files: _Files | _NoFiles = _Files(directory, tel, {**metadata, **meta}, start, self._context) if files else _NoFiles()
         try:
             if isinstance(self._files, _Files):
                 _make_private_folder(directory)
                 self._files.open_next()
         except OSError as exc:
+            if self._live is not None:
+                self._live.close()
             raise ConfigError(str(directory), "telemetry.directory", f"cannot write recordings there ({exc.strerror or exc})") from None
         self._encoder = Encoder(cfg, self._epoch.ns)
         # A C-level queue: putting never waits on a lock the writer thread could be holding.
@@ -310,7 +319,7 @@ class TelemetryWriter:
             return
         self._epoch.start(t)
         ns = self._epoch.ns(t)
-        self._queue.put(_Encoded([(TOPIC_EVENTS, ns, log_message(ns, t, level, message, fields))]))
+        self._queue.put(_Encoded(event_messages(ns, t, level, message, fields)))
 
     def write_truth(self, t: float, robot: Pose2D, person_xy: Any) -> None:
         """Record the ground truth of a simulated run at loop time ``t`` (``person_xy`` None: no person)."""
@@ -352,7 +361,7 @@ class TelemetryWriter:
 
     @property
     def live(self) -> LiveSink | None:
-        """The live view it feeds, if any (None once it failed and was switched off)."""
+        """The live view it feeds, if any."""
         return self._live
 
     @property
@@ -430,7 +439,7 @@ class TelemetryWriter:
                 self._encoder.resend = True
                 ns = self._epoch.ns(job.inp.t)
                 text = "telemetry dropped ticks: the disk could not keep up"
-                self._write([(TOPIC_EVENTS, ns, log_message(ns, job.inp.t, "warning", text, {"dropped": job.dropped_before}))])
+                self._write(event_messages(ns, job.inp.t, "warning", text, {"dropped": job.dropped_before}))
             self._write(self._encoder.tick(job.inp, job.out))
             self._ticks_written += 1
             if self._files.size >= self._files.rotate_bytes:
@@ -439,16 +448,12 @@ class TelemetryWriter:
             self._write(job.messages)
 
     def _write(self, messages: list[Message]) -> None:
-        for topic, ns, data in messages:
-            self._files.write(topic, ns, data)
+        """Log each message once: the SDK encodes it and hands it to every sink (the file, the live view)."""
+        channels = self._channels
+        for topic, ns, message in messages:
+            channels[topic].log(message, log_time=ns)
         self._messages += len(messages)
         self._bytes = self._files.closed_bytes + self._files.size
-        if self._live is not None:
-            try:
-                self._live.publish(messages)
-            except Exception:  # the view is a convenience: it must never stop the recording
-                log.exception("live view failed; it is switched off, the recording goes on")
-                self._live = None
 
     def _flush(self) -> None:
         self._files.flush()
@@ -471,9 +476,4 @@ def open_telemetry(cfg: PfdConfig, directory: Path | str | None = None, *, meta:
     tel = cfg.telemetry
     if not (tel.record or tel.live):
         return None
-    live = None
-    if tel.live:
-        from pfd.daemon.live_view import LiveView
-
-        live = LiveView(cfg)
-    return TelemetryWriter(cfg, directory, meta=meta, files=tel.record, live=live)
+    return TelemetryWriter(cfg, directory, meta=meta, files=tel.record, live=tel.live)
