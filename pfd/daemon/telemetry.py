@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, BinaryIO, Protocol
+from typing import Any, Protocol
 
 import foxglove
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
@@ -145,57 +145,58 @@ class _Files:
         self.paths: list[Path] = []
         self.closed_bytes = 0
         self._name_index = 0
-        self._file: BinaryIO | None = None
+        self._fd: int | None = None  # pfd's own descriptor of the current file: its mode, size and fsync
         self._writer: Any = None
 
     def open_next(self) -> None:
-        """Start the next file; its header and metadata reach the disk at once."""
+        """Start the next file; its header and metadata reach the disk at once.
+
+        pfd creates the file (exclusively, not through a symlink, 0640 whatever the umask: a recording holds
+        depth images of people) and the SDK's writer opens it by its path in the private folder: its writes
+        then never come back to Python, where they would hold the interpreter the loop runs in."""
         while True:
             path = self.directory / f"pfd-{self._stamp}-{self._name_index:03d}.mcap"
             self._name_index += 1
             try:
-                # 0640 whatever the umask: a recording holds depth images of people.
-                f = os.fdopen(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, RECORDING_MODE), "wb")
+                fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, RECORDING_MODE)
             except FileExistsError:  # a run started in the same second: keep its files
                 continue
-            os.fchmod(f.fileno(), RECORDING_MODE)
             break
         try:
+            os.fchmod(fd, RECORDING_MODE)
             options = MCAPWriteOptions(compression=self._compression, chunk_size=self._chunk_size, profile="", compression_threads=0)
-            writer = _sdk_io(foxglove.open_mcap, f, context=self._context, writer_options=options)
+            writer = _sdk_io(foxglove.open_mcap, path, allow_overwrite=True, context=self._context, writer_options=options)
             _sdk_io(writer.write_metadata, METADATA_NAME, {**self._metadata, "part": str(len(self.paths))})
-            f.flush()
+            _sdk_io(writer.flush)
         except BaseException:
-            f.close()
+            os.close(fd)
             raise
-        self._file, self._writer = f, writer
+        self._fd, self._writer = fd, writer
         self.paths.append(path)
 
     @property
     def size(self) -> int:
         """Bytes of the current file written so far (the chunk being built is not counted)."""
-        return self._file.tell() if self._file is not None else 0
+        return os.fstat(self._fd).st_size if self._fd is not None else 0
 
     def flush(self) -> None:
         """End the chunk and push it through the OS to the disk."""
-        if self._writer is not None and self._file is not None:
+        if self._writer is not None and self._fd is not None:
             _sdk_io(self._writer.flush)
-            self._file.flush()
-            os.fsync(self._file.fileno())
+            os.fsync(self._fd)
 
     def close_current(self) -> None:
         """Write the summary and footer, and close the file."""
-        if self._writer is None or self._file is None:
+        if self._writer is None or self._fd is None:
             return
-        f, writer = self._file, self._writer
-        self._file = self._writer = None
+        fd, writer = self._fd, self._writer
+        self._fd = self._writer = None
         try:
             _sdk_io(writer.close)
-            f.flush()
-            os.fsync(f.fileno())
-            self.closed_bytes += f.tell()
+            os.fsync(fd)
+            self.closed_bytes += os.fstat(fd).st_size
         finally:
-            f.close()
+            os.close(fd)
 
 
 @dataclass(frozen=True)
