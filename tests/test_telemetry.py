@@ -585,3 +585,54 @@ def test_a_damaged_chunk_is_passed_over_and_the_rest_of_the_file_read(sim_ticks:
     assert rec.skipped_chunks == 1 and not rec.truncated
     assert 0 < len(ticks) < len(all_ticks) and ticks == all_ticks[len(all_ticks) - len(ticks) :]  # the rest, in order
     assert rec.tick_count == len(ticks)
+
+
+FULL_DISK_SCRIPT = """
+import resource, signal, sys, time
+from pfd.config import load_config, with_overrides
+from pfd.daemon.loop import read_inputs, send_outputs
+from pfd.daemon.telemetry import TelemetryWriter
+from pfd.evaluation.trials import build_bench, build_pipeline
+from pfd.sim_drivers.course import load_course
+
+cfg = with_overrides(load_config(None), telemetry={"directory": sys.argv[1]})
+course = load_course("short")
+bench, devices = build_bench(course, cfg, seed=0)
+pipeline = build_pipeline(course, cfg, seed=0)
+devices.pan.home()
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, as on a full disk
+resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, resource.RLIM_INFINITY))
+writer = TelemetryWriter(cfg)
+slowest = 0.0
+for k in range(120):
+    bench.advance(k / 30 - bench.t)
+    inp = read_inputs(devices, k / 30)
+    out = pipeline.step(inp)
+    send_outputs(devices, out)
+    started = time.perf_counter()
+    writer.write_tick(inp, out)
+    slowest = max(slowest, time.perf_counter() - started)
+    if k % 30 == 29:
+        writer.flush()
+writer.close()
+print(writer.stats.error)
+print(writer.stats.dropped, writer.stats.flushed_ticks, slowest)
+"""
+
+
+def test_a_full_disk_stops_the_recording_not_the_loop(tmp_path: Path) -> None:
+    """foxglove-sdk's writer reports a failed write as its own error when the chunk is flushed: it stops the
+    recording, which stays readable up to its last good flush, and the loop goes on."""
+    script = tmp_path / "full.py"
+    script.write_text(FULL_DISK_SCRIPT)
+    out_dir = tmp_path / "rec"
+    done = subprocess.run([sys.executable, str(script), str(out_dir)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    error, counts = done.stdout.strip().splitlines()[-2:]
+    dropped, flushed, slowest = counts.split()
+    assert "pfd-" in error and ("I/O" in error or "large" in error), error
+    assert int(dropped) > 0 and float(slowest) < 0.05
+    assert "telemetry stopped: cannot write the recording" in done.stdout + done.stderr
+    rec = read_recording(out_dir)
+    assert rec.truncated and 0 < rec.tick_count <= int(flushed)
+    assert len(list(rec.ticks())) == rec.tick_count

@@ -33,13 +33,14 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Protocol
+from typing import Any
 
 import foxglove
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from pfd import __version__
 from pfd.config import PfdConfig, TelemetryConfig, render_toml
+from pfd.daemon.live_view import LiveView
 from pfd.daemon.telemetry_messages import (
     LOG_LEVELS,
     TOPIC_TRUTH,
@@ -69,12 +70,6 @@ _COMPRESSION = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none"
 _MAX_CHUNK = 1 << 20
 _MIN_CHUNK = 4096
 _CLOSE_TIMEOUT_S = 10.0
-
-class LiveSink(Protocol):
-    """The live view: a sink of the recording's context, stopped when the recording ends."""
-
-    def close(self) -> None: ...
-
 
 @dataclass(frozen=True)
 class TelemetryStats:
@@ -256,11 +251,7 @@ class TelemetryWriter:
             raise ValueError(f"metadata keys {clash} are pfd's own")
         directory = Path(directory if directory is not None else tel.directory)
         self._context = foxglove.Context()  # the recording's own: its sinks get these channels and no others
-        self._live: LiveSink | None = None
-        if live:
-            from pfd.daemon.live_view import LiveView
-
-            self._live = LiveView(cfg, self._context)
+        self._live = LiveView(cfg, self._context) if live else None
         self._channels = open_channels(self._context)
         self._files: _Files | _NoFiles = _Files(directory, tel, {**metadata, **meta}, start, self._context) if files else _NoFiles()
         try:
@@ -361,7 +352,7 @@ class TelemetryWriter:
         return list(self._files.paths)
 
     @property
-    def live(self) -> LiveSink | None:
+    def live(self) -> LiveView | None:
         """The live view it feeds, if any."""
         return self._live
 
