@@ -147,8 +147,9 @@ class _Files:
         """Start the next file; its header and metadata reach the disk at once.
 
         pfd creates the file (exclusively, not through a symlink, 0640 whatever the umask: a recording holds
-        depth images of people) and the SDK's writer opens it by its path in the private folder: its writes
-        then never come back to Python, where they would hold the interpreter the loop runs in."""
+        depth images of people) and the SDK's writer opens that very file again through /proc/self/fd, not
+        by a name someone could have swapped meanwhile: its writes then never come back to Python, where
+        they would hold the interpreter the loop runs in."""
         while True:
             path = self.directory / f"pfd-{self._stamp}-{self._name_index:03d}.mcap"
             self._name_index += 1
@@ -160,7 +161,7 @@ class _Files:
         try:
             os.fchmod(fd, RECORDING_MODE)
             options = MCAPWriteOptions(compression=self._compression, chunk_size=self._chunk_size, profile="", compression_threads=0)
-            writer = _sdk_io(foxglove.open_mcap, path, allow_overwrite=True, context=self._context, writer_options=options)
+            writer = _sdk_io(foxglove.open_mcap, f"/proc/self/fd/{fd}", allow_overwrite=True, context=self._context, writer_options=options)
             _sdk_io(writer.write_metadata, METADATA_NAME, {**self._metadata, "part": str(len(self.paths))})
             _sdk_io(writer.flush)
         except BaseException:
