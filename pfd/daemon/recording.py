@@ -6,7 +6,7 @@ the detector. Inputs are rebuilt exactly: the same floats, arrays, sequence numb
 depth frame carries the recorded image when one was written for it (a ``foxglove.RawImage`` subsampled by the
 recording's stride, with intrinsics and decimation to match), else a zero-size image with the frame's own
 intrinsics. Protobuf messages are decoded with foxglove-sdk's own descriptors of Foxglove's schemas, once
-the channel says it holds that schema in that encoding.
+each channel has said it is in the encoding pfd writes it in.
 
 A file whose writer was killed has no footer: it is read up to its last complete chunk and the recording
 says it was :attr:`Recording.truncated`. Files are read in order, record by record, so a recording of any
