@@ -21,7 +21,7 @@ import os
 import struct
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 from pathlib import Path
 from typing import Any, BinaryIO, NamedTuple
 
@@ -132,7 +132,7 @@ def _not_mcap(path: Path, reason: str) -> DataFormatError:
 def _read_metadata(path: Path) -> dict[str, str]:
     """The pfd metadata record that follows a recording's header; the one-line error if there is none."""
     try:
-        f = open(path, "rb")  # noqa: SIM115 - closed below
+        f = open(path, "rb")  # closed below
     except FileNotFoundError:
         raise DataFormatError(f"{path}: no such file") from None
     except OSError as exc:
@@ -312,7 +312,8 @@ class _Rebuilder:
 
     def detections(self, m: dict[str, Any]) -> None:
         empty = _readonly(np.zeros((0, 0), dtype=np.float32))
-        intrinsics = CameraIntrinsics(**{k: float(v) if k not in ("width", "height") else int(v) for k, v in m["intrinsics"].items()})
+        fields: dict[str, Any] = {k: float(v) if k not in ("width", "height") else int(v) for k, v in m["intrinsics"].items()}
+        intrinsics = CameraIntrinsics(**fields)
         self._frame = DepthFrame(float(m["t"]), empty, intrinsics, int(m["sequence"]), str(m["source"]), int(m["decimation"]))
         self._frame_stamp = _stamp_ns(m["timestamp"])
         stride = m["image_stride"]
@@ -443,7 +444,7 @@ class Recording:
             if topic == GAP:
                 rebuilder = _Rebuilder(path, resuming=True)  # from the next tick that repeats its readings
                 continue
-            tick = self._parsed(path, topic, m, lambda m, r=rebuilder, topic=topic: r.take(topic, m))
+            tick = self._parsed(path, topic, m, partial(rebuilder.take, topic))
             if tick is not None:
                 yield tick
 

@@ -98,6 +98,9 @@ class _NoFiles:
     def close_current(self) -> None:
         pass
 
+    def open_next(self) -> None:
+        """Never called: with rotate_bytes infinite there is never a next file."""
+
 
 RECORDING_MODE = 0o640
 FOLDER_MODE = 0o750
