@@ -93,6 +93,17 @@ def _same_array(a: np.ndarray, b: np.ndarray) -> None:
     assert np.array_equal(a, b, equal_nan=True)
 
 
+def _millimetres(depth_m: np.ndarray) -> np.ndarray:
+    """A depth image as REP 118's 16UC1 images hold it: whole millimetres, 0 where there is no depth."""
+    return np.where(np.isfinite(depth_m) & (depth_m > 0), np.round(depth_m.astype(np.float64) * 1000.0), 0).astype(np.uint16)
+
+
+def _to_the_millimetre(depth_m: np.ndarray) -> np.ndarray:
+    """The image read back from a recording: to the millimetre, in metres, NaN where there was no depth."""
+    mm = _millimetres(depth_m)
+    return np.where(mm > 0, mm.astype(np.float32) * np.float32(0.001), np.float32(np.nan)).astype(np.float32)
+
+
 def _same_inputs(got: TickInputs, want: TickInputs, stride: int) -> bool:
     """Assert every field of a rebuilt TickInputs; True when its frame carries a recorded image."""
     assert got.t == want.t
@@ -119,7 +130,7 @@ def _same_inputs(got: TickInputs, want: TickInputs, stride: int) -> bool:
         assert got.frame.depth_m.dtype == np.float32
         assert got.frame.intrinsics == want.frame.intrinsics and got.frame.decimation == want.frame.decimation
         return False
-    _same_array(got.frame.depth_m, want.frame.depth_m[::stride, ::stride])
+    _same_array(got.frame.depth_m, _to_the_millimetre(want.frame.depth_m[::stride, ::stride]))
     assert got.frame.intrinsics == want.frame.intrinsics.scaled(stride)
     assert got.frame.decimation == want.frame.decimation * stride
     return True
@@ -299,9 +310,10 @@ def test_depth_images_are_subsampled_and_calibrated_for_foxglove(sim_ticks: list
     assert stamp["sec"] * 10**9 + stamp["nsec"] == image.timestamp.seconds * 10**9 + image.timestamp.nanos  # type: ignore[attr-defined]
     frame = frames[frame_info["sequence"]]  # type: ignore[index]
     k = frame.intrinsics.scaled(4)
-    assert (image.encoding, image.width, image.height) == ("32FC1", k.width, k.height)  # type: ignore[attr-defined]
-    assert image.step == 4 * k.width and image.frame_id == calibration.frame_id == "kinect_optical"  # type: ignore[attr-defined]
-    assert np.array_equal(np.frombuffer(image.data, dtype="<f4").reshape(k.height, k.width), frame.depth_m[::4, ::4], equal_nan=True)  # type: ignore[attr-defined]
+    # 16-bit millimetres with 0 for no depth, as ROS (REP 118) and Foxglove's RawImage "16UC1" want depth.
+    assert (image.encoding, image.width, image.height) == ("16UC1", k.width, k.height)  # type: ignore[attr-defined]
+    assert image.step == 2 * k.width and image.frame_id == calibration.frame_id == "kinect_optical"  # type: ignore[attr-defined]
+    assert np.array_equal(np.frombuffer(image.data, dtype="<u2").reshape(k.height, k.width), _millimetres(frame.depth_m[::4, ::4]))  # type: ignore[attr-defined]
     assert (calibration.width, calibration.height) == (k.width, k.height)  # type: ignore[attr-defined]
     assert list(calibration.K) == [k.fx, 0.0, k.cx - k.pixel_offset, 0.0, k.fy, k.cy - k.pixel_offset, 0.0, 0.0, 1.0]  # type: ignore[attr-defined]
 
@@ -601,7 +613,7 @@ bench, devices = build_bench(course, cfg, seed=0)
 pipeline = build_pipeline(course, cfg, seed=0)
 devices.pan.home()
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, as on a full disk
-resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, resource.RLIM_INFINITY))
+resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, resource.RLIM_INFINITY))  # full within the 4 s run
 writer = TelemetryWriter(cfg)
 slowest = 0.0
 for k in range(120):

@@ -52,6 +52,7 @@ from pfd.daemon.telemetry_messages import (
 )
 from pfd.core.readings import BaseStatus, CameraIntrinsics, DepthFrame, LaserScan, Odometry, PanState
 from pfd.errors import DataFormatError
+from pfd.formats.depth_files import depth_to_metres
 from pfd.geometry import FloatArray, Pose2D
 from pfd.pipeline import TickInputs
 
@@ -325,10 +326,9 @@ class _Rebuilder:
         frame, stride = self._frame, self._image_stride
         if frame is None or stride is None or _protobuf_ns(m.timestamp) != self._frame_stamp:
             return  # the image of a frame whose identity was not kept
-        if m.encoding != "32FC1" or m.step != 4 * m.width:
-            raise ValueError(f"a {m.encoding} image of step {m.step} for width {m.width}; pfd writes 32FC1")
-        raw = np.frombuffer(m.data, dtype="<f4").reshape(m.height, m.width)
-        image = _readonly(raw.astype(np.float32))
+        if m.encoding != "16UC1" or m.step != 2 * m.width:
+            raise ValueError(f"a {m.encoding} image of step {m.step} for width {m.width}; pfd writes 16UC1")
+        image = _readonly(depth_to_metres(np.frombuffer(m.data, dtype="<u2").reshape(m.height, m.width)))
         self._frame = DepthFrame(frame.t, image, frame.intrinsics.scaled(stride), frame.sequence, frame.source, frame.decimation * stride)
         self._image_stride = None
 

@@ -27,6 +27,7 @@ from foxglove import messages as fm
 from pfd.config import PfdConfig
 from pfd.core.readings import CameraIntrinsics, DepthFrame, LaserScan
 from pfd.daemon.telemetry_schemas import schema_bytes
+from pfd.formats.depth_files import depth_to_millimetres
 from pfd.geometry import FloatArray, Pose2D
 from pfd.pipeline import TickInputs, TickOutputs
 
@@ -315,15 +316,15 @@ class Encoder:
 
     def _depth_image(self, frame: DepthFrame) -> tuple[Any, CameraIntrinsics, float]:
         s = self._stride
-        image = np.ascontiguousarray(frame.depth_m[::s, ::s], dtype="<f4")
+        image = np.ascontiguousarray(depth_to_millimetres(frame.depth_m[::s, ::s]), dtype="<u2")
         height, width = image.shape
         msg = fm.RawImage(
             timestamp=_timestamp(self._ns(frame.t)),
             frame_id="kinect_optical",
             width=width,
             height=height,
-            encoding="32FC1",
-            step=4 * width,
+            encoding="16UC1",
+            step=2 * width,
             data=image.tobytes(),
         )
         return msg, frame.intrinsics.scaled(s), frame.t

@@ -20,11 +20,18 @@ from pfd.core.readings import KINECT_V2_DEPTH, CameraIntrinsics
 from pfd.errors import ConfigError, DataFormatError
 
 
-def depth_to_metres(depth: NDArray[np.floating], scale: float = 0.001) -> NDArray[np.float32]:
+def depth_to_metres(depth: NDArray[np.floating] | NDArray[np.integer], scale: float = 0.001) -> NDArray[np.float32]:
     """A new float32 image ``depth * scale`` (mm to m by default) with NaN where there is no data (<= 0, NaN, inf)."""
     metres = np.multiply(depth, np.float32(scale), dtype=np.float32)
     metres[~((metres > 0) & (metres < np.inf))] = np.nan
     return metres
+
+
+def depth_to_millimetres(metres: NDArray[np.floating]) -> NDArray[np.uint16]:
+    """A depth image in metres as 16-bit millimetres, 0 where there is no data: the 16UC1 depth images of
+    ROS (REP 118) and Foxglove, at the Kinect's own resolution; depths beyond 65.535 m are clipped."""
+    mm = np.where(np.isfinite(metres) & (metres > 0), np.round(np.asarray(metres, dtype=np.float64) * 1000.0), 0.0)
+    return np.minimum(mm, np.iinfo(np.uint16).max).astype(np.uint16)
 
 
 def replay_files(path: str) -> tuple[list[Path], str, CameraIntrinsics | None]:

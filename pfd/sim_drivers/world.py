@@ -472,6 +472,7 @@ class World:
         noise = self.cfg.sim.laser_noise_m
         if noise > 0:
             ranges[finite] = np.maximum(ranges[finite] + self._laser_rng.normal(0.0, noise, np.count_nonzero(finite)), 0.0)
+        ranges[finite] = np.round(ranges[finite] * 100.0) / 100.0  # the S300 reports whole centimetres, as the driver reads them
         ranges[ranges > S300_RANGE_MAX] = np.inf
         ranges.setflags(write=False)
         self._scan_seq += 1
