@@ -17,7 +17,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from pfd.config import load_config
 from pfd.geometry import Pose2D
-from pfd.formats.map_server import OCCUPIED, OccupancyMap
+from pfd.navigation.occupancy_map import OCCUPIED, OccupancyMap
 from pfd.navigation.planner import GridPlanner
 
 SIZE = 400

@@ -34,7 +34,8 @@ from pfd.config import PfdConfig, load_config, with_overrides
 from pfd.daemon.loop import ControlLoop, read_inputs, send_outputs
 from pfd.daemon.telemetry import TelemetryWriter
 from pfd.evaluation.trials import TrialRecorder, build_bench
-from pfd.pipeline import FollowPipeline, build_pipeline
+from pfd.pipeline import FollowPipeline
+from pfd.pipeline_setup import build_pipeline
 from pfd.sim_drivers.course import load_course
 
 WRITE_P99_TARGET_S = 100e-6

@@ -217,7 +217,7 @@ async def _sim_emulated(course, cfg: PfdConfig):
     """The daemon with every real driver against the emulators of a world in its own process; the run's metrics."""
     from pfd.daemon.service import run_service
     from pfd.evaluation.emulated import EmulatedBench
-    from pfd.pipeline import build_pipeline
+    from pfd.pipeline_setup import build_pipeline
 
     bench = EmulatedBench(course, cfg, cfg.sim.seed)
     try:
@@ -258,7 +258,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from pfd.daemon.loop import ScaledClock
     from pfd.daemon.service import run_service
     from pfd.evaluation.trials import TrialRecorder, build_bench
-    from pfd.pipeline import build_pipeline
+    from pfd.pipeline_setup import build_pipeline
     from pfd.sim_drivers.course import load_course
 
     in_range(args.speed_up, "--speed-up", *SPEED_UP)
@@ -308,7 +308,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def cmd_trial(args: argparse.Namespace) -> int:
     tqdm = require("tqdm", "pfd trial").tqdm
     from pfd.evaluation.trials import format_table, report, run_trials
-    from pfd.pipeline import build_pipeline
+    from pfd.pipeline_setup import build_pipeline
     from pfd.sim_drivers.course import load_course
 
     if args.trials < 1:
@@ -618,7 +618,7 @@ def cmd_diag(args: argparse.Namespace) -> int:
 
 
 def cmd_map(args: argparse.Namespace) -> int:
-    from pfd.navigation.map_tools import map_png, map_summary
+    from pfd.formats.map_tools import map_png, map_summary
     from pfd.formats.map_server import load_map, save_map
     from pfd.navigation.site_map import MAX_MAP_CELLS, course_map_shape, render_course
 

@@ -42,7 +42,6 @@ from pfd.timeline import PoseTimeline, Timeline
 if TYPE_CHECKING:
     from pfd.navigation.localization import LocalizationEstimate
     from pfd.navigation.navigator import Navigator
-    from pfd.navigation.site import Site
 
 
 @dataclass(frozen=True)
@@ -564,15 +563,3 @@ class FollowPipeline:
             self.stall_events += 1
         self._stall_counted = stalled
         return stalled
-
-
-def build_pipeline(course: Site | None, cfg: PfdConfig, seed: int = 0) -> FollowPipeline:
-    """The pipeline of the configured strategy. Adaptive loads (or, on the simulated bench, renders) the
-    map and starts localized at navigation.initial_pose or the course's start; both are checked first."""
-    if cfg.algorithm != "adaptive":
-        return FollowPipeline(cfg)
-    from pfd.navigation.map_setup import navigation_map, start_pose
-    from pfd.navigation.navigator import Navigator
-
-    occupancy = navigation_map(cfg, course)
-    return FollowPipeline(cfg, Navigator(occupancy, cfg, start_pose(cfg, occupancy, course), seed))

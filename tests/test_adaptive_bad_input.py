@@ -15,11 +15,12 @@ from pfd.daemon.loop import ControlLoop, read_inputs
 from pfd.drivers.pure.codec import PureDecodeError
 from pfd.errors import ConfigError, CourseError, DeviceStatusError, MotionError
 from pfd.evaluation.trials import build_bench, run_trial
-from pfd.navigation.map_setup import navigation_map, start_pose
+from pfd.navigation.map_setup import start_pose
+from pfd.pipeline_setup import navigation_map
 from pfd.formats.map_server import save_map
 from pfd.navigation.site_map import render_course
 from pfd.navigation.planner import robot_radius
-from pfd.pipeline import build_pipeline
+from pfd.pipeline_setup import build_pipeline
 from pfd.sim_drivers.course import (
     course_from_dict,
     load_course,

@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pfd.config import load_config, render_toml
-from pfd.daemon.recording import read_recording
+from pfd.formats.mcap_recording import read_recording
 from pfd.errors import PfdError
 from pfd.formats.map_server import load_map, save_map
 from pfd.navigation.site_map import render_course
@@ -187,7 +187,7 @@ def _recording() -> bytes:
     from pfd.daemon.loop import ControlLoop
     from pfd.daemon.telemetry import TelemetryWriter
     from pfd.evaluation.trials import build_bench
-    from pfd.pipeline import build_pipeline
+    from pfd.pipeline_setup import build_pipeline
 
     cfg = with_overrides(PfdConfig(), telemetry={"depth_rate_hz": 2.0, "depth_stride": 8})
     course = load_course("short")

@@ -13,7 +13,7 @@ from pfd.control.safety import scale_for_points
 from pfd.daemon.loop import ControlLoop
 from pfd.daemon.states import DaemonState, StateMachine
 from pfd.evaluation.trials import TrialRecorder, build_bench
-from pfd.pipeline import build_pipeline
+from pfd.pipeline_setup import build_pipeline
 from pfd.sim_drivers.course import course_from_dict
 
 ROBOT, SAFETY = RobotConfig(), SafetyConfig()

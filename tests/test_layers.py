@@ -16,8 +16,8 @@ PFD = Path(__file__).resolve().parents[1] / "pfd"
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("core", ("pfd", "pfd.core", "pfd.geometry", "pfd.errors", "pfd.timeline", "pfd.config", "pfd.log", "pfd.extras",
               "pfd.cli_numbers", "pfd.terminal_text", "pfd.output_paths", "pfd.allocator")),
-    ("formats", ("pfd.formats",)),
     ("algorithms", ("pfd.perception", "pfd.control", "pfd.navigation", "pfd.pipeline")),
+    ("formats", ("pfd.formats", "pfd.pipeline_setup")),
     ("drivers", ("pfd.drivers",)),
     ("daemon", ("pfd.daemon",)),
     ("tools", ("pfd.sim_drivers", "pfd.evaluation")),
@@ -75,7 +75,7 @@ def test_imports_point_down(module: str) -> None:
     assert up == [], f"{module} ({LAYERS[_layer(module)][0]}) imports upward"
 
 
-@pytest.mark.parametrize("module", sorted(m for m in SOURCES if LAYERS[_layer(m)][0] in ("core", "formats", "algorithms")))
+@pytest.mark.parametrize("module", sorted(m for m in SOURCES if LAYERS[_layer(m)][0] in ("core", "algorithms")))
 def test_algorithms_and_below_do_no_runtime_work(module: str) -> None:
     banned = {i.partition(".")[0] for i in _imports(SOURCES[module])} & set(RUNTIME_ONLY)
     assert banned == set()

@@ -25,7 +25,7 @@ from pfd.navigation.localization import (
     sample_motion_model_odometry,
     surface_distance,
 )
-from pfd.formats.map_server import OccupancyMap
+from pfd.navigation.occupancy_map import OccupancyMap
 from pfd.navigation.site_map import render_course
 from pfd.sim_drivers.course import Course, course_from_dict, load_course
 from pfd.sim_drivers.world import World

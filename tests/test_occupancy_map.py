@@ -15,8 +15,9 @@ from PIL import Image
 from pfd.config import RobotConfig
 from pfd.errors import DataFormatError
 from pfd.geometry import distances_to_polyline
-from pfd.navigation.map_tools import map_png, map_summary
-from pfd.formats.map_server import OccupancyMap, load_map, save_map
+from pfd.formats.map_tools import map_png, map_summary
+from pfd.formats.map_server import load_map, save_map
+from pfd.navigation.occupancy_map import OccupancyMap
 from pfd.navigation.site_map import render_course
 from pfd.sim_drivers.course import course_from_dict, load_course
 

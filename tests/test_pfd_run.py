@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from pfd.config import PfdConfig, render_toml, with_overrides
-from pfd.daemon.recording import read_recording
+from pfd.formats.mcap_recording import read_recording
 from pfd.daemon.status import StatusUnavailableError, read_status
 from pfd.evaluation.emulated import FAST_HOMING, EmulatedWorld
 from pfd.formats.pcd import depth_frame_from_pcd, read_pcd

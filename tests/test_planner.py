@@ -20,7 +20,7 @@ from pfd.geometry import (
     resample_polyline,
 )
 from pfd.navigation.adaptive import Replanner, splice
-from pfd.formats.map_server import OCCUPIED, OccupancyMap
+from pfd.navigation.occupancy_map import OCCUPIED, OccupancyMap
 from pfd.navigation.site_map import render_course
 from pfd.navigation.planner import GridPlanner, PlanResult, robot_radius
 from pfd.sim_drivers.course import load_course

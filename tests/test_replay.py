@@ -11,7 +11,7 @@ from pfd.daemon.loop import ControlLoop
 from pfd.daemon.telemetry import TelemetryWriter
 from pfd.evaluation.replay import replay
 from pfd.evaluation.trials import TrialRecorder, build_bench
-from pfd.pipeline import build_pipeline
+from pfd.pipeline_setup import build_pipeline
 from pfd.sim_drivers.course import load_course
 
 
@@ -88,7 +88,7 @@ def _rewritten(source, target, metadata=None, message=None, encoding=None):
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
-    from pfd.daemon.telemetry import METADATA_NAME
+    from pfd.formats.mcap_messages import METADATA_NAME
 
     with open(source, "rb") as f:
         reader = make_reader(f)

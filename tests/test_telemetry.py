@@ -26,11 +26,11 @@ from mcap.reader import SeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
 from pfd.config import PfdConfig, load_config, render_toml, with_overrides
-from pfd.daemon.telemetry_schemas import SCHEMAS
+from pfd.formats.mcap_schemas import SCHEMAS
 from pfd.daemon.loop import ControlLoop
-from pfd.daemon.recording import RecordedTick, read_recording
+from pfd.formats.mcap_recording import RecordedTick, read_recording
 from pfd.daemon.telemetry import TelemetryWriter
-from pfd.daemon.telemetry_messages import CHANNELS, ENCODINGS, TOPIC_SCAN, TOPIC_SCAN_INFO, TOPIC_TICK
+from pfd.formats.mcap_messages import CHANNELS, ENCODINGS, TOPIC_SCAN, TOPIC_SCAN_INFO, TOPIC_TICK
 from pfd.drivers.interfaces import BaseStatus, LaserScan, Odometry, PanState
 from pfd.errors import ConfigError, DataFormatError
 from pfd.evaluation.trials import build_bench, build_pipeline

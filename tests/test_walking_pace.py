@@ -8,7 +8,7 @@ import pytest
 from pfd.config import PfdConfig
 from pfd.daemon.loop import ControlLoop
 from pfd.evaluation.trials import TrialRecorder, build_bench
-from pfd.pipeline import build_pipeline
+from pfd.pipeline_setup import build_pipeline
 from pfd.sim_drivers.course import Course, course_from_dict
 
 

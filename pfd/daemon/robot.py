@@ -13,7 +13,7 @@ from pfd.daemon.sd_notify import Notifier
 from pfd.daemon.service import run_service
 from pfd.daemon.status import StatusServer
 from pfd.daemon.telemetry import open_telemetry
-from pfd.pipeline import build_pipeline
+from pfd.pipeline_setup import build_pipeline
 
 
 async def run_robot(

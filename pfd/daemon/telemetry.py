@@ -12,7 +12,7 @@ writer thread ends the chunk and flushes it to the disk every ``flush_interval_s
 leaves a file readable up to that point, and starts a new file past ``rotate_mb``; every file starts with
 the readings its first tick refers to, so each one replays on its own.
 
-Messages are made by :mod:`pfd.daemon.telemetry_messages` (Foxglove's protobuf schemas through foxglove-sdk,
+Messages are made by :mod:`pfd.formats.mcap_messages` (Foxglove's protobuf schemas through foxglove-sdk,
 and pfd's own JSON ones) and logged to foxglove-sdk channels in a context of the recording's own; its sinks
 are the current file (foxglove-sdk's MCAP writer) and the live view, so both get the same messages, encoded
 once. Log times are the wall-clock time of the first tick plus the loop time elapsed since, so Foxglove shows
@@ -41,8 +41,9 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from pfd import __version__
 from pfd.config import PfdConfig, TelemetryConfig, render_toml
 from pfd.daemon.live_view import LiveView
-from pfd.daemon.telemetry_messages import (
+from pfd.formats.mcap_messages import (
     LOG_LEVELS,
+    METADATA_NAME,
     TOPIC_TRUTH,
     Encoder,
     Epoch,
@@ -58,10 +59,6 @@ from pfd.pipeline import TickInputs, TickOutputs
 
 log = get_logger("telemetry")
 
-METADATA_NAME = "pfd"
-"""Name of the MCAP metadata record holding the version, configuration and run identity."""
-
-FILE_PATTERN = "pfd-*.mcap"
 
 QUEUE_SECONDS = 2.0
 """The writer thread may fall this far behind the loop before ticks are dropped."""

@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from pfd.config import PfdConfig
-from pfd.daemon.recording import RecordedTick, read_recording
+from pfd.formats.mcap_recording import RecordedTick, read_recording
 from pfd.core.readings import DepthFrame
 from pfd.evaluation.trials import TrialResult, trial_result
 from pfd.errors import DataFormatError, PfdError
 from pfd.geometry import FloatArray
-from pfd.pipeline import build_pipeline
+from pfd.pipeline_setup import build_pipeline
 from pfd.sim_drivers.course import Course, load_course
 
 COMMAND_TOLERANCE = 1e-9

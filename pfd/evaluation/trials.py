@@ -30,7 +30,8 @@ from pfd.evaluation.metrics import (
 )
 from pfd.geometry import FloatArray, Pose2D
 from pfd.log import get_logger
-from pfd.pipeline import FollowPipeline, TickOutputs, build_pipeline
+from pfd.pipeline import FollowPipeline, TickOutputs
+from pfd.pipeline_setup import build_pipeline
 from pfd.sim_drivers.course import Course
 from pfd.sim_drivers.twins import SimBench
 from pfd.sim_drivers.world import World

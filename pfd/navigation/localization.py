@@ -23,7 +23,7 @@ from pfd.config import PfdConfig
 from pfd.core.readings import LaserScan, Odometry
 from pfd.errors import ConfigError
 from pfd.geometry import FloatArray, Pose2D, wrap_angle
-from pfd.formats.map_server import OccupancyMap
+from pfd.navigation.occupancy_map import OccupancyMap
 
 ALPHA_SLOW = 0.001
 """Rate of the long-term average of the measurement likelihood (augmented MCL's alpha_slow)."""

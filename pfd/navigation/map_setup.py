@@ -15,8 +15,7 @@ import numpy as np
 from pfd.config import PfdConfig
 from pfd.errors import ConfigError
 from pfd.geometry import Pose2D
-from pfd.formats.map_server import OccupancyMap, load_map
-from pfd.navigation.site_map import render_course
+from pfd.navigation.occupancy_map import OccupancyMap
 from pfd.navigation.site import Site
 
 _ORIGIN_TOLERANCE = 1e-6  # m (and rad): origins are written with a few decimals
@@ -36,22 +35,7 @@ def check_map(occupancy: OccupancyMap, cfg: PfdConfig, source: str) -> None:
         raise ConfigError(source, "origin", f"the map's origin is [{have}], navigation.map_origin says [{want}]")
 
 
-def navigation_map(cfg: PfdConfig, course: Site | None = None) -> OccupancyMap:
-    """The pre-built map: the configured file (checked against the configuration), or the course rendered at the laser's height."""
-    if cfg.navigation.map:
-        occupancy = load_map(cfg.navigation.map)
-        check_map(occupancy, cfg, cfg.navigation.map)
-        if course is not None:
-            _course_on_map(course, occupancy, cfg.navigation.map)
-        return occupancy
-    if course is None:
-        raise ConfigError("configuration", "navigation.map", "the adaptive algorithm needs a pre-built map (a ROS map_server YAML)")
-    occupancy = render_course(course, height=float(cfg.robot.laser_height))
-    check_map(occupancy, cfg, f"map rendered from {course.source}")
-    return occupancy
-
-
-def _course_on_map(course: Site, occupancy: OccupancyMap, source: str) -> None:
+def course_on_map(course: Site, occupancy: OccupancyMap, source: str) -> None:
     """A simulated course run on a given map must lie on it: a person walking off the map would be planned
     for nowhere (and warned about at every re-plan)."""
     for key, walker in (("person.path", course.person), *((f"bystander[{i}].path", b) for i, b in enumerate(course.bystanders))):

@@ -19,7 +19,7 @@ from pfd.geometry import FloatArray, Pose2D
 from pfd.log import get_logger
 from pfd.navigation.adaptive import Replanner, splice
 from pfd.navigation.localization import LocalizationEstimate, MonteCarloLocalizer
-from pfd.formats.map_server import OccupancyMap
+from pfd.navigation.occupancy_map import OccupancyMap
 from pfd.navigation.planner import GridPlanner, PlanResult
 
 log = get_logger("navigation")

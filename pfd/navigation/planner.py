@@ -29,7 +29,7 @@ from pfd.geometry import (
     polyline_length,
     resample_polyline,
 )
-from pfd.formats.map_server import OccupancyMap
+from pfd.navigation.occupancy_map import OccupancyMap
 
 SQRT2 = math.sqrt(2.0)
 _EIGHT = np.ones((3, 3), dtype=bool)  # 8-connectivity, as the graph's steps

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pfd.formats.map_server import OCCUPIED, OccupancyMap
+from pfd.navigation.occupancy_map import OCCUPIED, OccupancyMap
 from pfd.geometry import FloatArray, point_in_polygon
 from pfd.navigation.site import Site
 

@@ -1,7 +1,7 @@
 """JSON Schemas of pfd's own channels in its MCAP recordings.
 
 What Foxglove has a schema for (the scan's ranges, depth images, transforms, the scene, the log) is written
-in Foxglove's own protobuf schemas through foxglove-sdk (:mod:`pfd.daemon.telemetry_messages`). What no
+in Foxglove's own protobuf schemas through foxglove-sdk (:mod:`pfd.formats.mcap_messages`). What no
 Foxglove schema holds (each tick's inputs and outputs, the readings' identity and the fields a replay needs
 to rebuild them exactly, ground truth) goes on ``pfd.*`` channels as JSON, declared by these schemas; every
 property is listed and required unless marked optional, and nothing else is allowed.

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from pfd.formats.map_server import OCCUPIED, UNKNOWN, OccupancyMap
+from pfd.navigation.occupancy_map import OCCUPIED, UNKNOWN, OccupancyMap
 
 _UNKNOWN_RGB = (0.78, 0.82, 0.88)
 """Unknown cells are drawn a light blue-gray, apart from the grays of intermediate costs."""

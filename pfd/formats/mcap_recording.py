@@ -36,8 +36,8 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import MCAP0_MAGIC
 
 from pfd.config import PfdConfig, config_from_dict, parse_toml_text
-from pfd.daemon.telemetry import FILE_PATTERN, METADATA_NAME
-from pfd.daemon.telemetry_messages import (
+from pfd.formats.mcap_messages import FILE_PATTERN, METADATA_NAME
+from pfd.formats.mcap_messages import (
     CHANNELS,
     ENCODINGS,
     LOG_LEVELS,

@@ -4,11 +4,11 @@ Where Foxglove has a schema (the scan, depth images and their calibration, trans
 messages are foxglove-sdk's typed messages, which the SDK encodes as protobuf with Foxglove's published
 schemas, so Foxglove and any protobuf reader take them as they are. What no Foxglove schema holds (each tick,
 the readings' identity and what a replay needs to rebuild them exactly, ground truth) goes on ``pfd.*``
-channels as JSON declared by :mod:`pfd.daemon.telemetry_schemas`.
+channels as JSON declared by :mod:`pfd.formats.mcap_schemas`.
 
 The encoder keeps what it last wrote (the scan, the frame, the beam angles, the person, the path) so that
 each tick writes only what changed; :mod:`pfd.daemon.telemetry` runs it on its writer thread and logs the
-messages to its channels, :mod:`pfd.daemon.recording` reads them back.
+messages to its channels, :mod:`pfd.formats.mcap_recording` reads them back.
 """
 
 from __future__ import annotations
@@ -26,10 +26,15 @@ from foxglove import messages as fm
 
 from pfd.config import PfdConfig
 from pfd.core.readings import CameraIntrinsics, DepthFrame, LaserScan
-from pfd.daemon.telemetry_schemas import schema_bytes
+from pfd.formats.mcap_schemas import schema_bytes
 from pfd.formats.depth_files import depth_to_millimetres
 from pfd.geometry import FloatArray, Pose2D
 from pfd.pipeline import TickInputs, TickOutputs
+
+METADATA_NAME = "pfd"
+"""Name of the MCAP metadata record holding the version, configuration and run identity."""
+FILE_PATTERN = "pfd-*.mcap"
+"""How pfd names its recording files; a run's files sort in the order they were written."""
 
 TOPIC_TICK = "/pfd/tick"
 TOPIC_SCAN = "/pfd/scan"
