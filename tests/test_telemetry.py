@@ -294,7 +294,7 @@ def test_depth_images_are_subsampled_and_calibrated_for_foxglove(sim_ticks: list
     messages = _read(writer.files[0], ["/pfd/depth", "/pfd/depth/calibration", "/pfd/detections"])
     frames = {inp.frame.sequence: inp.frame for inp, _ in sim_ticks[:40] if inp.frame is not None}
     images = [m for topic, _, m in messages if topic == "/pfd/depth"]
-    # The intrinsics never change; they are repeated with each key tick (telemetry_messages.KEY_TICK_S), so a
+    # The intrinsics never change; they are repeated with each key tick (mcap_messages.KEY_TICK_S), so a
     # reader that starts after a damaged chunk, or a viewer that seeks, has them: 40 frames at 30 Hz, two.
     calibrations = [m for topic, _, m in messages if topic == "/pfd/depth/calibration"]
     for c in calibrations:
