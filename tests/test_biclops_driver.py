@@ -1,13 +1,19 @@
-"""Biclops driver: unit conversions, then the real driver against the emulator over a pseudo-terminal."""
+"""Biclops driver: unit conversions, then the real driver against the emulator.
+
+The driver opens the emulator's in-process ``emu://`` port and every wait (read timeouts, polls, the pan
+worker's ticks) runs on a virtual clock: the tests are deterministic and take no real time to speak of.
+The few marked ``realtime`` run the same driver over a real pseudo-terminal on the wall clock.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from structlog.testing import capture_logs
 
@@ -30,9 +36,10 @@ from pfd.errors import (
 from pfd.sim_drivers.biclops_emulator import (
     BiclopsEmulatorCore,
     BiclopsEmulatorOptions,
+    InProcessBiclopsEmulator,
     PtyBiclopsEmulator,
 )
-from pfd.sim_drivers.pty_link import PtyLink
+from pfd.sim_drivers.virtual_clock import VirtualClock
 
 DEG = math.pi / 180
 
@@ -127,40 +134,124 @@ def test_missing_port_is_a_connection_error(tmp_path: Path) -> None:
 def test_silent_port_fails_the_baud_search_with_a_clear_message(tmp_path: Path) -> None:
     """The target rate is tried right after the power-on rate: a unit that was not power-cycled is there."""
     cfg = _cfg(tmp_path, baud_search=[9600, 19200, 57600], target_baud=57600, reply_timeout_s=0.01)
-    with PtyLink("silent") as link:
-        dev = Biclops(cfg.biclops, cfg.pan, port=link.port)
+    clock = VirtualClock()
+    with InProcessBiclopsEmulator(clock=clock) as emu:
+        emu.core.silence(math.inf)
+        dev = Biclops(cfg.biclops, cfg.pan, port=emu.port, clock=clock, sleeper=clock)
         with pytest.raises(DeviceConnectionError, match="no reply from Biclops .* 9600, 57600, 19200 baud .*powered"):
             dev.open()
         assert not dev.is_open
         assert dev.link.stats.resyncs == 3
+        assert clock() == pytest.approx(3 * 4 * 0.01)  # four sync bytes a rate, each waited for its timeout
 
 
 # --- against the emulator -----------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def emulator() -> Iterator[Callable[..., PtyBiclopsEmulator]]:
-    """Start emulators with the given options; all are stopped at the end."""
-    started: list[PtyBiclopsEmulator] = []
+Emulator = InProcessBiclopsEmulator | PtyBiclopsEmulator
 
-    def make(**options: object) -> PtyBiclopsEmulator:
-        emu = PtyBiclopsEmulator(BiclopsEmulatorCore(BiclopsEmulatorOptions(**options)))  # type: ignore[arg-type]
-        emu.start()
-        started.append(emu)
+
+class Timeline:
+    """Where a test's time comes from: a virtual clock behind in-process ports, or the wall clock behind
+    pseudo-terminals (``realtime``). Drivers and emulators made here share it."""
+
+    def __init__(self, virtual: bool) -> None:
+        self.clock = VirtualClock() if virtual else None
+        self._emulators: list[Emulator] = []
+
+    def now(self) -> float:
+        return time.monotonic() if self.clock is None else self.clock()
+
+    def timing(self) -> dict[str, object]:
+        """The clock and sleeper keywords of a driver on this timeline."""
+        return {} if self.clock is None else {"clock": self.clock, "sleeper": self.clock}
+
+    def emulator(self, **options: object) -> Emulator:
+        core = BiclopsEmulatorCore(BiclopsEmulatorOptions(**options))  # type: ignore[arg-type]
+        emu: Emulator
+        if self.clock is None:
+            emu = PtyBiclopsEmulator(core)
+            emu.start()
+        else:
+            emu = InProcessBiclopsEmulator(core, clock=self.clock)
+        self._emulators.append(emu)
         return emu
 
-    yield make
-    for emu in started:
-        emu.stop()
+    def pause(self, seconds: float) -> None:
+        """Let ``seconds`` pass: the wall clock's, or the virtual clock's (moved by the driver's threads if it
+        is held for them, else at once)."""
+        if self.clock is None:
+            time.sleep(seconds)
+        elif math.isinf(self.clock.limit):
+            self.clock.sleep(seconds)
+        else:
+            self.clock.advance(seconds)
+
+    def until(self, predicate: Callable[[], bool], timeout: float = 2.0, step: float = 0.01) -> bool:
+        """Whether ``predicate`` comes true within ``timeout``, looked at every ``step``."""
+        deadline = self.now() + timeout
+        while not predicate():
+            if self.now() >= deadline:
+                return False
+            self.pause(step)
+        return True
+
+    async def run(self, step: Awaitable[None], *, last: bool = False, tick: float = 0.05) -> None:
+        """Await a pan unit's start or stop, whose work runs in threads waiting on the clock.
+
+        On the virtual clock, time is let run ``tick`` by ``tick`` until it is done; then the unit's worker
+        is held where the last tick ended, or (``last``) the clock is let go since no thread waits on it.
+        """
+        if self.clock is None:
+            await step
+            return
+        clock = self.clock
+        if math.isinf(clock.limit):
+            clock.hold()
+        task = asyncio.ensure_future(step)
+        while True:
+            ticker = asyncio.ensure_future(asyncio.to_thread(clock.advance, tick))
+            await asyncio.wait({task, ticker}, return_when=asyncio.FIRST_COMPLETED)
+            if task.done():
+                break
+            await ticker
+        if last:
+            clock.release()
+        await ticker
+        await task
+
+    def close(self) -> None:
+        if self.clock is not None:
+            self.clock.release()
+        for emu in self._emulators:
+            emu.stop()
+
+
+VIRTUAL = "virtual"
+PTY = pytest.param("pty", marks=pytest.mark.realtime)
+"""Parametrise ``timeline`` (indirectly) with both to run a test in-process and over a real pty."""
 
 
 @pytest.fixture
-def device() -> Iterator[Callable[..., Biclops]]:
-    """Build Biclops drivers for a config and port; all are closed at the end."""
+def timeline(request: pytest.FixtureRequest) -> Iterator[Timeline]:
+    line = Timeline(virtual=getattr(request, "param", VIRTUAL) == VIRTUAL)
+    yield line
+    line.close()
+
+
+@pytest.fixture
+def emulator(timeline: Timeline) -> Callable[..., Emulator]:
+    """Make emulators with the given options on the test's timeline; all are stopped at the end."""
+    return timeline.emulator
+
+
+@pytest.fixture
+def device(timeline: Timeline) -> Iterator[Callable[..., Biclops]]:
+    """Build Biclops drivers for a config and port on the test's timeline; all are closed at the end."""
     made: list[Biclops] = []
 
     def make(cfg: PfdConfig, port: str, **kwargs: object) -> Biclops:
-        dev = Biclops(cfg.biclops, cfg.pan, port=port, **kwargs)  # type: ignore[arg-type]
+        dev = Biclops(cfg.biclops, cfg.pan, port=port, **timeline.timing(), **kwargs)  # type: ignore[arg-type]
         made.append(dev)
         return dev
 
@@ -187,29 +278,20 @@ def _grouped(trace: list[tuple[float, str, bytes]]) -> list[tuple[str, bytes]]:
     return out
 
 
-def _angle(emu: PtyBiclopsEmulator, axis: int) -> float:
+def _angle(emu: Emulator, axis: int) -> float:
     with emu.lock:
         return emu.core.axis_angle(axis)
 
 
-def _rate(emu: PtyBiclopsEmulator, axis: int) -> float:
+def _rate(emu: Emulator, axis: int) -> float:
     with emu.lock:
         return emu.core.axis_rate(axis)
 
 
-def _log(emu: PtyBiclopsEmulator) -> list[str]:
+def _log(emu: Emulator) -> list[str]:
     """The opcode names the emulated unit has received, in order."""
     with emu.lock:
         return [name for *_, name in emu.core.log]
-
-
-def _until(predicate: Callable[[], bool], timeout: float = 2.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 def test_clean_connect_shows_the_reference_wire_pattern(tmp_path: Path, emulator, device) -> None:
@@ -238,7 +320,9 @@ def test_baud_search_finds_a_unit_at_57600_and_switches_it(tmp_path: Path, emula
     assert dev.read_position().pan_counts == 0
 
 
-def test_switch_to_416667(tmp_path: Path, emulator, device) -> None:
+@pytest.mark.parametrize("timeline", [VIRTUAL, PTY], indirect=True)
+def test_switch_to_416667(timeline: Timeline, tmp_path: Path, emulator, device) -> None:
+    """Over a real pty too: the non-standard rate goes through termios2 on both ends."""
     emu = emulator()
     trace: list[tuple[float, str, bytes]] = []
     dev = device(_cfg(tmp_path), emu.port, trace=lambda *e: trace.append(e))
@@ -290,7 +374,7 @@ def test_configure_and_home_end_within_one_count_of_zero(
     }
 
 
-def test_homing_with_a_dead_sensor_fails_cleanly(tmp_path: Path, emulator, device) -> None:
+def test_homing_with_a_dead_sensor_fails_cleanly(timeline: Timeline, tmp_path: Path, emulator, device) -> None:
     emu = emulator(hard_stop_deg=(180.0, 20.0))
     with emu.lock:
         emu.core.home_sensor_fault(1, "missing")
@@ -300,10 +384,10 @@ def test_homing_with_a_dead_sensor_fails_cleanly(tmp_path: Path, emulator, devic
     with pytest.raises(DeviceInitError, match="tilt homing failed.*never triggered"):
         dev.home(axes=("tilt",))
     assert not dev.is_homed("tilt")
-    assert _until(lambda: _rate(emu, 1) == 0.0)
+    assert timeline.until(lambda: _rate(emu, 1) == 0.0)
 
 
-def test_pseudo_velocity_stops_at_the_soft_limit_and_sends_only_changes(tmp_path: Path, emulator, device) -> None:
+def test_pseudo_velocity_stops_at_the_soft_limit_and_sends_only_changes(timeline: Timeline, tmp_path: Path, emulator, device) -> None:
     emu = emulator()
     cfg = _cfg(tmp_path, pan={"limit_deg": 20.0}, command_horizon_s=0.0)  # aim at the soft limit
     dev = _ready(device(cfg, emu.port), cfg)
@@ -311,25 +395,25 @@ def test_pseudo_velocity_stops_at_the_soft_limit_and_sends_only_changes(tmp_path
     before = dev.link.stats.transactions
     dev.set_velocity(math.radians(170), 0.0)
     assert dev.link.stats.transactions == before  # nothing changed, nothing sent
-    assert _until(lambda: _rate(emu, 0) == 0.0 and _angle(emu, 0) > 0.3)
+    assert timeline.until(lambda: _rate(emu, 0) == 0.0 and _angle(emu, 0) > 0.3)
     assert _angle(emu, 0) == pytest.approx(math.radians(20.0), abs=COUNT)
     dev.set_velocity(math.radians(-500), 0.0)  # clamped to pan.max_rate_deg
-    assert _until(lambda: abs(_rate(emu, 0)) > 0.0)
+    assert timeline.until(lambda: abs(_rate(emu, 0)) > 0.0)
     assert abs(_rate(emu, 0)) <= math.radians(170) * 1.001
-    assert _until(lambda: _rate(emu, 0) == 0.0 and _angle(emu, 0) < -0.3)
+    assert timeline.until(lambda: _rate(emu, 0) == 0.0 and _angle(emu, 0) < -0.3)
     assert _angle(emu, 0) == pytest.approx(math.radians(-20.0), abs=COUNT)
     assert _angle(emu, 1) == 0.0
 
 
-def test_pan_sign_maps_positive_rates_to_negative_counts(tmp_path: Path, emulator, device) -> None:
+def test_pan_sign_maps_positive_rates_to_negative_counts(timeline: Timeline, tmp_path: Path, emulator, device) -> None:
     emu = emulator()
     cfg = _cfg(tmp_path, pan_sign=-1, command_horizon_s=0.2)
     dev = _ready(device(cfg, emu.port), cfg)
     dev.set_velocity(math.radians(30), 0.0)
-    assert _until(lambda: _angle(emu, 0) < -math.radians(2))
+    assert timeline.until(lambda: _angle(emu, 0) < -math.radians(2))
     assert dev.read_position().pan > math.radians(2)
     dev.halt()
-    assert _until(lambda: _rate(emu, 0) == 0.0)
+    assert timeline.until(lambda: _rate(emu, 0) == 0.0)
 
 
 LINE_FAULTS: dict[str, Callable[[BiclopsEmulatorCore], None]] = {
@@ -371,12 +455,12 @@ def test_corrupt_replies_for_good_raise_checksum_error(tmp_path: Path, emulator,
         dev.read_position()
 
 
-def test_replies_lost_for_good_time_out_and_the_axis_stops_within_the_horizon(tmp_path: Path, emulator, device) -> None:
+def test_replies_lost_for_good_time_out_and_the_axis_stops_within_the_horizon(timeline: Timeline, tmp_path: Path, emulator, device) -> None:
     emu = emulator()
     cfg = _cfg(tmp_path, target_baud=115200, command_horizon_s=0.3)
     dev = _ready(device(cfg, emu.port), cfg)
     dev.set_velocity(math.radians(60), 0.0)
-    assert _until(lambda: _rate(emu, 0) > 0.0)
+    assert timeline.until(lambda: _rate(emu, 0) > 0.0)
     with emu.lock:
         emu.core.silence(30.0)
         logged = len(emu.core.log)
@@ -384,7 +468,7 @@ def test_replies_lost_for_good_time_out_and_the_axis_stops_within_the_horizon(tm
         dev.read_position()
     assert dev.link.stats.timeouts >= 1
     assert len(_log(emu)) == logged  # the unit heard nothing
-    assert _until(lambda: _rate(emu, 0) == 0.0, timeout=1.0)
+    assert timeline.until(lambda: _rate(emu, 0) == 0.0, timeout=1.0)
     assert _angle(emu, 0) < math.radians(60) * 0.3 + math.radians(10)
 
 
@@ -444,7 +528,7 @@ def test_power_glitch_after_a_baud_switch_needs_a_reconnect_then_homing(tmp_path
         dev.set_velocity(0.1, 0.0)
 
 
-def test_estop_and_stall_are_reported(tmp_path: Path, emulator, device) -> None:
+def test_estop_and_stall_are_reported(timeline: Timeline, tmp_path: Path, emulator, device) -> None:
     emu = emulator()
     cfg = _cfg(tmp_path, target_baud=115200)
     dev = _ready(device(cfg, emu.port), cfg)
@@ -463,7 +547,7 @@ def test_estop_and_stall_are_reported(tmp_path: Path, emulator, device) -> None:
     dev.set_velocity(math.radians(60), 0.0)
     with emu.lock:
         emu.core.stall(0)
-    assert _until(lambda: not dev.read_status()["pan"].motor_on)
+    assert timeline.until(lambda: not dev.read_status()["pan"].motor_on)
     status = dev.read_status()["pan"]
     assert status.motion_error and status.homed
     with pytest.raises(MotionError) as info:
@@ -474,7 +558,7 @@ def test_estop_and_stall_are_reported(tmp_path: Path, emulator, device) -> None:
     with emu.lock:
         emu.core.stall(0, False)
     dev.set_velocity(math.radians(-60), 0.0, reenable=True)
-    assert _until(lambda: _rate(emu, 0) < 0.0)
+    assert timeline.until(lambda: _rate(emu, 0) < 0.0)
     dev.halt()
 
 
@@ -490,33 +574,38 @@ def test_unplugged_adapter_is_a_connection_error(tmp_path: Path, emulator, devic
 # --- the pan unit ----------------------------------------------------------------------------------------------
 
 
-def test_pan_unit_streams_state_follows_rate_and_stops_at_rest(tmp_path: Path, emulator) -> None:
+@pytest.mark.parametrize("timeline", [VIRTUAL, PTY], indirect=True)
+def test_pan_unit_streams_state_follows_rate_and_stops_at_rest(timeline: Timeline, tmp_path: Path, emulator) -> None:
     emu = emulator()
     cfg = _cfg(tmp_path, poll_hz=50.0, homing="stored")
     write_home_file(Path(cfg.biclops.home_file), {"pan": (0, 12000), "tilt": (0, 12000)})
-    unit = BiclopsPanUnit(cfg, port=emu.port)
+    unit = BiclopsPanUnit(cfg, port=emu.port, **timeline.timing())  # type: ignore[arg-type]
 
     async def scenario() -> tuple[list, object, object]:
-        await unit.start()
+        await timeline.run(unit.start())
         first = unit.state()  # a reading as soon as start() returns: the daemon need not home it again
         assert first is not None and first.homed and abs(first.angle) < COUNT
         seen = []
         unit.command_rate(math.radians(40))
-        t_end = time.monotonic() + 0.6
-        while time.monotonic() < t_end:
+        t_end = timeline.now() + 0.6
+        while timeline.now() < t_end:
             state = unit.state()
             if state is not None and (not seen or state.t != seen[-1].t):
                 seen.append(state)
-            await asyncio.sleep(0.002)
+            timeline.pause(0.002)
         unit.park()
-        assert await asyncio.to_thread(_until, lambda: abs(_angle(emu, 0)) < COUNT and _rate(emu, 0) == 0.0)
-        await asyncio.sleep(0.05)
+        assert timeline.until(lambda: abs(_angle(emu, 0)) < COUNT and _rate(emu, 0) == 0.0)
+        timeline.pause(0.05)
         parked = unit.state()
-        await unit.stop()
+        await timeline.run(unit.stop(), last=True)
         return seen, parked, unit.health()
 
     seen, parked, health = asyncio.run(scenario())
-    assert 18 <= len(seen) <= 33  # about poll_hz readings a second
+    if timeline.clock is not None:  # a reading every 20 ms of virtual time, over 0.6 s and at both ends
+        assert len(seen) == 31  # the fault check every 0.2 s moves a reading's stamp by its transactions
+        assert np.all(np.abs(np.diff([s.t for s in seen]) - 0.02) <= 0.006)
+    else:
+        assert 18 <= len(seen) <= 33  # about poll_hz readings a second
     last = seen[-1]
     assert last.homed and last.rate == pytest.approx(math.radians(40), rel=0.05)
     assert last.angle == pytest.approx(math.radians(40) * 0.6, abs=math.radians(4))
@@ -527,30 +616,30 @@ def test_pan_unit_streams_state_follows_rate_and_stops_at_rest(tmp_path: Path, e
     assert read_home_file(Path(cfg.biclops.home_file)) == {"pan": (0, 12000), "tilt": (0, 12000)}
 
 
-def _stored_unit(tmp_path: Path, emu: PtyBiclopsEmulator, **biclops: object) -> BiclopsPanUnit:
+def _stored_unit(tmp_path: Path, timeline: Timeline, emu: Emulator, **biclops: object) -> BiclopsPanUnit:
     """A pan unit on the emulator, its zero loaded from a home file (no homing run)."""
     cfg = _cfg(tmp_path, homing="stored", **biclops)
     write_home_file(Path(cfg.biclops.home_file), {"pan": (0, 12000), "tilt": (0, 12000)})
-    return BiclopsPanUnit(cfg, port=emu.port)
+    return BiclopsPanUnit(cfg, port=emu.port, **timeline.timing())  # type: ignore[arg-type]
 
 
-async def _slew_out(unit: BiclopsPanUnit, emu: PtyBiclopsEmulator) -> None:
+async def _slew_out(unit: BiclopsPanUnit, timeline: Timeline, emu: Emulator) -> None:
     """Start the unit and pan it at 120 deg/s until it is past 59 deg, still moving."""
-    await unit.start()
+    await timeline.run(unit.start())
     unit.command_rate(math.radians(120))
-    assert await asyncio.to_thread(_until, lambda: _angle(emu, 0) > math.radians(59), 3.0)
+    assert timeline.until(lambda: _angle(emu, 0) > math.radians(59), 3.0)
 
 
-def test_stop_after_park_waits_for_the_park_on_the_unit(tmp_path: Path, emulator) -> None:
+def test_stop_after_park_waits_for_the_park_on_the_unit(timeline: Timeline, tmp_path: Path, emulator) -> None:
     """SIGTERM's sequence (rate 0, park, stop) at once, the pan far out: the unit ends at the park angle."""
     emu = emulator()
-    unit = _stored_unit(tmp_path, emu)
+    unit = _stored_unit(tmp_path, timeline, emu)
 
     async def scenario() -> None:
-        await _slew_out(unit, emu)
+        await _slew_out(unit, timeline, emu)
         unit.command_rate(0.0)
         unit.park()
-        await unit.stop()
+        await timeline.run(unit.stop(), last=True)
 
     with capture_logs() as logs:
         asyncio.run(scenario())
@@ -558,39 +647,39 @@ def test_stop_after_park_waits_for_the_park_on_the_unit(tmp_path: Path, emulator
     assert [e["event"] for e in logs if e["event"].startswith("biclops_park")] == ["biclops_parked"]
 
 
-def test_a_park_that_cannot_finish_is_logged_and_halted(tmp_path: Path, emulator) -> None:
+def test_a_park_that_cannot_finish_is_logged_and_halted(timeline: Timeline, tmp_path: Path, emulator) -> None:
     emu = emulator()
-    unit = _stored_unit(tmp_path, emu, park_timeout_s=0.1)
+    unit = _stored_unit(tmp_path, timeline, emu, park_timeout_s=0.1)
 
     async def scenario() -> None:
-        await _slew_out(unit, emu)
+        await _slew_out(unit, timeline, emu)
         unit.park()
-        await unit.stop()
+        await timeline.run(unit.stop(), last=True)
 
     with capture_logs() as logs:
         asyncio.run(scenario())
     (warning,) = [e for e in logs if e["event"] == "biclops_park_incomplete"]
     assert warning["timeout_s"] == 0.1 and "did not finish in time" in warning["error"]
-    assert _until(lambda: _rate(emu, 0) == 0.0) and _angle(emu, 0) > math.radians(30)  # halted on the way
+    assert timeline.until(lambda: _rate(emu, 0) == 0.0) and _angle(emu, 0) > math.radians(30)  # halted on the way
 
 
-def test_a_frozen_host_leaves_the_pan_stopped_within_the_command_horizon(tmp_path: Path, emulator) -> None:
+def test_a_frozen_host_leaves_the_pan_stopped_within_the_command_horizon(timeline: Timeline, tmp_path: Path, emulator) -> None:
     """The default horizon (0.5 s): the unit hears nothing more (a host stopped with SIGSTOP, a dead
     adapter) and the axis stops where the last command aimed, half a second of travel on."""
     assert PfdConfig().biclops.command_horizon_s == 0.5
     emu = emulator()
-    unit = _stored_unit(tmp_path, emu)
+    unit = _stored_unit(tmp_path, timeline, emu)
     rate = math.radians(100)
 
     async def scenario() -> float:
-        await unit.start()
+        await timeline.run(unit.start())
         unit.command_rate(rate)
-        assert await asyncio.to_thread(_until, lambda: _angle(emu, 0) > math.radians(20), 3.0)
+        assert timeline.until(lambda: _angle(emu, 0) > math.radians(20), 3.0)
         with emu.lock:
             emu.core.silence(60.0)
             frozen_at = emu.core.axis_angle(0)
-        assert await asyncio.to_thread(_until, lambda: _rate(emu, 0) == 0.0, 3.0)
-        await unit.stop()
+        assert timeline.until(lambda: _rate(emu, 0) == 0.0, 3.0)
+        await timeline.run(unit.stop(), last=True)
         return frozen_at
 
     frozen_at = asyncio.run(scenario())
@@ -598,33 +687,31 @@ def test_a_frozen_host_leaves_the_pan_stopped_within_the_command_horizon(tmp_pat
     assert _angle(emu, 0) - frozen_at <= rate * (0.5 + 1.0 / PfdConfig().biclops.poll_hz) + math.radians(0.5)
 
 
-def test_pan_unit_recovers_from_lost_replies_and_rehomes_after_a_power_glitch(tmp_path: Path, emulator) -> None:
+def test_pan_unit_recovers_from_lost_replies_and_rehomes_after_a_power_glitch(timeline: Timeline, tmp_path: Path, emulator) -> None:
     emu = emulator(start_angle_deg=(30.0, 0.0))
     cfg = _cfg(tmp_path, poll_hz=40.0, target_baud=115200, homing="stored", attempts=2)
     write_home_file(Path(cfg.biclops.home_file), {"pan": (0, 12000), "tilt": (0, 12000)})  # pan 0 = mechanical 30 deg
-    unit = BiclopsPanUnit(cfg, port=emu.port)
+    unit = BiclopsPanUnit(cfg, port=emu.port, **timeline.timing())  # type: ignore[arg-type]
 
     async def scenario() -> dict:
-        await unit.start()
+        await timeline.run(unit.start())
         unit.command_rate(math.radians(30))
-        assert await asyncio.to_thread(_until, lambda: _rate(emu, 0) > 0.0)
+        assert timeline.until(lambda: _rate(emu, 0) > 0.0)
         with emu.lock:
             emu.core.drop_replies(cfg.biclops.attempts, opcode=Op.GET_ACTUAL_POSITION)  # one read fails for good
             logged = len(emu.core.log)
-        assert await asyncio.to_thread(_until, lambda: unit.health()["recoveries"] == 1)
+        assert timeline.until(lambda: unit.health()["recoveries"] == 1)
         assert unit.health()["errors"] == {"DeviceTimeoutError": 1} and unit.health()["rehomes"] == 0
         after = _log(emu)[logged:]
         assert "SET_STOP_MODE" in after[: after.index("GET_HOST_IO_ERROR")]  # halted before reconnecting
         stale = unit.state()
         with emu.lock:
             emu.core.power_glitch()
-        deadline = time.monotonic() + 8.0
-        while time.monotonic() < deadline and unit.health()["rehomes"] < 1:
-            await asyncio.sleep(0.05)
-        await asyncio.sleep(0.2)
+        assert timeline.until(lambda: unit.health()["rehomes"] >= 1, 8.0, step=0.05)
+        timeline.pause(0.2)
         fresh = unit.state()
         assert fresh is not None and stale is not None and fresh.t > stale.t and fresh.homed
-        await unit.stop()
+        await timeline.run(unit.stop(), last=True)
         return unit.health()
 
     health = asyncio.run(scenario())

@@ -28,6 +28,7 @@ from pfd.drivers.pmd_codec import (
     split32,
 )
 from pfd.drivers.pmd_link import RESYNC_TRIES, BiclopsTransport, TraceFn
+from pfd.drivers.sleeper import WALL, Sleeper
 from pfd.drivers.pmd_tables import (
     BAUD_CODES,
     MOVE_DONE_EVENTS,
@@ -330,13 +331,15 @@ class Biclops:
         *,
         port: str | None = None,
         clock: Callable[[], float] = time.monotonic,
+        sleeper: Sleeper = WALL,
         trace: TraceFn | None = None,
     ) -> None:
         self.cfg = cfg
         self._pan_cfg = pan
         self._clock = clock
+        self._sleeper = sleeper
         self.link = BiclopsTransport(
-            port or cfg.port, timeout=cfg.reply_timeout_s, attempts=cfg.attempts, trace=trace, clock=clock
+            port or cfg.port, timeout=cfg.reply_timeout_s, attempts=cfg.attempts, trace=trace, clock=clock, sleeper=sleeper
         )
         self.version: Version | None = None
         self.sample_time_s: float | None = None
@@ -433,7 +436,7 @@ class Biclops:
             except ValueError as exc:
                 raise DeviceInitError(f"the Biclops on {link.port} reports serial mode 0x{word:04X}: {exc}") from None
             link.send(0, Op.SET_SERIAL_PORT_MODE, (mode,))
-            time.sleep(BAUD_SWITCH_SETTLE_S)
+            self._sleeper.sleep(BAUD_SWITCH_SETTLE_S)
             link.set_baud(target)
         try:
             link.sync()
@@ -590,7 +593,7 @@ class Biclops:
                 return events
             if self._clock() > deadline:
                 raise DeviceTimeoutError(f"Biclops {ax.name} {what} did not finish in time; is the axis free to move?")
-            time.sleep(POLL_S)
+            self._sleeper.sleep(POLL_S)
 
     def _move_and_wait(self, ax: _Axis, target: int, speed: float, accel: float, deadline: float, what: str) -> Event:
         self._pre_move(ax, reenable=True)
@@ -719,7 +722,7 @@ class Biclops:
                 )
             if self._clock() > deadline:
                 raise DeviceTimeoutError(f"Biclops {ax.name} homing did not finish in time; is the axis free to move?")
-            time.sleep(POLL_S)
+            self._sleeper.sleep(POLL_S)
         self._move_and_wait(ax, self._actual(i) + step, ax.home_speed, ax.home_accel, deadline, "homing")
 
     @_device_call
@@ -922,7 +925,7 @@ class Biclops:
         deadline = self._clock() + timeout
         before = self.read_position()
         while self._clock() < deadline:
-            time.sleep(period)
+            self._sleeper.sleep(period)
             now = self.read_position()
             if abs(now.pan_counts - before.pan_counts) <= 1 and abs(now.tilt_counts - before.tilt_counts) <= 1:
                 return True

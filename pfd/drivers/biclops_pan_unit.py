@@ -14,6 +14,7 @@ from typing import Any
 from pfd.config import PfdConfig
 from pfd.drivers.biclops import PAN, Biclops
 from pfd.drivers.interfaces import PanState, PanUnit
+from pfd.drivers.sleeper import WALL, Sleeper
 from pfd.errors import (
     ChecksumError,
     DeviceConnectionError,
@@ -50,8 +51,11 @@ class BiclopsPanUnit(PanUnit):
     publishing (readings go stale, which stops the robot), and reconnects and re-homes with backoff.
     """
 
-    def __init__(self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, port: str | None = None) -> None:
-        self.device = Biclops(cfg.biclops, cfg.pan, port=port, clock=clock)
+    def __init__(
+        self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, port: str | None = None, sleeper: Sleeper = WALL
+    ) -> None:
+        self.device = Biclops(cfg.biclops, cfg.pan, port=port, clock=clock, sleeper=sleeper)
+        self._sleeper = sleeper
         self._poll_s = 1.0 / cfg.biclops.poll_hz
         self._horizon_s = cfg.biclops.command_horizon_s
         self._max_rate = cfg.pan.max_rate
@@ -187,13 +191,13 @@ class BiclopsPanUnit(PanUnit):
             except Exception as exc:  # noqa: BLE001 - the worker must outlive any fault and leave the pan at rest
                 self._fault(exc)
                 up = False
-                self._stopping.wait(backoff)
+                self._sleeper.wait(self._stopping, backoff)
                 backoff = min(2 * backoff, _BACKOFF_MAX_S)
                 continue
             next_tick += self._poll_s
             delay = next_tick - self._clock()
             if delay > 0:
-                self._stopping.wait(delay)
+                self._sleeper.wait(self._stopping, delay)
             else:
                 next_tick = self._clock()
 

@@ -30,6 +30,7 @@ from pfd.drivers.pmd_tables import (
     Status,
 )
 from pfd.drivers.serial_port import open_serial
+from pfd.drivers.sleeper import WALL, Sleeper
 from pfd.errors import (
     ChecksumError,
     DeviceConnectionError,
@@ -113,6 +114,7 @@ class BiclopsTransport:
         address: int = 0,
         trace: TraceFn | None = None,
         clock: Callable[[], float] = time.monotonic,
+        sleeper: Sleeper = WALL,
     ) -> None:
         self.port = port
         self.timeout = timeout
@@ -121,6 +123,7 @@ class BiclopsTransport:
         self.trace = trace
         self.stats = LinkStats()
         self._clock = clock
+        self._sleeper = sleeper
         self._ser: serial.SerialBase | None = None
         self._lock = threading.Lock()
         self._resync_due = False
@@ -220,7 +223,7 @@ class BiclopsTransport:
             self._write(b"\x00")
             if self._read(1):
                 self._read(1)  # a reply is at least two bytes
-                time.sleep(0.001)
+                self._sleeper.sleep(0.001)
                 self._flush_input()
                 return True
         return False

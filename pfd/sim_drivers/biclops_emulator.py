@@ -4,8 +4,10 @@ mechanics), so the real driver can be run and tested with no hardware.
 :class:`BiclopsEmulatorCore` is sans-IO and deterministic: host bytes in, reply bytes out, simulated time
 advanced explicitly. It parses and builds packets with its own code (only the constant tables are shared
 with the driver), so a codec mistake cannot hide behind its mirror image. Fault hooks make it misbehave in
-the ways a serial device does. :class:`PtyBiclopsEmulator` serves a core on a pseudo-terminal in real time,
-like a UART that sees framing errors while the host's line settings differ from the chip's.
+the ways a serial device does. :class:`BiclopsWire` is the unit's line (a UART that sees framing errors
+while the host's line settings differ from the chip's); :class:`PtyBiclopsEmulator` serves it on a
+pseudo-terminal in real time, :class:`InProcessBiclopsEmulator` on an in-process ``emu://`` port on a
+virtual clock.
 """
 
 from __future__ import annotations
@@ -32,8 +34,10 @@ from pfd.drivers.pmd_tables import (
     ProfileMode,
     Status,
 )
+from pfd.sim_drivers.inproc_link import InProcessLink
 from pfd.sim_drivers.pmd_axis import FIXED_ONE, PINS, Mechanics, PmdAxis, PmdChip, count
 from pfd.sim_drivers.pty_link import LineSettings, PtyLink
+from pfd.sim_drivers.virtual_clock import VirtualClock
 
 _OPCODES: dict[int, Op] = {int(op): op for op in WORDS}
 _NONSTANDARD_BAUDS = frozenset({250000, 416667})
@@ -268,6 +272,10 @@ class BiclopsEmulatorCore:
                 self._rx += data
                 self._parse(out)
         return bytes(out)
+
+    def next_reply_at(self) -> float:
+        """Simulated time at which the next delayed reply leaves the chip (inf if none is held)."""
+        return min((at for at, _ in self._outbox), default=math.inf)
 
     def _due(self) -> bytes:
         due = [data for at, data in self._outbox if at <= self.t]
@@ -671,6 +679,72 @@ class BiclopsEmulatorCore:
         self._silent_until = self.t + seconds
 
 
+class BiclopsWire:
+    """The unit's serial side, sans-IO, shared by the pty and the in-process servers: the host's bytes reach
+    the chip only at the chip's line setting (like a UART that sees framing errors otherwise), and its
+    replies go out ``reply_latency_s`` later, reaching the host only at the host's setting."""
+
+    def __init__(self, core: BiclopsEmulatorCore) -> None:
+        self.core = core
+        self._last: float | None = None
+        self._previous: LineSettings | None = None
+        self._pending: list[tuple[float, bytes, bool]] = []
+        """(due on the clock, bytes, framed: a chip reply that needs the right line setting)."""
+
+    def line_ok(self, line: LineSettings) -> bool:
+        """Whether the host's line setting reaches the chip (and the adapter can produce it)."""
+        if self.core.options.refuse_nonstandard_baud and line.baud in _NONSTANDARD_BAUDS:
+            return False
+        return (line.baud, line.stop_bits) == (self.core.baud, self.core.stop_bits)
+
+    def hear(self, now: float, data: bytes, line: LineSettings | None) -> None:
+        """Advance the chip to clock time ``now`` and give it what the host wrote (b"" just lets time pass)."""
+        core = self.core
+        if self._last is None:
+            self._last = now
+        core.advance(max(0.0, now - self._last))
+        self._last = max(self._last, now)
+        noise = b""
+        # Bytes read now may have been written just before the host changed its line setting.
+        if data and not any(s is not None and self.line_ok(s) for s in (line, self._previous)):
+            core.counters["dropped_bytes"] += len(data)
+            if core.options.on_baud_mismatch == "garbage":
+                noise = core._garbage(1 + len(data) // 4)
+            data = b""
+        out = core.feed(data)
+        self._previous = line
+        for chunk, framed in ((out, True), (noise, False)):
+            if chunk:
+                self._pending.append((now + core.options.reply_latency_s, chunk, framed))
+
+    def next_due(self) -> float:
+        """Clock time of the next reply to go out, or of the next delayed reply to leave the chip."""
+        due = self._pending[0][0] if self._pending else math.inf
+        held = self.core.next_reply_at()
+        if held < math.inf and self._last is not None:
+            due = min(due, self._last + held - self.core.t)
+        return due
+
+    def due(self, now: float, line: LineSettings | None) -> bytes:
+        """The bytes that reach the host by ``now`` (None: unplugged, they go nowhere)."""
+        if not self._pending or self._pending[0][0] > now:
+            return b""
+        due = [(data, framed) for at, data, framed in self._pending if at <= now]
+        self._pending = [entry for entry in self._pending if entry[0] > now]
+        if line is None:
+            return b""
+        reaches = self.line_ok(line)
+        chunks = []
+        for data, framed in due:
+            if reaches or not framed:
+                chunks.append(data)
+                continue
+            self.core.counters["replies_lost_on_line"] += 1
+            if self.core.options.on_baud_mismatch == "garbage":
+                chunks.append(self.core._garbage(len(data)))
+        return b"".join(chunks)
+
+
 class PtyBiclopsEmulator:
     """A core served on a pseudo-terminal in real time; open :attr:`port` with pyserial."""
 
@@ -684,13 +758,12 @@ class PtyBiclopsEmulator:
         self.core = core if core is not None else BiclopsEmulatorCore()
         self.lock = threading.Lock()
         self._clock = clock
+        self._wire = BiclopsWire(self.core)
         self._link = PtyLink(name, baud=self.core.baud)
         self.port = self._link.port
         self._io_lock = threading.Lock()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
-        self._pending: list[tuple[float, bytes, bool]] = []
-        """(due on the clock, bytes, framed: a chip reply that needs the right line setting)."""
 
     def start(self) -> None:
         if self._thread is None:
@@ -722,19 +795,10 @@ class PtyBiclopsEmulator:
         with self._io_lock:
             self._link.replug()
 
-    def _line_ok(self, line: LineSettings) -> bool:
-        """Whether the host's line setting reaches the chip (and the adapter can produce it)."""
-        if self.core.options.refuse_nonstandard_baud and line.baud in _NONSTANDARD_BAUDS:
-            return False
-        return (line.baud, line.stop_bits) == (self.core.baud, self.core.stop_bits)
-
     def _serve(self) -> None:
-        last = self._clock()
-        previous: LineSettings | None = None
         while not self._stopping.is_set():
-            wait = _TICK_S
-            if self._pending:
-                wait = min(wait, max(0.0, self._pending[0][0] - self._clock()))
+            with self.lock:
+                wait = min(_TICK_S, max(0.0, self._wire.next_due() - self._clock()))
             with self._io_lock:
                 connected = self._link.connected
                 data = self._link.read(wait) if connected else b""
@@ -742,44 +806,78 @@ class PtyBiclopsEmulator:
             if not connected:
                 self._stopping.wait(wait)
             now = self._clock()
-            noise = b""
             with self.lock:
-                self.core.advance(max(0.0, now - last))
-                last = max(last, now)
-                # Bytes read now may have been written just before the host changed its line setting.
-                if data and not any(s is not None and self._line_ok(s) for s in (line, previous)):
-                    self.core.counters["dropped_bytes"] += len(data)
-                    if self.core.options.on_baud_mismatch == "garbage":
-                        noise = self.core._garbage(1 + len(data) // 4)
-                    data = b""
-                out = self.core.feed(data)
-                latency = self.core.options.reply_latency_s
-            previous = line
-            for chunk, framed in ((out, True), (noise, False)):
-                if chunk:
-                    self._pending.append((now + latency, chunk, framed))
+                self._wire.hear(now, data, line)
             self._write_due(now)
 
     def _write_due(self, now: float) -> None:
         """Write what is due; a reply reaches the host only at the chip's line setting, noise always does."""
-        if not self._pending or self._pending[0][0] > now:
-            return
-        due = [(data, framed) for at, data, framed in self._pending if at <= now]
-        self._pending = [entry for entry in self._pending if entry[0] > now]
         with self._io_lock:
             line = self._link.line_settings() if self._link.connected else None
-        if line is None:
-            return  # unplugged: the bytes go nowhere
-        chunks = []
         with self.lock:
-            reaches = self._line_ok(line)
-            for data, framed in due:
-                if reaches or not framed:
-                    chunks.append(data)
-                    continue
-                self.core.counters["replies_lost_on_line"] += 1
-                if self.core.options.on_baud_mismatch == "garbage":
-                    chunks.append(self.core._garbage(len(data)))
-        if chunks:
+            data = self._wire.due(now, line)
+        if data:
             with self._io_lock:
-                self._link.write(b"".join(chunks))
+                self._link.write(data)
+
+
+class _Synced:
+    """A lock that, once taken, has run the emulator up to the clock's time (so the core shows the present)."""
+
+    def __init__(self, link: InProcessLink) -> None:
+        self._link = link
+
+    def __enter__(self) -> None:
+        self._link.lock.acquire()
+        self._link.sync()
+
+    def __exit__(self, *exc: object) -> None:
+        self._link.lock.release()
+
+
+class InProcessBiclopsEmulator:
+    """A core behind an in-process ``emu://`` port on a virtual clock; open :attr:`port` with pyserial.
+
+    The same line behaviour as :class:`PtyBiclopsEmulator` (it shares :class:`BiclopsWire`); the chip runs
+    whenever the host touches the line or a test takes :attr:`lock`.
+    """
+
+    def __init__(self, core: BiclopsEmulatorCore | None = None, *, clock: VirtualClock, name: str = "biclops") -> None:
+        self.core = core if core is not None else BiclopsEmulatorCore()
+        self.clock = clock
+        self._wire = BiclopsWire(self.core)
+        self._link = InProcessLink(clock, self, name, baud=self.core.baud)
+        self.port = self._link.port
+        self.lock = _Synced(self._link)
+        self._wire.hear(clock(), b"", None)
+
+    def __enter__(self) -> InProcessBiclopsEmulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        """Remove the port (final)."""
+        self._link.close()
+
+    def unplug(self) -> None:
+        """The adapter is pulled out: the port vanishes; the unit itself stays powered and keeps its state."""
+        self._link.unplug()
+
+    def replug(self) -> None:
+        self._link.replug()
+
+    def _line(self) -> LineSettings | None:
+        return self._link.line_settings() if self._link.connected else None
+
+    def run_to(self, now: float) -> None:
+        self._wire.hear(now, b"", self._line())
+        self._link.write(self._wire.due(now, self._line()))
+
+    def next_due(self) -> float:
+        return self._wire.next_due()
+
+    def receive(self, now: float, data: bytes) -> None:
+        self._wire.hear(now, data, self._line())
+        self._link.write(self._wire.due(now, self._line()))
