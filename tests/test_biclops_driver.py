@@ -196,29 +196,9 @@ class Timeline:
             self.pause(step)
         return True
 
-    async def run(self, step: Awaitable[None], *, last: bool = False, tick: float = 0.05) -> None:
-        """Await a pan unit's start or stop, whose work runs in threads waiting on the clock.
-
-        On the virtual clock, time is let run ``tick`` by ``tick`` until it is done; then the unit's worker
-        is held where the last tick ended, or (``last``) the clock is let go since no thread waits on it.
-        """
-        if self.clock is None:
-            await step
-            return
-        clock = self.clock
-        if math.isinf(clock.limit):
-            clock.hold()
-        task = asyncio.ensure_future(step)
-        while True:
-            ticker = asyncio.ensure_future(asyncio.to_thread(clock.advance, tick))
-            await asyncio.wait({task, ticker}, return_when=asyncio.FIRST_COMPLETED)
-            if task.done():
-                break
-            await ticker
-        if last:
-            clock.release()
-        await ticker
-        await task
+    async def run(self, step: Awaitable[None], *, last: bool = False) -> None:
+        """Await a pan unit's start or stop (see :meth:`VirtualClock.pace`)."""
+        await (step if self.clock is None else self.clock.pace(step, last=last))
 
     def close(self) -> None:
         if self.clock is not None:

@@ -1,22 +1,29 @@
-"""The S300 driver over a real pseudo-terminal, against the byte-accurate emulator."""
+"""The S300 driver against the byte-accurate emulator: through an in-process port on a virtual clock
+(tests/s300_rig.py), and over a real pseudo-terminal in the ``realtime`` test and where a read times out."""
 
 from __future__ import annotations
 
 import asyncio
 import itertools
 import math
-import threading
 import time
 
 import numpy as np
 import pytest
+from s300_rig import S300Rig
 
 from pfd.config import PfdConfig, S300Config
 from pfd.drivers.interfaces import LaserScan
-from pfd.drivers.sick_s300 import S300Laser, S300LaserScanner, S300Scan, scan_clock
+from pfd.drivers.sick_s300 import S300Laser, S300LaserScanner, scan_clock
 from pfd.errors import DeviceConnectionError, DeviceTimeoutError
 from pfd.sim_drivers.pty_link import PtyLink
-from pfd.sim_drivers.s300_emulator import PtyS300Emulator, person_scene, room_scene
+from pfd.sim_drivers.s300_emulator import (
+    InProcessS300Emulator,
+    PtyS300Emulator,
+    person_scene,
+    room_scene,
+)
+from pfd.sim_drivers.virtual_clock import VirtualClock
 
 ROOM = room_scene(4.0, 6.0, x=0.5, y=0.5)
 """Off-centre in a 4 x 6 m room: the wall is 2.5 m ahead, 1.5 m to the left, 2.5 m to the right."""
@@ -27,42 +34,52 @@ def expected_ranges(words: np.ndarray, range_max: float = 29.5) -> np.ndarray:
     return np.where(r > range_max, np.inf, r)
 
 
-def read_for(laser: S300Laser, seconds: float) -> list[S300Scan]:
-    out = []
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        out.append(laser.read(0.5))
-    return out
-
-
-def test_25_scans_per_second_in_order_and_the_driver_never_writes() -> None:
+@pytest.mark.realtime
+def test_over_a_real_pty_25_scans_per_second_in_order_and_the_driver_never_writes() -> None:
     with PtyS300Emulator(ROOM, seed=1) as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        scans = read_for(laser, 2.0)
+        scans = []
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            scans.append(laser.read(0.5))
         health = laser.health()
         numbers = [s.scan_number for s in scans]
         assert 46 <= len(scans) <= 54
         assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))
-        assert np.all(np.diff([s.telegram_number for s in scans]) == 1)
         assert 24.0 <= health.telegrams_per_s <= 26.0
+        assert (health.dropped_scans, health.crc_failures, health.skipped_by_reader) == (0, 0, 0)
+        assert emu.host_bytes_written == 0
+
+
+def test_25_scans_per_second_in_order_and_the_driver_never_writes() -> None:
+    with S300Rig(ROOM, seed=1) as rig:
+        rig.run(2.0)
+        scans = rig.arrived()
+        health = rig.laser.health()
+        numbers = [s.scan_number for s in scans]
+        assert len(scans) == 49  # scan k is in at 40 ms * (k + 1) + its 22 ms on the line: 0..48 by 2 s
+        assert numbers == list(range(49))
+        assert np.all(np.diff([s.telegram_number for s in scans]) == 1)
+        assert health.telegrams_per_s == pytest.approx(25.0)
+        assert np.allclose(np.diff([s.received for s in scans]), 0.04)
         assert (health.dropped_scans, health.crc_failures, health.skipped_by_reader) == (0, 0, 0)
         assert health.connected and health.variant == "1.03-fields" and health.last_status == "ok"
         assert not health.stale and health.stale_reads == 0
-        assert emu.host_bytes_written == 0
+        assert rig.emu.host_bytes_written == 0
 
 
-@pytest.mark.slow
 def test_ten_seconds_without_a_drop() -> None:
-    with PtyS300Emulator(ROOM, seed=2, chunking="random") as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        scans = read_for(laser, 10.0)
+    with S300Rig(ROOM, seed=2, chunking="random") as rig:
+        rig.run(10.0)
+        scans = rig.arrived()
         numbers = [s.scan_number for s in scans]
         assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))
-        assert len(scans) >= 245 and laser.health().dropped_scans == 0
-        assert emu.host_bytes_written == 0
+        assert len(scans) >= 245 and rig.laser.health().dropped_scans == 0
+        assert rig.emu.host_bytes_written == 0
 
 
 def test_angles_and_ranges_match_the_room() -> None:
-    with PtyS300Emulator(ROOM) as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        scan = laser.read(1.0)
+    with S300Rig(ROOM) as rig:
+        scan = rig.read()
     assert scan.angles.shape == scan.ranges_m.shape == (541,)
     assert scan.angles[0] == pytest.approx(math.radians(-135)) and scan.angles[540] == pytest.approx(math.radians(135))
     assert scan.angles[270] == pytest.approx(0.0, abs=1e-12)
@@ -80,11 +97,10 @@ def test_a_person_ahead_left_and_an_inverted_mount() -> None:
     scene = person_scene(lambda t: (1.5, 0.5), room=(4.0, 6.0))
     words = scene(0, 0.0)
     bearing_index = 270 + round(math.degrees(math.atan2(0.5, 1.5)) / 0.5)
-    with PtyS300Emulator(scene) as emu:
-        with S300Laser(S300Config(), port=emu.port) as laser:
-            upright = laser.read(1.0)
-        with S300Laser(S300Config(inverted=True), port=emu.port) as laser:
-            inverted = laser.read(1.0)
+    with S300Rig(scene) as rig:
+        upright = rig.read()
+        rig.reopen(S300Config(inverted=True))
+        inverted = rig.read()
     np.testing.assert_array_equal(upright.ranges_m, expected_ranges(words))
     person = np.flatnonzero(upright.ranges_m < 1.9)
     assert abs(person.mean() - bearing_index) <= 1 and len(person) > 10
@@ -101,8 +117,8 @@ def test_reflector_protective_and_far_beams() -> None:
     words[10] |= 0x2000
     words[20] |= 0x4000
     words[30] = 2996  # 29.96 m: beyond range_max 29.5
-    with PtyS300Emulator(lambda n, t: words) as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        scan = laser.read(1.0)
+    with S300Rig(lambda n, t: words) as rig:
+        scan = rig.read()
     assert np.flatnonzero(scan.intensities).tolist() == [10] and scan.intensities.dtype == np.float32
     assert np.flatnonzero(scan.protective).tolist() == [20]
     assert math.isinf(scan.ranges_m[30]) and scan.ranges_m[10] == 10.0 and scan.ranges_m[20] == 10.0
@@ -110,8 +126,9 @@ def test_reflector_protective_and_far_beams() -> None:
 
 
 def test_stamps_follow_scan_numbers_not_usb_jitter() -> None:
-    with PtyS300Emulator(ROOM, chunking="random", seed=3) as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        scans = read_for(laser, 1.6)
+    with S300Rig(ROOM, chunking="random", seed=3) as rig:
+        rig.run(1.6)
+        scans = rig.arrived()
     stamps = np.array([s.stamp for s in scans[5:]])
     received = np.array([s.received for s in scans[5:]])
     stamp_jitter, arrival_jitter = np.diff(stamps) - 0.04, np.diff(received) - 0.04
@@ -123,26 +140,21 @@ def test_stamps_follow_scan_numbers_not_usb_jitter() -> None:
 
 
 def test_read_latest_callbacks_and_iterator() -> None:
-    with PtyS300Emulator(ROOM) as emu, S300Laser(S300Config(), port=emu.port) as laser:
+    with S300Rig(ROOM) as rig:
+        laser = rig.laser
         seen: list[int] = []
-        got = threading.Event()
-
-        def on_scan(scan: S300Scan) -> None:
-            seen.append(scan.scan_number)
-            if len(seen) >= 3:
-                got.set()
-
-        remove = laser.add_callback(on_scan)
-        assert got.wait(1.0)
+        remove = laser.add_callback(lambda scan: seen.append(scan.scan_number))
+        rig.run(0.15)
+        assert seen == [0, 1, 2]  # called from the reader thread, in order
         remove()
-        frozen = len(seen)
+        rig.run(0.2)
+        assert seen == [0, 1, 2]
         first = [s.scan_number for s in itertools.islice(laser.scans(), 4)]
-        assert first == list(range(first[0], first[0] + 4))
-        assert len(seen) <= frozen + 1  # at most one call was under way when it was removed
+        assert first == [0, 1, 2, 3]
         newest = laser.read_latest(max_age=0.5)
-        assert newest is not None and newest.scan_number >= first[-1]
+        assert newest is not None and newest.scan_number == 7
         assert laser.read_latest(max_age=0.0) is None  # every scan is at least the latency old
-    time.sleep(0.25)
+    rig.clock.sleep(0.25)
     assert laser.read_latest(max_age=0.2) is None  # nothing new came
     assert list(laser.scans()) == []  # closed: the iterator ends
 
@@ -159,17 +171,17 @@ def test_a_silent_port_times_out_with_advice() -> None:
 
 
 def test_a_baud_mismatch_times_out_and_says_bytes_came() -> None:
-    with PtyS300Emulator(baud=115200) as emu, S300Laser(S300Config(timeout_s=0.5), port=emu.port) as laser:
+    with S300Rig(baud=115200) as rig:
         with pytest.raises(DeviceTimeoutError, match="continuous output at this baud"):
-            laser.read()
-        assert laser.health().bytes_received > 0 and laser.health().telegrams == 0
+            rig.read(0.5)
+        assert rig.laser.health().bytes_received > 0 and rig.laser.health().telegrams == 0
 
 
 def test_missing_or_busy_port() -> None:
     with pytest.raises(DeviceConnectionError, match="cannot open the S300 laser scanner on .*adapter plugged in"):
         S300Laser(S300Config(), port="/nonexistent/ttyUSB9").open()
-    with PtyLink("busy") as link, S300Laser(S300Config(), port=link.port), pytest.raises(DeviceConnectionError):
-        S300Laser(S300Config(), port=link.port).open()  # opened exclusively
+    with S300Rig() as rig, pytest.raises(DeviceConnectionError, match="cannot open the S300 laser scanner on emu://"):
+        rig.driver(S300Config()).open()  # opened exclusively
 
 
 def test_read_before_open_says_so() -> None:
@@ -178,24 +190,27 @@ def test_read_before_open_says_so() -> None:
 
 
 def test_laser_scanner_adapter_publishes_interface_scans() -> None:
-    async def run(emu: PtyS300Emulator) -> tuple[LaserScan, LaserScan | None]:
-        scanner = S300LaserScanner(PfdConfig(), port=emu.port)
+    clock = VirtualClock()
+    emu = InProcessS300Emulator(ROOM, clock=clock)
+
+    async def run() -> tuple[LaserScan, LaserScan | None]:
+        scanner = S300LaserScanner(PfdConfig(), port=emu.port, clock=clock, sleeper=clock)
         assert scanner.latest() is None
-        await scanner.start()
+        await clock.pace(scanner.start())
         try:
             first = scanner.latest()
             assert first is not None and scanner.latest() is first  # the same scan is converted once
             emu.faults.standby = True
-            await asyncio.sleep(0.2)
+            clock.advance(0.2)
             blind = scanner.latest()
             health = scanner.health()
             assert health.last_status == "standby"
         finally:
-            await scanner.stop()
+            await clock.pace(scanner.stop(), last=True)
         return first, blind
 
-    with PtyS300Emulator(ROOM) as emu:
-        first, blind = asyncio.run(run(emu))
+    with emu:
+        first, blind = asyncio.run(run())
     assert isinstance(first, LaserScan)
     np.testing.assert_array_equal(first.ranges, expected_ranges(ROOM(0, 0.0)))
     assert first.range_max == 29.5 and first.angles[270] == pytest.approx(0.0, abs=1e-12)

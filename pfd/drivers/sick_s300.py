@@ -30,6 +30,7 @@ from pfd.drivers.device_clock import DeviceClock
 from pfd.drivers.interfaces import LaserScan, LaserScanner
 from pfd.drivers.s300_telegram import SCAN_NUMBER_MODULO, S300Parser, S300Telegram
 from pfd.drivers.serial_port import open_serial
+from pfd.drivers.sleeper import WALL, Sleeper
 from pfd.errors import DeviceConnectionError, DeviceTimeoutError
 from pfd.log import get_logger
 
@@ -122,10 +123,13 @@ def scan_clock(latency_s: float) -> DeviceClock:
 class S300Laser:
     """The scanner on one port; opened exclusively, read by a thread, never written to."""
 
-    def __init__(self, cfg: S300Config, *, clock: Callable[[], float] = time.monotonic, port: str | None = None) -> None:
+    def __init__(
+        self, cfg: S300Config, *, clock: Callable[[], float] = time.monotonic, port: str | None = None, sleeper: Sleeper = WALL
+    ) -> None:
         self.cfg = cfg
         self.port = port or cfg.port
         self._clock = clock
+        self._sleeper = sleeper
         self._parser = S300Parser(strict=cfg.strict)
         self._scan_clock = scan_clock(cfg.latency_s)
         self._angles: dict[int, NDArray[np.float64]] = {}
@@ -283,7 +287,7 @@ class S300Laser:
         while not self._closing.is_set():
             ser = self._serial
             if ser is None:
-                if self._closing.wait(backoff):
+                if self._sleeper.wait(self._closing, backoff):
                     break
                 try:
                     ser = self._open_port()
@@ -436,8 +440,10 @@ class S300Laser:
 class S300LaserScanner(LaserScanner):
     """The S300 behind the daemon's :class:`~pfd.drivers.interfaces.LaserScanner` interface."""
 
-    def __init__(self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, port: str | None = None) -> None:
-        self.laser = S300Laser(cfg.s300, clock=clock, port=port)
+    def __init__(
+        self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, port: str | None = None, sleeper: Sleeper = WALL
+    ) -> None:
+        self.laser = S300Laser(cfg.s300, clock=clock, port=port, sleeper=sleeper)
         self._last: tuple[S300Scan, LaserScan] | None = None
         self._blind: dict[int, NDArray[np.float64]] = {}
 

@@ -3,9 +3,10 @@
 Two faces. :class:`S300StreamGenerator` is sans-IO and deterministic for a seed: it builds telegrams (size
 field big-endian, everything from the version on little-endian, CRC-16/CCITT-FALSE from offset 4, low byte
 first) and a stream of them with faults injected, and it keeps in :attr:`~S300StreamGenerator.stats` exactly
-what a perfect parser reading that stream should count. :class:`PtyS300Emulator` puts the generator behind a
-pseudo-terminal and paces it like the scanner's line: a scan every 40 ms, each telegram taking its line time
-at the configured baud, delivered in USB-like pieces.
+what a perfect parser reading that stream should count. The scanner's line paces it: a scan every 40 ms,
+each telegram taking its line time at the configured baud, delivered in USB-like pieces; that schedule is
+sans-IO too, and served either behind a pseudo-terminal in real time (:class:`PtyS300Emulator`) or behind an
+in-process ``emu://`` port on a virtual clock (:class:`InProcessS300Emulator`).
 
 The bytes are built here with their own code, never with the driver's codec, so that a mistake in one
 cannot hide behind its mirror image; published byte vectors pin both.
@@ -18,7 +19,7 @@ import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pfd.log import get_logger
+from pfd.sim_drivers.inproc_link import InProcessLink
 from pfd.sim_drivers.pty_link import PtyLink
 from pfd.sim_drivers.s300_scenes import (
     SCAN_PERIOD_S,
@@ -38,10 +40,12 @@ from pfd.sim_drivers.s300_scenes import (
     room_scene,
     words_from_ranges,
 )
+from pfd.sim_drivers.virtual_clock import VirtualClock
 
 __all__ = [
     "STANDBY_WORD",
     "VARIANTS",
+    "InProcessS300Emulator",
     "PtyS300Emulator",
     "S300Faults",
     "S300StreamGenerator",
@@ -460,8 +464,14 @@ class S300StreamGenerator:
 CHUNKINGS = ("whole", "usb64", "random")
 
 
-class PtyS300Emulator:
-    """The generator behind a real pseudo-terminal, paced like the scanner's line in ``clock`` time.
+Schedule = Generator[float, float, None]
+"""The scanner's line as a coroutine: it yields the clock time it next has something to do and is sent the
+clock time it is resumed at (later than asked, when a thread wakes late)."""
+
+
+class _S300Line:
+    """The generator paced like the scanner's line in clock time, sans-IO, shared by the pty and the
+    in-process emulators: they differ only in how bytes reach the host and how time passes.
 
     A scan finishes every 40 ms; whenever the line is free the newest finished scan is sent, taking
     T * 10 / baud seconds, so below 500 kBd scan numbers jump while telegram numbers count on. Bytes are
@@ -469,6 +479,146 @@ class PtyS300Emulator:
     random pieces with jittered gaps). If the host's line settings are at another baud, it sees garbage of
     the same duration instead (or silence), as from a real scanner; while unplugged or paused, nothing.
     """
+
+    def __init__(
+        self,
+        scene: Scene | None,
+        *,
+        baud: int,
+        variant: str,
+        chunking: str,
+        faults: S300Faults | None,
+        seed: int,
+        on_baud_mismatch: str,
+    ) -> None:
+        if baud <= 0:
+            raise ValueError(f"baud must be positive, got {baud}")
+        if chunking not in CHUNKINGS:
+            raise ValueError(f"chunking must be one of {CHUNKINGS}, got {chunking!r}")
+        if on_baud_mismatch not in ("garbage", "silence"):
+            raise ValueError(f"on_baud_mismatch must be 'garbage' or 'silence', got {on_baud_mismatch!r}")
+        self.baud = baud
+        self.chunking = chunking
+        self.on_baud_mismatch = on_baud_mismatch
+        self.generator = S300StreamGenerator(scene, variant=variant, faults=faults, seed=seed)
+        self.faults = self.generator.faults
+        self.host_bytes_written = 0
+        self._rng = np.random.default_rng([seed, 1])  # its own stream: pacing never changes the telegrams
+        self._mismatched_scans = 0
+        self._last_length = FULL_SCAN_BYTES  # until the first telegram says otherwise
+
+    # what a transport provides
+
+    def _host_baud(self) -> int | None:
+        """The baud rate the host set, None while unplugged."""
+        raise NotImplementedError
+
+    def _write(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def unplug(self) -> None:
+        raise NotImplementedError
+
+    def replug(self) -> None:
+        raise NotImplementedError
+
+    # the line
+
+    def _heard(self, written: bytes) -> None:
+        """Count what the host wrote: the scanner only talks."""
+        if written:
+            self.host_bytes_written += len(written)
+            _log.warning("s300 emulator: the host wrote to the scanner, which only listens", bytes=len(written), total=self.host_bytes_written)
+
+    def _schedule(self, t0: float) -> Schedule:
+        sent = -1  # newest scan handed to the line
+        line_free = t0  # when the scanner's line is free, on the scanner's own schedule
+        while True:
+            # Scan k is finished at t0 + (k + 1) * 40 ms and goes out then if the line is free; on a line too
+            # slow for every scan, the newest one finished when it frees goes instead. The schedule is the
+            # scanner's, not the transport's: a late wake-up sends what was due, it never skips a scan.
+            scan = sent + 1
+            ready = t0 + (scan + 1) * SCAN_PERIOD_S
+            if line_free > ready + 1e-9:
+                scan = math.floor((line_free - t0) / SCAN_PERIOD_S + 1e-6) - 1
+                ready = line_free
+            now = yield ready
+            queued, pause = self.faults._pop("pause")
+            if queued:
+                seconds, hangup = pause
+                _log.info("s300 emulator: pause", seconds=seconds, hangup=hangup)
+                if hangup:
+                    self.unplug()
+                now = yield now + seconds
+                if hangup:
+                    self.replug()
+                sent, line_free = math.floor((now - t0) / SCAN_PERIOD_S + 1e-6) - 2, now
+                continue
+            sent = scan
+            queued, held = self.faults._pop("burst")
+            if queued:
+                sent, line_free = yield from self._burst(held, t0, sent)
+                continue
+            data, line_s = self._scan_bytes(t0 + sent * SCAN_PERIOD_S)
+            line_free = ready + line_s
+            yield from self._send(data, ready, line_s)
+
+    def _scan_bytes(self, t: float) -> tuple[bytes, float]:
+        """The next scan's bytes as the host will see them (b"" while it hears nothing), and their line time."""
+        host_baud = self._host_baud()
+        line_s = self._last_length * _BITS_PER_BYTE / self.baud
+        if host_baud is None:
+            return b"", line_s
+        if host_baud != self.baud:
+            if self._mismatched_scans == 0:
+                _log.warning("s300 emulator: host baud differs from the scanner's", host_baud=host_baud, baud=self.baud)
+            self._mismatched_scans += 1
+            if self.on_baud_mismatch == "silence":
+                return b"", line_s
+            return self._rng.bytes(max(1, round(self._last_length * host_baud / self.baud))), line_s
+        if self._mismatched_scans:
+            _log.info("s300 emulator: host baud matches again", baud=self.baud, mismatched_scans=self._mismatched_scans)
+            self._mismatched_scans = 0
+        data = self.generator.next_scan(t)
+        if data:
+            self._last_length = len(data)
+        return data, len(data) * _BITS_PER_BYTE / self.baud
+
+    def _burst(self, n: int, t0: float, first: int) -> Generator[float, float, tuple[int, float]]:
+        """Hold the telegrams of n scans as they finish, then write them in one go; the last scan and when."""
+        held = [self._scan_bytes(t0 + first * SCAN_PERIOD_S)[0]]
+        scan = first
+        now = t0 + (first + 1) * SCAN_PERIOD_S
+        while len(held) < n:
+            scan += 1
+            now = yield t0 + (scan + 1) * SCAN_PERIOD_S
+            held.append(self._scan_bytes(t0 + scan * SCAN_PERIOD_S)[0])
+        data = b"".join(held)
+        _log.info("s300 emulator: burst", telegrams=n, bytes=len(data))
+        self._write(data)
+        return scan, now
+
+    def _pieces(self, length: int) -> list[tuple[int, float]]:
+        """(end offset, extra delay) of each piece the bytes are delivered in."""
+        if self.chunking == "whole":
+            return [(length, 0.0)]
+        if self.chunking == "usb64":
+            return [(min(end, length), 0.0) for end in range(USB_PIECE, length + USB_PIECE, USB_PIECE)]
+        ends = np.cumsum(self._rng.integers(1, _RANDOM_PIECE_MAX + 1, size=length))
+        ends = np.append(ends[ends < length], length)
+        return [(int(end), float(self._rng.uniform(0.0, _RANDOM_JITTER_S))) for end in ends]
+
+    def _send(self, data: bytes, start: float, line_s: float) -> Schedule:
+        """Write the bytes piece by piece, each once the line has carried it."""
+        begin = 0
+        for end, jitter in self._pieces(len(data)) if data else ():
+            yield start + line_s * end / len(data) + jitter
+            self._write(data[begin:end])
+            begin = end
+
+
+class PtyS300Emulator(_S300Line):
+    """The scanner's line behind a real pseudo-terminal, paced in ``clock`` time by a writer thread."""
 
     def __init__(
         self,
@@ -483,28 +633,16 @@ class PtyS300Emulator:
         name: str = "s300",
         on_baud_mismatch: str = "garbage",
     ) -> None:
-        if baud <= 0:
-            raise ValueError(f"baud must be positive, got {baud}")
-        if chunking not in CHUNKINGS:
-            raise ValueError(f"chunking must be one of {CHUNKINGS}, got {chunking!r}")
-        if on_baud_mismatch not in ("garbage", "silence"):
-            raise ValueError(f"on_baud_mismatch must be 'garbage' or 'silence', got {on_baud_mismatch!r}")
-        self.baud = baud
-        self.chunking = chunking
-        self.on_baud_mismatch = on_baud_mismatch
-        self.generator = S300StreamGenerator(scene, variant=variant, faults=faults, seed=seed)
-        self.faults = self.generator.faults
-        self.host_bytes_written = 0
+        super().__init__(
+            scene, baud=baud, variant=variant, chunking=chunking, faults=faults, seed=seed, on_baud_mismatch=on_baud_mismatch
+        )
         self._clock = clock
-        self._rng = np.random.default_rng([seed, 1])  # its own stream: pacing never changes the telegrams
         self._link = PtyLink(name, baud=baud)
         self.port = self._link.port
         self._link_lock = threading.Lock()  # the writer thread and unplug()/replug() share the link
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._origin = (0.0, 0.0)  # (clock, host monotonic) at start, to measure the clock's rate
-        self._mismatched_scans = 0
-        self._last_length = FULL_SCAN_BYTES  # until the first telegram says otherwise
 
     def start(self) -> None:
         """Start streaming (idempotent)."""
@@ -542,103 +680,26 @@ class PtyS300Emulator:
             self._link.replug()
         _log.info("s300 emulator replugged", port=self.port)
 
+    def _host_baud(self) -> int | None:
+        with self._link_lock:
+            return self._link.line_settings().baud if self._link.connected else None
+
+    def _write(self, data: bytes) -> None:
+        with self._link_lock:
+            self._link.write(data)
+
     # --- the writer thread -------------------------------------------------------------------------
 
     def _run(self) -> None:
         t0 = self._clock()
         self._origin = (t0, time.monotonic())
-        sent = -1  # newest scan handed to the line
-        line_free = t0  # when the scanner's line is free, on the scanner's own schedule
-        while not self._stop.is_set():
-            # Scan k is finished at t0 + (k + 1) * 40 ms and goes out then if the line is free; on a line too
-            # slow for every scan, the newest one finished when it frees goes instead. The schedule is the
-            # scanner's, not this thread's: a late wake-up sends what was due, it never skips a scan.
-            scan = sent + 1
-            ready = t0 + (scan + 1) * SCAN_PERIOD_S
-            if line_free > ready + 1e-9:
-                scan = math.floor((line_free - t0) / SCAN_PERIOD_S + 1e-6) - 1
-                ready = line_free
-            self._sleep_until(ready)
-            queued, pause = self.faults._pop("pause")
-            if queued:
-                self._pause(*pause)
-                now = self._clock()
-                sent, line_free = math.floor((now - t0) / SCAN_PERIOD_S + 1e-6) - 2, now
-                continue
+        schedule = self._schedule(t0)
+        wake = next(schedule)
+        while True:
+            self._sleep_until(wake)
             if self._stop.is_set():
                 break
-            sent = scan
-            queued, held = self.faults._pop("burst")
-            if queued:
-                sent = self._burst(held, t0, sent)
-                line_free = self._clock()
-                continue
-            data, line_s = self._scan_bytes(t0 + sent * SCAN_PERIOD_S)
-            line_free = ready + line_s
-            self._send(data, ready, line_s)
-
-    def _scan_bytes(self, t: float) -> tuple[bytes, float]:
-        """The next scan's bytes as the host will see them (b"" while it hears nothing), and their line time."""
-        with self._link_lock:
-            host_baud = self._link.line_settings().baud if self._link.connected else None
-        line_s = self._last_length * _BITS_PER_BYTE / self.baud
-        if host_baud is None:
-            return b"", line_s
-        if host_baud != self.baud:
-            if self._mismatched_scans == 0:
-                _log.warning("s300 emulator: host baud differs from the scanner's", host_baud=host_baud, baud=self.baud)
-            self._mismatched_scans += 1
-            if self.on_baud_mismatch == "silence":
-                return b"", line_s
-            return self._rng.bytes(max(1, round(self._last_length * host_baud / self.baud))), line_s
-        if self._mismatched_scans:
-            _log.info("s300 emulator: host baud matches again", baud=self.baud, mismatched_scans=self._mismatched_scans)
-            self._mismatched_scans = 0
-        data = self.generator.next_scan(t)
-        if data:
-            self._last_length = len(data)
-        return data, len(data) * _BITS_PER_BYTE / self.baud
-
-    def _burst(self, n: int, t0: float, first: int) -> int:
-        """Hold the telegrams of n scans as they finish, then write them in one go; returns the last scan."""
-        held = [self._scan_bytes(t0 + first * SCAN_PERIOD_S)[0]]
-        scan = first
-        while len(held) < n and not self._stop.is_set():
-            scan += 1
-            self._sleep_until(t0 + (scan + 1) * SCAN_PERIOD_S)
-            held.append(self._scan_bytes(t0 + scan * SCAN_PERIOD_S)[0])
-        data = b"".join(held)
-        _log.info("s300 emulator: burst", telegrams=n, bytes=len(data))
-        with self._link_lock:
-            self._link.write(data)
-        return scan
-
-    def _pause(self, seconds: float, hangup: bool) -> None:
-        _log.info("s300 emulator: pause", seconds=seconds, hangup=hangup)
-        if hangup:
-            self.unplug()
-        self._sleep_until(self._clock() + seconds)
-        if hangup:
-            self.replug()
-
-    def _pieces(self, length: int) -> list[tuple[int, float]]:
-        """(end offset, extra delay) of each piece the bytes are delivered in."""
-        if self.chunking == "whole":
-            return [(length, 0.0)]
-        if self.chunking == "usb64":
-            return [(min(end, length), 0.0) for end in range(USB_PIECE, length + USB_PIECE, USB_PIECE)]
-        ends = np.cumsum(self._rng.integers(1, _RANDOM_PIECE_MAX + 1, size=length))
-        ends = np.append(ends[ends < length], length)
-        return [(int(end), float(self._rng.uniform(0.0, _RANDOM_JITTER_S))) for end in ends]
-
-    def _send(self, data: bytes, start: float, line_s: float) -> None:
-        """Write the bytes piece by piece, each once the line has carried it."""
-        begin = 0
-        for end, jitter in self._pieces(len(data)) if data else ():
-            self._sleep_until(start + line_s * end / len(data) + jitter)
-            with self._link_lock:
-                self._link.write(data[begin:end])
-            begin = end
+            wake = schedule.send(self._clock())
 
     def _clock_rate(self) -> float:
         """Clock seconds per host second (1 until measurable), so a sped-up clock is slept for correctly."""
@@ -654,7 +715,69 @@ class PtyS300Emulator:
                 return
             with self._link_lock:
                 written = self._link.read(0.0)
-            if written:
-                self.host_bytes_written += len(written)
-                _log.warning("s300 emulator: the host wrote to the scanner, which only listens", bytes=len(written), total=self.host_bytes_written)
+            self._heard(written)
             self._stop.wait(min(remaining / self._clock_rate(), 0.05))
+
+
+class InProcessS300Emulator(_S300Line):
+    """The scanner's line behind an in-process ``emu://`` port on a virtual clock (same pacing, same faults
+    as :class:`PtyS300Emulator`); it runs whenever the host touches the line. Streams from construction."""
+
+    def __init__(
+        self,
+        scene: Scene | None = None,
+        *,
+        clock: VirtualClock,
+        baud: int = 500000,
+        variant: str = "1.03-fields",
+        chunking: str = "usb64",
+        faults: S300Faults | None = None,
+        seed: int = 0,
+        name: str = "s300",
+        on_baud_mismatch: str = "garbage",
+    ) -> None:
+        super().__init__(
+            scene, baud=baud, variant=variant, chunking=chunking, faults=faults, seed=seed, on_baud_mismatch=on_baud_mismatch
+        )
+        self.clock = clock
+        self._link = InProcessLink(clock, self, name, baud=baud)
+        self.port = self._link.port
+        self.lock = self._link.lock
+        self._schedule_run = self._schedule(clock())
+        self._wake = next(self._schedule_run)
+
+    def stop(self) -> None:
+        """Remove the port (final)."""
+        self._link.close()
+
+    def __enter__(self) -> InProcessS300Emulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def unplug(self) -> None:
+        """Pull the adapter: the port vanishes and the host's open handle fails."""
+        self._link.unplug()
+        _log.info("s300 emulator unplugged", port=self.port)
+
+    def replug(self) -> None:
+        """Plug the adapter back in at the same port path."""
+        self._link.replug()
+        _log.info("s300 emulator replugged", port=self.port)
+
+    def _host_baud(self) -> int | None:
+        return self._link.line_settings().baud if self._link.connected else None
+
+    def _write(self, data: bytes) -> None:
+        self._link.write(data)
+
+    def run_to(self, now: float) -> None:
+        while self._wake <= now:
+            self._wake = self._schedule_run.send(self._wake)
+
+    def next_due(self) -> float:
+        return self._wake
+
+    def receive(self, now: float, data: bytes) -> None:
+        self._heard(data)

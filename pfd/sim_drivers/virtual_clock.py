@@ -9,10 +9,15 @@ simulated times while the driver thread is parked, and only one thread moves tim
 
 from __future__ import annotations
 
+import asyncio
 import math
 import threading
+from collections.abc import Awaitable
+from typing import TypeVar
 
 from pfd.errors import DeviceTimeoutError
+
+T = TypeVar("T")
 
 STALL_S = 10.0
 """Real seconds :meth:`VirtualClock.run_until` waits for a thread to reach the limit before it gives up."""
@@ -88,3 +93,24 @@ class VirtualClock:
         with self._cond:
             self._limit = math.inf
             self._cond.notify_all()
+
+    async def pace(self, step: Awaitable[T], *, tick: float = 0.05, last: bool = False) -> T:
+        """Await ``step`` (say a device's async start or stop, whose work runs in threads waiting on this
+        clock), letting time run ``tick`` by ``tick`` until it is done.
+
+        Afterwards the clock is held where the last tick ended, with the threads the step started waiting
+        there; with ``last`` (no thread will wait on the clock any more) it is let go.
+        """
+        if math.isinf(self._limit):
+            self.hold()
+        task = asyncio.ensure_future(step)
+        while True:
+            ticker = asyncio.ensure_future(asyncio.to_thread(self.advance, tick))
+            await asyncio.wait({task, ticker}, return_when=asyncio.FIRST_COMPLETED)
+            if task.done():
+                break
+            await ticker
+        if last or task.exception() is not None:
+            self.release()
+        await ticker
+        return task.result()
