@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from s300_rig import S300Rig
 
 from pfd.config import S300Config
 from pfd.drivers.s300_telegram import S300Parser, S300Telegram
@@ -142,7 +143,107 @@ def test_a_random_mixture_of_faults(seed: int) -> None:
     assert min(gen.stats[k] for k in ("bit_flips", "truncated", "dropped", "duplicated", "false_syncs")) > 0
 
 
-# -- the driver over a pseudo-terminal ---------------------------------------------------------------
+# -- the driver, through an in-process port on a virtual clock -----------------------------------------------
+
+
+def test_live_faults_are_counted_exactly_and_no_valid_scan_is_lost() -> None:
+    with S300Rig(ROOM, seed=5) as rig:
+        first = rig.read().scan_number
+        f = rig.emu.faults
+        f.flip_bits(2)
+        f.truncate(2)
+        f.garbage(200)
+        f.foreign_block(2)
+        f.duplicate(2)
+        f.drop(2)
+        f.false_sync(2)
+        f.false_sync(2, shifted=True)
+        f.wrong_version(1)
+        f.jump_counter(100)
+        scans = rig.read_until(lambda s: s.scan_number > first + 100 + 25)
+        stats = dict(rig.emu.generator.stats)
+        health = rig.laser.health()
+        assert health.crc_failures == stats["bit_flips"] + stats["truncated"] == 4
+        assert health.foreign_blocks == stats["foreign"] == 2
+        assert health.repeated_scans == stats["duplicated"] == 2
+        assert health.dropped_scans == stats["missed_scans"]
+        assert health.telegrams == stats["telegrams"]
+        numbers = [s.scan_number for s in scans]
+        assert len(set(numbers)) == len(numbers)  # repeats are delivered once
+        assert rig.emu.host_bytes_written == 0
+
+
+def test_unplug_is_reported_and_the_driver_recovers() -> None:
+    with S300Rig(ROOM) as rig:
+        laser = rig.laser
+        before = rig.read().scan_number
+        rig.emu.unplug()
+        rig.run(0.01)
+        assert not laser.health().connected
+        with pytest.raises(DeviceConnectionError, match="USB-RS422 adapter"):
+            for _ in range(30):  # scans already queued come first
+                rig.read(0.5)
+        assert laser.health().losses == 1
+        rig.run(0.3)  # the reader tries to reopen the port, backing off
+        rig.emu.replug()
+        after = rig.read_until(lambda s: s.scan_number > before + 5)
+        health = laser.health()
+        assert health.connected and health.reconnects == 1 and health.losses == 1
+        assert after[-1].scan_number > before
+
+
+def test_a_hangup_pause_is_survived() -> None:
+    with S300Rig(ROOM) as rig:
+        before = rig.read().scan_number
+        rig.emu.faults.pause(0.3, hangup=True)
+        rig.run(0.1)
+        assert rig.laser.health().losses == 1
+        rig.read_until(lambda s: s.scan_number > before + 12)
+        assert rig.laser.health().reconnects == 1 and rig.laser.health().connected
+
+
+def test_silence_times_out_then_scans_resume() -> None:
+    with S300Rig(ROOM, S300Config(timeout_s=0.2)) as rig:
+        first = rig.read()
+        rig.emu.faults.pause(0.7)
+        rig.run(0.1)
+        assert rig.arrived() == []
+        with pytest.raises(DeviceTimeoutError):
+            rig.read(0.2)
+        assert rig.laser.health().connected
+        scan = rig.read(1.0)
+        assert scan.scan_number > first.scan_number + 17 and rig.laser.health().losses == 0  # the newest one
+
+
+def test_a_burst_is_flagged_stale_and_loses_nothing() -> None:
+    with S300Rig(ROOM) as rig:
+        first = rig.read().scan_number
+        rig.emu.faults.burst(6)
+        scans = rig.read_until(lambda s: s.scan_number >= first + 12)
+        numbers = [s.scan_number for s in scans]
+        assert numbers == list(range(first + 1, first + 1 + len(numbers)))
+        health = rig.laser.health()
+        assert health.stale_reads >= 1 and health.dropped_scans == 0
+
+
+def test_lockout_is_reported() -> None:
+    with S300Rig(ROOM) as rig:
+        assert not rig.read().lockout
+        rig.emu.faults.lockout = True
+        scan = rig.read_until(lambda s: s.lockout)[-1]
+        assert rig.laser.health().last_status == "lockout" and np.isfinite(scan.ranges_m).all()
+
+
+def test_at_115200_the_newest_scan_is_sent_when_the_line_is_free() -> None:
+    with S300Rig(ROOM, S300Config(baud=115200), baud=115200) as rig:
+        scans = [rig.read() for _ in range(8)]
+        steps = np.diff([s.scan_number for s in scans])
+        assert np.all(np.diff([s.telegram_number for s in scans]) == 1)
+        assert np.all(steps >= 2) and np.all(steps <= 3)  # 96 ms of line time per 40 ms scan
+        assert rig.laser.health().dropped_scans == int(np.sum(steps - 1))
+
+
+# -- the driver over a pseudo-terminal, in real time -------------------------------------------------------
 
 
 def read_until(laser: S300Laser, done: Callable[[S300Scan], bool], timeout: float = 3.0) -> list[S300Scan]:
@@ -159,106 +260,7 @@ def read_until(laser: S300Laser, done: Callable[[S300Scan], bool], timeout: floa
     raise AssertionError("the driver did not get there in time")
 
 
-def wait_for(condition: Callable[[], bool], timeout: float = 3.0) -> None:
-    end = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < end, "timed out"
-        time.sleep(0.01)
-
-
-def test_live_faults_are_counted_exactly_and_no_valid_scan_is_lost() -> None:
-    with PtyS300Emulator(ROOM, seed=5) as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        first = read_until(laser, lambda s: True)[-1].scan_number
-        f = emu.faults
-        f.flip_bits(2)
-        f.truncate(2)
-        f.garbage(200)
-        f.foreign_block(2)
-        f.duplicate(2)
-        f.drop(2)
-        f.false_sync(2)
-        f.false_sync(2, shifted=True)
-        f.wrong_version(1)
-        f.jump_counter(100)
-        scans = read_until(laser, lambda s: s.scan_number > first + 100 + 25)
-        stats = dict(emu.generator.stats)
-        health = laser.health()
-        assert health.crc_failures == stats["bit_flips"] + stats["truncated"] == 4
-        assert health.foreign_blocks == stats["foreign"] == 2
-        assert health.repeated_scans == stats["duplicated"] == 2
-        assert health.dropped_scans == stats["missed_scans"]
-        assert health.telegrams == stats["telegrams"]
-        numbers = [s.scan_number for s in scans]
-        assert len(set(numbers)) == len(numbers)  # repeats are delivered once
-        assert emu.host_bytes_written == 0
-
-
-def test_unplug_is_reported_and_the_driver_recovers() -> None:
-    with PtyS300Emulator(ROOM) as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        before = laser.read(1.0).scan_number
-        emu.unplug()
-        wait_for(lambda: not laser.health().connected, 1.0)
-        with pytest.raises(DeviceConnectionError, match="USB-RS422 adapter"):
-            for _ in range(30):  # scans already queued come first
-                laser.read(0.5)
-        assert laser.health().losses == 1
-        emu.replug()
-        after = read_until(laser, lambda s: s.scan_number > before + 5)
-        health = laser.health()
-        assert health.connected and health.reconnects == 1 and health.losses == 1
-        assert after[-1].scan_number > before
-
-
-def test_a_hangup_pause_is_survived() -> None:
-    with PtyS300Emulator(ROOM) as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        before = laser.read(1.0).scan_number
-        emu.faults.pause(0.3, hangup=True)
-        wait_for(lambda: laser.health().losses == 1, 1.5)
-        read_until(laser, lambda s: s.scan_number > before + 12)
-        assert laser.health().reconnects == 1 and laser.health().connected
-
-
-def test_silence_times_out_then_scans_resume() -> None:
-    with PtyS300Emulator(ROOM) as emu, S300Laser(S300Config(timeout_s=0.2), port=emu.port) as laser:
-        laser.read(1.0)
-        emu.faults.pause(0.7)
-        with pytest.raises(DeviceTimeoutError):
-            for _ in range(30):
-                laser.read()
-        assert laser.health().connected
-        scan = laser.read(1.0)
-        assert scan is not None and laser.health().losses == 0
-
-
-def test_a_burst_is_flagged_stale_and_loses_nothing() -> None:
-    with PtyS300Emulator(ROOM) as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        first = laser.read(1.0).scan_number
-        emu.faults.burst(6)
-        scans = read_until(laser, lambda s: s.scan_number >= first + 12)
-        numbers = [s.scan_number for s in scans]
-        assert numbers == list(range(first + 1, first + 1 + len(numbers)))
-        health = laser.health()
-        assert health.stale_reads >= 1 and health.dropped_scans == 0
-
-
-def test_lockout_is_reported() -> None:
-    with PtyS300Emulator(ROOM) as emu, S300Laser(S300Config(), port=emu.port) as laser:
-        assert not laser.read(1.0).lockout
-        emu.faults.lockout = True
-        scan = read_until(laser, lambda s: s.lockout)[-1]
-        assert laser.health().last_status == "lockout" and np.isfinite(scan.ranges_m).all()
-
-
-def test_at_115200_the_newest_scan_is_sent_when_the_line_is_free() -> None:
-    cfg = S300Config(baud=115200)
-    with PtyS300Emulator(ROOM, baud=115200) as emu, S300Laser(cfg, port=emu.port) as laser:
-        scans = [laser.read(1.0) for _ in range(8)]
-        steps = np.diff([s.scan_number for s in scans])
-        assert np.all(np.diff([s.telegram_number for s in scans]) == 1)
-        assert np.all(steps >= 2) and np.all(steps <= 3)  # 96 ms of line time per 40 ms scan
-        assert laser.health().dropped_scans >= int(np.sum(steps - 1))  # the reader may be a scan further on
-
-
+@pytest.mark.realtime
 def test_a_late_emulator_thread_sends_every_scan_due_it_never_skips_one() -> None:
     """At 500 kBd the line carries every scan; an emulator woken late (a busy host) catches up instead."""
     with PtyS300Emulator(ROOM, seed=6) as emu, S300Laser(S300Config(), port=emu.port) as laser:

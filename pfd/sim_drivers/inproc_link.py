@@ -111,6 +111,7 @@ class InProcessLink:
 
     def _attach(self, handle: Serial, exclusive: bool) -> int:
         with self.lock:
+            self.sync()  # the device may plug itself back in meanwhile
             if not self._connected:
                 raise SerialException(2, f"could not open port {handle.port}: [Errno 2] No such file or directory")
             if self._exclusive is not None and self._exclusive is not handle:
