@@ -13,6 +13,7 @@ import math
 import os
 import re
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -20,11 +21,12 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pfd.sim_drivers.pty_link import PtyLink
+from pfd.sim_drivers.inproc_link import InProcessLink
 from pfd.sim_drivers.s300_emulator import (
     CRC_TABLE,
     STANDBY_WORD,
     VARIANTS,
+    InProcessS300Emulator,
     PtyS300Emulator,
     S300Faults,
     S300StreamGenerator,
@@ -35,6 +37,7 @@ from pfd.sim_drivers.s300_emulator import (
     room_scene,
     words_from_ranges,
 )
+from pfd.sim_drivers.virtual_clock import VirtualClock
 
 VECTOR_WORDS = np.full(541, 1000, dtype=np.uint16)
 TINY_WORDS = np.array([100, 0x20FA, 0x4004], dtype=np.uint16)
@@ -400,15 +403,141 @@ def test_person_in_front_shows_up_near_beam_270() -> None:
     assert int(alone[270]) == 80 and int(alone[0]) == 2996
 
 
-# --- over a pseudo-terminal --------------------------------------------------------------------------
+# --- the line, through an in-process port on a virtual clock ------------------------------------------------
 
 
-def read_for(ser: serial.Serial, seconds: float) -> bytes:
+def read_for(ser: serial.SerialBase, seconds: float, clock: Callable[[], float] = time.monotonic) -> bytes:
     data = bytearray()
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
+    deadline = clock() + seconds
+    while clock() < deadline:
         data += ser.read(4096)
     return bytes(data)
+
+
+@pytest.fixture
+def clock() -> VirtualClock:
+    return VirtualClock()
+
+
+def open_inproc(emu: InProcessS300Emulator, baud: int = 500000) -> serial.SerialBase:
+    ser = serial.serial_for_url(emu.port, baudrate=baud, timeout=0.02)
+    emu.clock.sleep(0.05)
+    ser.reset_input_buffer()  # what the scanner sent before the host listened
+    return ser
+
+
+def test_25_telegrams_per_second_at_500k(clock: VirtualClock) -> None:
+    with InProcessS300Emulator(room_scene(4.0, 6.0), clock=clock, seed=1) as emu:
+        with open_inproc(emu) as ser:
+            data = read_for(ser, 1.0, clock)
+        tels = distance_telegrams(data)
+        assert len(tels) == 24  # scan k is sent by 40 ms * (k + 1) + 22 ms: 1-24 within (0.05, 1.05] s (0 was flushed half-sent)
+        numbers = [field(t, 18, 2) for t in tels]
+        scans = [field(t, 14, 4) for t in tels]
+        assert numbers == scans == list(range(1, 25))
+        assert emu.host_bytes_written == 0
+
+
+@pytest.mark.parametrize(("chunking", "largest"), [("usb64", 64), ("whole", 1108), ("random", 256)])
+def test_chunking(monkeypatch: pytest.MonkeyPatch, clock: VirtualClock, chunking: str, largest: int) -> None:
+    pieces: list[tuple[float, int]] = []
+    real_write = InProcessLink.write
+
+    def spy(link: InProcessLink, data: bytes) -> int:
+        pieces.append((clock(), len(data)))
+        return real_write(link, data)
+
+    monkeypatch.setattr(InProcessLink, "write", spy)
+    with InProcessS300Emulator(chunking=chunking, clock=clock) as emu, open_inproc(emu) as ser:
+        pieces.clear()
+        data = read_for(ser, 0.25, clock)
+    sizes = [n for _, n in pieces]
+    assert len(distance_telegrams(data)) >= 5
+    assert max(sizes) <= largest and (chunking != "whole" or set(sizes) == {1108})
+    if chunking == "usb64":
+        assert sizes.count(64) >= 5 * 17
+        second = [t for t, _ in pieces if 0.08 < t < 0.11]  # scan 1 is ready at 80 ms: its 18 pieces
+        ends = np.array([*range(64, 1108, 64), 1108])  # each piece once the line has carried it, 10 bits a byte
+        assert np.allclose(second, 0.08 + ends * 10 / 500000)
+
+
+def test_host_writes_are_counted(clock: VirtualClock) -> None:
+    with InProcessS300Emulator(clock=clock) as emu, open_inproc(emu) as ser:
+        ser.write(b"\x02hello")
+        ser.flush()
+        assert emu.host_bytes_written == 6
+
+
+@pytest.mark.parametrize("mode", ["garbage", "silence"])
+def test_baud_mismatch(clock: VirtualClock, mode: str) -> None:
+    with InProcessS300Emulator(on_baud_mismatch=mode, clock=clock) as emu, open_inproc(emu, 115200) as ser:
+        data = read_for(ser, 0.3, clock)
+    assert distance_telegrams(data) == [] and emu.generator.stats["telegrams"] == 0
+    if mode == "garbage":
+        assert len(data) > 500
+    else:
+        assert data == b""
+
+
+def test_lower_baud_sends_the_newest_scan_when_the_line_is_free(clock: VirtualClock) -> None:
+    with InProcessS300Emulator(baud=115200, clock=clock) as emu, open_inproc(emu, 115200) as ser:
+        data = read_for(ser, 0.8, clock)
+    tels = distance_telegrams(data)
+    assert len(tels) == 7  # one telegram per 96 ms of line time, the first flushed half-sent
+    assert np.all(np.diff([field(t, 18, 2) for t in tels]) == 1)
+    gaps = np.diff([field(t, 14, 4) for t in tels])
+    assert set(gaps.tolist()) <= {2, 3} and 2.2 <= gaps.mean() <= 2.6  # 96.2 ms / 40 ms = 2.4
+
+
+def test_unplug_and_replug(clock: VirtualClock) -> None:
+    with InProcessS300Emulator(clock=clock) as emu:
+        ser = open_inproc(emu)
+        assert read_for(ser, 0.1, clock)
+        emu.unplug()
+        with pytest.raises(serial.SerialException):
+            serial.serial_for_url(emu.port, baudrate=500000)  # the port is gone
+        with pytest.raises(serial.SerialException):
+            read_for(ser, 0.2, clock)
+        ser.close()
+        emu.replug()
+        with open_inproc(emu) as again:
+            assert len(distance_telegrams(read_for(again, 0.3, clock))) >= 6
+
+
+def test_burst_sends_held_telegrams_at_once(clock: VirtualClock) -> None:
+    with InProcessS300Emulator(clock=clock) as emu, open_inproc(emu) as ser:
+        read_for(ser, 0.1, clock)
+        emu.faults.burst(6)
+        clock.sleep(0.35)  # six scans held, then written in one go
+        backlog = read_for(ser, 0.02, clock)
+        assert len(backlog) >= 6 * 1108  # far more than the line carries in 20 ms: the driver's stale warning
+        assert len(distance_telegrams(backlog)) >= 6
+
+
+def test_pause_silences_the_line_then_the_newest_scan_follows(clock: VirtualClock) -> None:
+    with InProcessS300Emulator(clock=clock) as emu, open_inproc(emu) as ser:
+        read_for(ser, 0.1, clock)
+        emu.faults.pause(0.4)
+        clock.sleep(0.1)
+        read_for(ser, 0.02, clock)  # what the line carried before the pause began
+        assert read_for(ser, 0.15, clock) == b""
+        tels = distance_telegrams(read_for(ser, 0.4, clock))
+    assert len(tels) >= 4 and emu.generator.stats["missed_scans"] >= 6
+
+
+def test_pause_with_hangup_unplugs_and_replugs(clock: VirtualClock) -> None:
+    with InProcessS300Emulator(clock=clock) as emu:
+        emu.faults.pause(0.4, hangup=True)
+        clock.sleep(0.1)
+        with emu.lock:
+            emu._link.sync()
+            assert not emu._link.connected
+        clock.sleep(0.4)
+        with open_inproc(emu) as ser:
+            assert len(distance_telegrams(read_for(ser, 0.3, clock))) >= 6
+
+
+# --- over a pseudo-terminal, in real time ---------------------------------------------------------------
 
 
 def open_host(port: str, baud: int = 500000) -> serial.Serial:
@@ -418,6 +547,7 @@ def open_host(port: str, baud: int = 500000) -> serial.Serial:
     return ser
 
 
+@pytest.mark.realtime
 def test_pty_streams_25_telegrams_per_second_at_500k() -> None:
     with PtyS300Emulator(room_scene(4.0, 6.0), seed=1) as emu:
         with open_host(emu.port) as ser:
@@ -430,57 +560,8 @@ def test_pty_streams_25_telegrams_per_second_at_500k() -> None:
         assert emu.host_bytes_written == 0
 
 
-@pytest.mark.parametrize(("chunking", "largest"), [("usb64", 64), ("whole", 1108), ("random", 256)])
-def test_chunking(monkeypatch: pytest.MonkeyPatch, chunking: str, largest: int) -> None:
-    pieces: list[int] = []
-    real_write = PtyLink.write
-
-    def spy(link: PtyLink, data: bytes) -> int:
-        pieces.append(len(data))
-        return real_write(link, data)
-
-    monkeypatch.setattr(PtyLink, "write", spy)
-    with PtyS300Emulator(chunking=chunking) as emu, open_host(emu.port) as ser:
-        pieces.clear()
-        data = read_for(ser, 0.25)
-    assert len(distance_telegrams(data)) >= 4
-    assert max(pieces) <= largest and (chunking != "whole" or set(pieces) == {1108})
-    if chunking == "usb64":
-        assert pieces.count(64) >= 4 * 17
-
-
-def test_host_writes_are_counted() -> None:
-    with PtyS300Emulator() as emu, open_host(emu.port) as ser:
-        ser.write(b"\x02hello")
-        ser.flush()
-        deadline = time.monotonic() + 1.0
-        while emu.host_bytes_written < 6 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert emu.host_bytes_written == 6
-
-
-@pytest.mark.parametrize("mode", ["garbage", "silence"])
-def test_baud_mismatch(mode: str) -> None:
-    with PtyS300Emulator(on_baud_mismatch=mode) as emu, open_host(emu.port, 115200) as ser:
-        data = read_for(ser, 0.3)
-    assert distance_telegrams(data) == [] and emu.generator.stats["telegrams"] == 0
-    if mode == "garbage":
-        assert len(data) > 500
-    else:
-        assert data == b""
-
-
-def test_lower_baud_sends_the_newest_scan_when_the_line_is_free() -> None:
-    with PtyS300Emulator(baud=115200) as emu, open_host(emu.port, 115200) as ser:
-        data = read_for(ser, 0.8)
-    tels = distance_telegrams(data)
-    assert 6 <= len(tels) <= 10  # one telegram per 96 ms of line time
-    assert np.all(np.diff([field(t, 18, 2) for t in tels]) == 1)
-    gaps = np.diff([field(t, 14, 4) for t in tels])
-    assert set(gaps.tolist()) <= {2, 3, 4} and 2.2 <= gaps.mean() <= 2.9  # 96.2 ms / 40 ms = 2.4
-
-
-def test_unplug_and_replug() -> None:
+@pytest.mark.realtime
+def test_pty_unplug_and_replug_keep_the_port_path() -> None:
     with PtyS300Emulator() as emu:
         ser = open_host(emu.port)
         assert read_for(ser, 0.1)
@@ -493,38 +574,3 @@ def test_unplug_and_replug() -> None:
         assert os.path.exists(emu.port)
         with open_host(emu.port) as again:
             assert len(distance_telegrams(read_for(again, 0.3))) >= 5
-
-
-def test_burst_sends_held_telegrams_at_once() -> None:
-    with PtyS300Emulator() as emu, open_host(emu.port) as ser:
-        read_for(ser, 0.1)
-        emu.faults.burst(6)
-        time.sleep(0.35)  # six scans held, then written in one go
-        backlog = read_for(ser, 0.02)
-        assert len(backlog) >= 6 * 1108  # far more than the line carries in 20 ms: the driver's stale warning
-        assert len(distance_telegrams(backlog)) >= 6
-
-
-def test_pause_silences_the_line_then_the_newest_scan_follows() -> None:
-    with PtyS300Emulator() as emu, open_host(emu.port) as ser:
-        read_for(ser, 0.1)
-        emu.faults.pause(0.4)
-        time.sleep(0.1)
-        read_for(ser, 0.02)  # what the line carried before the pause began
-        assert read_for(ser, 0.15) == b""
-        tels = distance_telegrams(read_for(ser, 0.4))
-    assert len(tels) >= 4 and emu.generator.stats["missed_scans"] >= 6
-
-
-def test_pause_with_hangup_unplugs_and_replugs() -> None:
-    with PtyS300Emulator() as emu:
-        emu.faults.pause(0.4, hangup=True)
-        deadline = time.monotonic() + 0.3
-        while os.path.exists(emu.port) and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert not os.path.exists(emu.port)
-        deadline = time.monotonic() + 1.0
-        while not os.path.exists(emu.port) and time.monotonic() < deadline:
-            time.sleep(0.005)
-        with open_host(emu.port) as ser:
-            assert len(distance_telegrams(read_for(ser, 0.3))) >= 5
