@@ -492,6 +492,18 @@ def _start_emulator(args: argparse.Namespace, cfg: PfdConfig, emulator=None):  #
     return emulator, cfg
 
 
+def _in_process_emulator(args: argparse.Namespace, cfg: PfdConfig):  # type: ignore[no-untyped-def]
+    """For `pfd diag biclops --emulate`, the unit behind an in-process port on a virtual clock (the
+    diagnostic is one thread of logic, so it runs at once and the same every time); None for the others."""
+    if args.device != "biclops":
+        return None
+    from pfd.evaluation.emulated_world import biclops_core
+    from pfd.sim_drivers.biclops_emulator import InProcessBiclopsEmulator
+    from pfd.sim_drivers.virtual_clock import VirtualClock
+
+    return InProcessBiclopsEmulator(biclops_core(cfg), clock=VirtualClock())
+
+
 def _bringup_emulator(step: str, cfg: PfdConfig):  # type: ignore[no-untyped-def]
     """For the laser and the camera, an emulated scene set up as the step asks: someone on the robot's left."""
     if step == "laser":
@@ -564,7 +576,7 @@ def cmd_diag(args: argparse.Namespace) -> int:
     cfg = _diag_config(args)
     emulator = None
     if args.emulate:
-        emulator, cfg = _start_emulator(args, cfg)
+        emulator, cfg = _start_emulator(args, cfg, _in_process_emulator(args, cfg))
     section = getattr(cfg, args.device)
     try:
         if args.device == "kinect":
@@ -578,7 +590,11 @@ def cmd_diag(args: argparse.Namespace) -> int:
         elif args.device == "biclops":
             from pfd.diag.biclops import diagnose_biclops
 
-            report = diagnose_biclops(cfg, home=args.home, sweep=args.sweep)
+            from pfd.sim_drivers.inproc_link import clock_for
+
+            clock = clock_for(section.port)  # an emulated unit's port: its virtual clock
+            timing = {} if clock is None else {"clock": clock, "sleeper": clock}
+            report = diagnose_biclops(cfg, home=args.home, sweep=args.sweep, **timing)  # type: ignore[arg-type]
         else:
             from pfd.diag.s300 import diagnose_s300
 

@@ -1,4 +1,7 @@
-"""`pfd diag s300 | biclops`: the report against the emulators, and one clear line when the device is not there."""
+"""`pfd diag s300 | biclops`: the report against the emulators, and one clear line when the device is not there.
+
+The Biclops diagnostic runs against its emulator behind an in-process port on a virtual clock (what
+``--emulate`` does, and what an ``emu://`` port given with ``--port`` gets); the S300's over a pty."""
 
 import importlib.util
 import json
@@ -13,6 +16,7 @@ def _json(capsys) -> dict:
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
+@pytest.mark.realtime
 def test_s300_against_its_emulator_reports_scans_and_ranges(capsys, tmp_path):
     plot = tmp_path / "scan.png"
     assert main(["diag", "s300", "--emulate", "--json", "--count", "10", "--plot", str(plot)]) == 0
@@ -70,6 +74,7 @@ def test_biclops_against_its_emulator_homes_and_sweeps(capsys, tmp_path):
     assert report["homed"] == {"pan": True, "tilt": True} and report["sweep_max_error_deg"] < 0.1
     assert abs(report["pan_deg"]) < 0.1 and report["cycles_per_s"] > 20
     assert report["link"]["retries"] == 0
+    assert 0 < report["homing_s"] < 30  # virtual seconds: the emulated unit's own pace
 
 
 def test_biclops_unhomed_reads_only_and_refuses_to_sweep(capsys):
@@ -84,10 +89,12 @@ def test_biclops_at_another_baud_needs_the_baud_scan(capsys):
     from pfd.sim_drivers.biclops_emulator import (
         BiclopsEmulatorCore,
         BiclopsEmulatorOptions,
-        PtyBiclopsEmulator,
+        InProcessBiclopsEmulator,
     )
+    from pfd.sim_drivers.virtual_clock import VirtualClock
 
-    with PtyBiclopsEmulator(BiclopsEmulatorCore(BiclopsEmulatorOptions(power_on_baud=57600))) as emu:
+    core = BiclopsEmulatorCore(BiclopsEmulatorOptions(power_on_baud=57600))
+    with InProcessBiclopsEmulator(core, clock=VirtualClock()) as emu:
         base = ["diag", "biclops", "--port", emu.port, "--counts-per-rev", "12000", "--json"]
         assert main(base) == 1
         failed = _json(capsys)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 from pfd.config import PfdConfig
 from pfd.drivers.biclops import Biclops
+from pfd.drivers.sleeper import WALL, Sleeper
 from pfd.errors import NotHomedError
 
 CYCLES = 50
@@ -17,11 +19,21 @@ SWEEP_DEG = 30.0
 SWEEP_SPEED_DEG = 60.0
 
 
-def diagnose_biclops(cfg: PfdConfig, *, home: bool = False, sweep: bool = False) -> dict[str, Any]:
-    """Connect to the unit described by ``cfg.biclops`` and exercise it; raises a DeviceError on failure."""
+def diagnose_biclops(
+    cfg: PfdConfig,
+    *,
+    home: bool = False,
+    sweep: bool = False,
+    clock: Callable[[], float] = time.monotonic,
+    sleeper: Sleeper = WALL,
+) -> dict[str, Any]:
+    """Connect to the unit described by ``cfg.biclops`` and exercise it; raises a DeviceError on failure.
+
+    Durations and rates are on ``clock`` (an emulated unit's virtual clock: the emulated link's own rate).
+    """
     b = cfg.biclops
     report: dict[str, Any] = {"ok": False, "port": b.port, "baud": b.power_on_baud}
-    with Biclops(b, cfg.pan) as unit:
+    with Biclops(b, cfg.pan, clock=clock, sleeper=sleeper) as unit:
         report["baud"] = unit.link.baud
         assert unit.version is not None and unit.sample_time_s is not None  # set by open()
         report["version"] = str(unit.version)
@@ -30,15 +42,15 @@ def diagnose_biclops(cfg: PfdConfig, *, home: bool = False, sweep: bool = False)
         if not all(unit.homed):
             unit.configure()  # leaves the motors off; a homed unit keeps its state
         if home:
-            started = time.monotonic()
+            started = clock()
             unit.home()
-            report["homing_s"] = round(time.monotonic() - started, 2)
+            report["homing_s"] = round(clock() - started, 2)
         homed = all(unit.homed)
         report["homed"] = dict(zip(("pan", "tilt"), unit.homed))
         report["events"] = {axis: hex(int(status.events)) for axis, status in unit.read_status().items()}
         if homed:
             unit.enable()
-        started = time.monotonic()
+        started = clock()
         for _ in range(CYCLES):
             if homed:
                 unit.set_velocity(0.0)  # holds the axis where it is
@@ -46,7 +58,7 @@ def diagnose_biclops(cfg: PfdConfig, *, home: bool = False, sweep: bool = False)
                 unit.read_status()  # motion needs a homed unit: time reads only
             unit.read_position()
         report["cycle_test"] = "pan-rate command + position read" if homed else "status + position read (not homed: add --home)"
-        report["cycles_per_s"] = round(CYCLES / (time.monotonic() - started), 1)
+        report["cycles_per_s"] = round(CYCLES / (clock() - started), 1)
         if sweep:
             if not homed:
                 raise NotHomedError("the sweep moves the pan axis, which needs a homed unit: add --home")

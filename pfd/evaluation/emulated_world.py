@@ -69,7 +69,12 @@ def biclops_emulator(
     seed: int = 0,
     start_angle_deg: tuple[float, float] = (0.0, 0.0),
 ) -> PtyBiclopsEmulator:
-    """An emulated unit built as ``cfg.biclops`` describes the real one (not started)."""
+    """An emulated unit built as ``cfg.biclops`` describes the real one, on a pty (not started)."""
+    return PtyBiclopsEmulator(biclops_core(cfg, seed=seed, start_angle_deg=start_angle_deg), clock=clock)
+
+
+def biclops_core(cfg: PfdConfig, *, seed: int = 0, start_angle_deg: tuple[float, float] = (0.0, 0.0)) -> BiclopsEmulatorCore:
+    """The emulated unit (sans-IO) built as ``cfg.biclops`` describes the real one."""
     b = cfg.biclops
     pan_counts = b.pan_counts_per_rev or EMULATED_COUNTS_PER_REV
     options = BiclopsEmulatorOptions(
@@ -81,7 +86,7 @@ def biclops_emulator(
         hard_stop_deg=(b.pan_hard_limit_deg, b.tilt_hard_limit_deg),
         seed=seed,
     )
-    return PtyBiclopsEmulator(BiclopsEmulatorCore(options), clock=clock)
+    return BiclopsEmulatorCore(options)
 
 
 def drive_properties(cfg: PfdConfig) -> DriveProperties:

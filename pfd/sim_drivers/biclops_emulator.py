@@ -851,6 +851,10 @@ class InProcessBiclopsEmulator:
         self.lock = _Synced(self._link)
         self._wire.hear(clock(), b"", None)
 
+    def start(self) -> None:
+        """Nothing runs in the background (the unit is served when the host touches the line); for the
+        same calls as :class:`PtyBiclopsEmulator`."""
+
     def __enter__(self) -> InProcessBiclopsEmulator:
         return self
 

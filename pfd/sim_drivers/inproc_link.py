@@ -164,6 +164,15 @@ class InProcessLink:
             self._to_host.clear()
 
 
+def clock_for(port: str) -> VirtualClock | None:
+    """The virtual clock of the in-process link at ``port``, None for any other port."""
+    if not port.startswith(f"{SCHEME}://"):
+        return None
+    with _REGISTRY_LOCK:
+        link = _LINKS.get(urllib.parse.urlsplit(port).netloc)
+    return None if link is None else link.clock
+
+
 def _link_for(url: str) -> InProcessLink:
     parts = urllib.parse.urlsplit(url)
     if parts.scheme != SCHEME:
