@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import random
 import time
+from collections.abc import Callable, Iterator
 
 import pytest
 import serial
@@ -19,8 +20,10 @@ from hypothesis import strategies as st
 from pfd.sim_drivers.biclops_emulator import (
     BiclopsEmulatorCore,
     BiclopsEmulatorOptions,
+    InProcessBiclopsEmulator,
     PtyBiclopsEmulator,
 )
+from pfd.sim_drivers.virtual_clock import VirtualClock
 
 T = 205e-6
 COUNTS = 12000
@@ -802,72 +805,104 @@ def test_dump_state_shows_chip_and_axes() -> None:
     assert state["axes"][0]["signal_status"] & 0x0030 == 0x0030  # no limit sensors: the inputs read high
 
 
-# --- the pseudo-terminal server -----------------------------------------------------------------------
+# --- the servers: an in-process port on a virtual clock, and a pseudo-terminal in real time ----------------
 
 
-def transact(port: serial.Serial, data: bytes, n: int) -> bytes:
+def transact(port: serial.SerialBase, data: bytes, n: int) -> bytes:
     port.reset_input_buffer()
     port.write(data)
     return port.read(n)
 
 
-def test_pty_serves_version_and_switches_baud() -> None:
-    with PtyBiclopsEmulator() as emu:
-        with serial.Serial(emu.port, 9600, timeout=0.15) as port:
-            assert transact(port, VERSION, 6) == VERSION_REPLY
-            assert transact(port, h("00 6E 00 8B 00 07"), 2) == b""
-            assert transact(port, VERSION, 6) == b""  # the old rate gets nothing through
-            port.baudrate = 416667
-            assert transact(port, h("00 00 00 00"), 2) == h("00 00")
-            assert transact(port, VERSION, 6) == VERSION_REPLY
-        with emu.lock:
-            assert emu.core.counters["dropped_bytes"] == 4
+class Served:
+    """A core served one way or the other, with the clock its host's waits run on."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self.emu: InProcessBiclopsEmulator | PtyBiclopsEmulator | None = None
+        self.clock: Callable[[], float] = time.monotonic
+        self.sleep: Callable[[float], None] = time.sleep
+
+    def __call__(self, core: BiclopsEmulatorCore | None = None) -> InProcessBiclopsEmulator | PtyBiclopsEmulator:
+        if self.kind == "pty":
+            self.emu = PtyBiclopsEmulator(core)
+            self.emu.start()
+        else:
+            clock = VirtualClock()
+            self.emu = InProcessBiclopsEmulator(core, clock=clock)
+            self.clock, self.sleep = clock, clock.sleep
+        return self.emu
+
+    def open(self, baud: int, timeout: float = 0.15) -> serial.SerialBase:
+        assert self.emu is not None
+        return serial.serial_for_url(self.emu.port, baudrate=baud, timeout=timeout)
 
 
-def test_pty_needs_the_right_stop_bits_and_can_refuse_nonstandard_rates() -> None:
-    core = BiclopsEmulatorCore(BiclopsEmulatorOptions(power_on_baud=57600, refuse_nonstandard_baud=True))
-    with PtyBiclopsEmulator(core) as emu, serial.Serial(emu.port, 57600, timeout=0.15) as port:
+@pytest.fixture(params=["in-process", pytest.param("pty", marks=pytest.mark.realtime)])
+def served(request: pytest.FixtureRequest) -> Iterator[Served]:
+    line = Served(request.param)
+    yield line
+    if line.emu is not None:
+        line.emu.stop()
+
+
+def test_serves_version_and_switches_baud(served: Served) -> None:
+    emu = served()
+    with served.open(9600) as port:
+        assert transact(port, VERSION, 6) == VERSION_REPLY
+        assert transact(port, h("00 6E 00 8B 00 07"), 2) == b""
+        assert transact(port, VERSION, 6) == b""  # the old rate gets nothing through
+        port.baudrate = 416667
+        assert transact(port, h("00 00 00 00"), 2) == h("00 00")
+        assert transact(port, VERSION, 6) == VERSION_REPLY
+    with emu.lock:
+        assert emu.core.counters["dropped_bytes"] == 4
+
+
+def test_needs_the_right_stop_bits_and_can_refuse_nonstandard_rates(served: Served) -> None:
+    served(BiclopsEmulatorCore(BiclopsEmulatorOptions(power_on_baud=57600, refuse_nonstandard_baud=True)))
+    with served.open(57600) as port:
         assert transact(port, VERSION, 6) == b""  # one stop bit: framing errors
         port.stopbits = serial.STOPBITS_TWO
         assert transact(port, VERSION, 6) == VERSION_REPLY
         port.write(command(0, 0x8B, 0x0007))
-        time.sleep(0.02)
+        served.sleep(0.02)
         port.stopbits, port.baudrate = serial.STOPBITS_ONE, 416667
         assert transact(port, VERSION, 6) == b""  # the adapter cannot make 416667
 
 
-def test_pty_answers_a_host_at_the_wrong_rate_with_garbage_when_asked() -> None:
-    core = BiclopsEmulatorCore(BiclopsEmulatorOptions(on_baud_mismatch="garbage"))
-    with PtyBiclopsEmulator(core) as emu, serial.Serial(emu.port, 19200, timeout=0.15) as port:
+def test_answers_a_host_at_the_wrong_rate_with_garbage_when_asked(served: Served) -> None:
+    served(BiclopsEmulatorCore(BiclopsEmulatorOptions(on_baud_mismatch="garbage")))
+    with served.open(19200) as port:
         noise = transact(port, h("00 00 00 00"), 2)
         assert noise and noise != h("00 00")
         port.baudrate = 9600
         assert transact(port, h("00 00 00 00"), 2) == h("00 00")
 
 
-def test_pty_honours_reply_latency_and_advances_in_real_time() -> None:
-    core = BiclopsEmulatorCore(BiclopsEmulatorOptions(reply_latency_s=0.03))
-    with PtyBiclopsEmulator(core) as emu:
-        with serial.Serial(emu.port, 9600, timeout=0.2) as port:
-            start = time.monotonic()
-            assert transact(port, VERSION, 6) == VERSION_REPLY
-            assert time.monotonic() - start >= 0.03
-            time.sleep(0.1)
-        with emu.lock:
-            assert emu.core.t >= 0.1
+def test_honours_reply_latency_and_advances_with_the_clock(served: Served) -> None:
+    emu = served(BiclopsEmulatorCore(BiclopsEmulatorOptions(reply_latency_s=0.03)))
+    with served.open(9600, timeout=0.2) as port:
+        start = served.clock()
+        assert transact(port, VERSION, 6) == VERSION_REPLY
+        waited = served.clock() - start
+        assert waited >= 0.03 and (served.kind == "pty" or waited == pytest.approx(0.03))
+        served.sleep(0.1)
+    with emu.lock:
+        assert emu.core.t >= 0.1 and (served.kind == "pty" or emu.core.t == pytest.approx(0.13))
 
 
-def test_pty_unplug_and_replug_keep_the_unit_state() -> None:
-    with PtyBiclopsEmulator() as emu:
-        port = serial.Serial(emu.port, 9600, timeout=0.15)
-        port.write(h("00 DD 01 10 FF FF FC 18"))
-        assert port.read(2) == h("00 00")
-        emu.unplug()
-        with pytest.raises(serial.SerialException):
-            port.read(2)
-            port.write(VERSION)
-            port.read(2)
-        port.close()
-        emu.replug()
-        with serial.Serial(emu.port, 9600, timeout=0.15) as port:
-            assert transact(port, command(1, 0x4A), 6) == h("00 EE FF FF FC 18")
+def test_unplug_and_replug_keep_the_unit_state(served: Served) -> None:
+    emu = served()
+    port = served.open(9600)
+    port.write(h("00 DD 01 10 FF FF FC 18"))
+    assert port.read(2) == h("00 00")
+    emu.unplug()
+    with pytest.raises(serial.SerialException):
+        port.read(2)
+        port.write(VERSION)
+        port.read(2)
+    port.close()
+    emu.replug()
+    with served.open(9600) as port:
+        assert transact(port, command(1, 0x4A), 6) == h("00 EE FF FF FC 18")
