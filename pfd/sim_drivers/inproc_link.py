@@ -15,13 +15,16 @@ import itertools
 import math
 import threading
 import urllib.parse
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
 from pfd.sim_drivers.pty_link import LineSettings
 from pfd.sim_drivers.virtual_clock import VirtualClock
+
+if TYPE_CHECKING:
+    from typing_extensions import Buffer
 
 SCHEME = "emu"
 _HANDLERS = "pfd.sim_drivers.urlhandler"
@@ -195,10 +198,10 @@ class Serial(SerialBase):
     def open(self) -> None:
         if self.is_open:
             raise SerialException("Port is already open.")
-        if self._port is None:
+        if self.port is None:
             raise SerialException("Port must be configured before it can be used.")
-        link = _link_for(self._port)
-        self._generation = link._attach(self, bool(self._exclusive))
+        link = _link_for(self.port)
+        self._generation = link._attach(self, bool(self.exclusive))
         self._link = link
         self.is_open = True
         self._reconfigure_port()
@@ -210,10 +213,11 @@ class Serial(SerialBase):
         super().close()
 
     def _reconfigure_port(self) -> None:
-        if not isinstance(self._baudrate, int) or not 0 < self._baudrate < 2**32:
-            raise ValueError(f"invalid baudrate: {self._baudrate!r}")
+        baud = self.baudrate
+        if not isinstance(baud, int) or not 0 < baud < 2**32:
+            raise ValueError(f"invalid baudrate: {baud!r}")
         if self._link is not None and self.is_open:
-            self._link._set_line(LineSettings(baud=self._baudrate, stop_bits=2 if self._stopbits == serial.STOPBITS_TWO else 1))
+            self._link._set_line(LineSettings(baud=baud, stop_bits=2 if self.stopbits == serial.STOPBITS_TWO else 1))
 
     def _open_link(self) -> InProcessLink:
         if not self.is_open or self._link is None:
@@ -228,7 +232,7 @@ class Serial(SerialBase):
         """Up to ``size`` bytes; waits for them on the virtual clock at most the timeout (None: for ever)."""
         link = self._open_link()
         clock = link.clock
-        deadline = math.inf if self._timeout is None else clock() + self._timeout
+        deadline = math.inf if self.timeout is None else clock() + self.timeout
         data = bytearray()
         while True:
             chunk, due = link._take(self._generation, size - len(data))
@@ -237,10 +241,10 @@ class Serial(SerialBase):
                 return bytes(data)
             wake = min(due, deadline)
             if math.isinf(wake):
-                raise SerialException(f"{self._port}: a read without a timeout would wait for ever (nothing is due)")
+                raise SerialException(f"{self.port}: a read without a timeout would wait for ever (nothing is due)")
             clock.sleep_until(wake)
 
-    def write(self, data: bytes | bytearray | memoryview) -> int:
+    def write(self, data: Buffer, /) -> int:
         payload = bytes(data)
         self._open_link()._host_write(self._generation, payload)
         return len(payload)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import struct
+from abc import ABC, abstractmethod
 import threading
 import time
 from collections import deque
@@ -469,7 +470,7 @@ Schedule = Generator[float, float, None]
 clock time it is resumed at (later than asked, when a thread wakes late)."""
 
 
-class _S300Line:
+class _S300Line(ABC):
     """The generator paced like the scanner's line in clock time, sans-IO, shared by the pty and the
     in-process emulators: they differ only in how bytes reach the host and how time passes.
 
@@ -509,18 +510,21 @@ class _S300Line:
 
     # what a transport provides
 
+    @abstractmethod
     def _host_baud(self) -> int | None:
         """The baud rate the host set, None while unplugged."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _write(self, data: bytes) -> None:
-        raise NotImplementedError
+        """Put bytes on the line to the host."""
 
+    @abstractmethod
     def unplug(self) -> None:
-        raise NotImplementedError
+        """Pull the adapter: the port vanishes and the host's open handle fails."""
 
+    @abstractmethod
     def replug(self) -> None:
-        raise NotImplementedError
+        """Plug the adapter back in at the same port."""
 
     # the line
 
