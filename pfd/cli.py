@@ -13,7 +13,7 @@ import math
 import os
 import sys
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pfd import __version__
 from pfd.allocator import keep_arrays_in_heap
@@ -492,8 +492,16 @@ def _start_emulator(args: argparse.Namespace, cfg: PfdConfig, emulator=None):  #
     return emulator, cfg
 
 
+def _port_timing(port: str) -> dict[str, Any]:
+    """The clock and sleeper keywords for a driver on ``port``: an in-process emulator's virtual clock, or none."""
+    from pfd.sim_drivers.inproc_link import clock_for
+
+    clock = clock_for(port)
+    return {} if clock is None else {"clock": clock, "sleeper": clock}
+
+
 def _in_process_emulator(args: argparse.Namespace, cfg: PfdConfig):  # type: ignore[no-untyped-def]
-    """For `pfd diag biclops --emulate`, the unit behind an in-process port on a virtual clock (the
+    """For `pfd diag biclops --emulate` (and the bring-up's pan step), the unit behind an in-process port on a virtual clock (the
     diagnostic is one thread of logic, so it runs at once and the same every time); None for the others."""
     if args.device != "biclops":
         return None
@@ -554,8 +562,8 @@ def cmd_bringup(args: argparse.Namespace) -> int:
     emulator = None
     try:
         if args.emulate:
-            emulator, cfg = _start_emulator(dargs, cfg, _bringup_emulator(args.step, cfg))
-        report = run_step(args.step, cfg)
+            emulator, cfg = _start_emulator(dargs, cfg, _bringup_emulator(args.step, cfg) or _in_process_emulator(dargs, cfg))
+        report = run_step(args.step, cfg, **_port_timing(cfg.biclops.port if device == "biclops" else ""))
     finally:
         if emulator is not None:
             emulator.stop()
@@ -590,11 +598,7 @@ def cmd_diag(args: argparse.Namespace) -> int:
         elif args.device == "biclops":
             from pfd.diag.biclops import diagnose_biclops
 
-            from pfd.sim_drivers.inproc_link import clock_for
-
-            clock = clock_for(section.port)  # an emulated unit's port: its virtual clock
-            timing = {} if clock is None else {"clock": clock, "sleeper": clock}
-            report = diagnose_biclops(cfg, home=args.home, sweep=args.sweep, **timing)  # type: ignore[arg-type]
+            report = diagnose_biclops(cfg, home=args.home, sweep=args.sweep, **_port_timing(section.port))
         else:
             from pfd.diag.s300 import diagnose_s300
 

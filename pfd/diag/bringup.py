@@ -11,7 +11,9 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -20,6 +22,7 @@ from pfd.config import PfdConfig
 from pfd.drivers.biclops import Biclops
 from pfd.drivers.robulab import RobulabBase
 from pfd.drivers.sick_s300 import S300Laser
+from pfd.drivers.sleeper import WALL, Sleeper
 
 PAN_TEST_DEG = 10.0
 BASE_TEST_OMEGA = 0.3
@@ -59,10 +62,16 @@ def checklist() -> list[dict[str, str]]:
     return [{"step": s.name, "title": s.title, "command": f"pfd diag bringup {s.name}", "setup": s.setup, "look_for": s.look_for} for s in STEPS]
 
 
-def run_step(name: str, cfg: PfdConfig) -> dict[str, Any]:
-    """Run one step against the configured device; the report says what was measured and what it means."""
+def run_step(
+    name: str, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, sleeper: Sleeper = WALL
+) -> dict[str, Any]:
+    """Run one step against the configured device; the report says what was measured and what it means.
+
+    ``clock`` and ``sleeper`` are the pan unit's (an emulated unit's virtual clock).
+    """
     step = BY_NAME[name]
-    measured = {"laser": _laser, "pan": _pan, "kinect": _kinect, "base": _base, "estop": _estop}[name](cfg)
+    pan = partial(_pan, clock=clock, sleeper=sleeper)
+    measured = {"laser": _laser, "pan": pan, "kinect": _kinect, "base": _base, "estop": _estop}[name](cfg)
     return {"step": name, "title": step.title, "setup": step.setup, "look_for": step.look_for, **measured}
 
 
@@ -82,9 +91,9 @@ def _laser(cfg: PfdConfig) -> dict[str, Any]:
     return {"ok": angle > 0, "nearest_m": round(float(ranges[i]), 3), "angle_deg": round(math.degrees(angle), 1), "verdict": _side(angle)}
 
 
-def _pan(cfg: PfdConfig) -> dict[str, Any]:
+def _pan(cfg: PfdConfig, *, clock: Callable[[], float], sleeper: Sleeper) -> dict[str, Any]:
     """Move the pan to +10 deg and back; the unit's own reading says which way it went."""
-    with Biclops(cfg.biclops, cfg.pan) as unit:
+    with Biclops(cfg.biclops, cfg.pan, clock=clock, sleeper=sleeper) as unit:
         unit.prepare()
         unit.move_to(math.radians(PAN_TEST_DEG), 0.0, wait=True, timeout=5.0)
         angle = unit.read_position().pan
