@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 from pfd import __version__
@@ -452,11 +453,14 @@ def _diag_config(args: argparse.Namespace) -> PfdConfig:
 
 
 def _emulator(args: argparse.Namespace, cfg: PfdConfig):  # type: ignore[no-untyped-def]
-    """The device's emulator, not yet started, with the port it serves."""
+    """The device's emulator, not yet started, with the port it serves: the serial devices behind an
+    in-process port on a virtual clock (a diagnostic then runs at once and the same every time)."""
     if args.device == "biclops":
-        from pfd.evaluation.emulated_world import biclops_emulator
+        from pfd.evaluation.emulated_world import biclops_core
+        from pfd.sim_drivers.biclops_emulator import InProcessBiclopsEmulator
+        from pfd.sim_drivers.virtual_clock import VirtualClock
 
-        return biclops_emulator(cfg)
+        return InProcessBiclopsEmulator(biclops_core(cfg), clock=VirtualClock())
     if args.device == "kinect":
         from pfd.sim_drivers.camera_emulator import world_camera_emulator
 
@@ -466,9 +470,10 @@ def _emulator(args: argparse.Namespace, cfg: PfdConfig):  # type: ignore[no-unty
         from pfd.sim_drivers.robulab_emulator import PureEmulatorCore, UdpPureEmulator
 
         return UdpPureEmulator(PureEmulatorCore(props=drive_properties(cfg)))
-    from pfd.sim_drivers.s300_emulator import PtyS300Emulator, room_scene
+    from pfd.sim_drivers.s300_emulator import InProcessS300Emulator, room_scene
+    from pfd.sim_drivers.virtual_clock import VirtualClock
 
-    return PtyS300Emulator(room_scene(6.0, 4.0, x=-1.0, y=0.5), baud=cfg.s300.baud)
+    return InProcessS300Emulator(room_scene(6.0, 4.0, x=-1.0, y=0.5), clock=VirtualClock(), baud=cfg.s300.baud)
 
 
 def _print_report(report: dict, as_json: bool) -> None:
@@ -500,16 +505,13 @@ def _port_timing(port: str) -> dict[str, Any]:
     return {} if clock is None else {"clock": clock, "sleeper": clock}
 
 
-def _in_process_emulator(args: argparse.Namespace, cfg: PfdConfig):  # type: ignore[no-untyped-def]
-    """For `pfd diag biclops --emulate` (and the bring-up's pan step), the unit behind an in-process port on a virtual clock (the
-    diagnostic is one thread of logic, so it runs at once and the same every time); None for the others."""
-    if args.device != "biclops":
-        return None
-    from pfd.evaluation.emulated_world import biclops_core
-    from pfd.sim_drivers.biclops_emulator import InProcessBiclopsEmulator
-    from pfd.sim_drivers.virtual_clock import VirtualClock
-
-    return InProcessBiclopsEmulator(biclops_core(cfg), clock=VirtualClock())
+def _paced(diagnose: Callable[..., dict[str, Any]], port: str) -> dict[str, Any]:
+    """Run a diagnostic whose driver reads in a thread of its own: on an emulator's virtual clock, in a
+    thread of its own too while this one lets the clock run (so the reader moves it only this far)."""
+    timing = _port_timing(port)
+    if not timing:
+        return diagnose()
+    return asyncio.run(timing["clock"].pace(asyncio.to_thread(diagnose, **timing), last=True))
 
 
 def _bringup_emulator(step: str, cfg: PfdConfig):  # type: ignore[no-untyped-def]
@@ -562,7 +564,7 @@ def cmd_bringup(args: argparse.Namespace) -> int:
     emulator = None
     try:
         if args.emulate:
-            emulator, cfg = _start_emulator(dargs, cfg, _bringup_emulator(args.step, cfg) or _in_process_emulator(dargs, cfg))
+            emulator, cfg = _start_emulator(dargs, cfg, _bringup_emulator(args.step, cfg))
         report = run_step(args.step, cfg, **_port_timing(cfg.biclops.port if device == "biclops" else ""))
     finally:
         if emulator is not None:
@@ -584,7 +586,7 @@ def cmd_diag(args: argparse.Namespace) -> int:
     cfg = _diag_config(args)
     emulator = None
     if args.emulate:
-        emulator, cfg = _start_emulator(args, cfg, _in_process_emulator(args, cfg))
+        emulator, cfg = _start_emulator(args, cfg)
     section = getattr(cfg, args.device)
     try:
         if args.device == "kinect":
@@ -602,7 +604,8 @@ def cmd_diag(args: argparse.Namespace) -> int:
         else:
             from pfd.diag.s300 import diagnose_s300
 
-            report = diagnose_s300(cfg, count=int(in_range(args.count, "--count", 1, 100_000)), plot=file_to_write(args.plot, "--plot") if args.plot else None)
+            count, plot = int(in_range(args.count, "--count", 1, 100_000)), file_to_write(args.plot, "--plot") if args.plot else None
+            report = _paced(functools.partial(diagnose_s300, cfg, count=count, plot=plot), section.port)
     except PfdError as exc:
         if not args.json:
             raise

@@ -1,7 +1,7 @@
 """`pfd diag s300 | biclops`: the report against the emulators, and one clear line when the device is not there.
 
-The Biclops diagnostic runs against its emulator behind an in-process port on a virtual clock (what
-``--emulate`` does, and what an ``emu://`` port given with ``--port`` gets); the S300's over a pty."""
+With ``--emulate`` the serial devices' emulators are behind in-process ports on a virtual clock (as is an
+``emu://`` port given with ``--port``); the S300 tests with ``--port`` use a pty."""
 
 import importlib.util
 import json
@@ -16,14 +16,13 @@ def _json(capsys) -> dict:
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
-@pytest.mark.realtime
 def test_s300_against_its_emulator_reports_scans_and_ranges(capsys, tmp_path):
     plot = tmp_path / "scan.png"
     assert main(["diag", "s300", "--emulate", "--json", "--count", "10", "--plot", str(plot)]) == 0
     report = _json(capsys)
     assert report["ok"] is True and report["baud"] == 500000 and "(emulated)" in report["port"]
     assert report["scans"] == 10 and report["crc_errors"] == 0 and report["protocol"] == "1.03-fields"
-    assert 20 < report["scan_rate_hz"] < 30
+    assert report["scan_rate_hz"] == 25.0  # arrivals on the emulated scanner's virtual clock
     ranges = report["ranges_m"]
     assert 0.5 < ranges["min"] <= ranges["median"] <= ranges["max"] < 10
     assert plot.stat().st_size > 1000

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -10,17 +11,26 @@ import numpy as np
 
 from pfd.config import PfdConfig
 from pfd.drivers.sick_s300 import S300Laser, S300Scan
+from pfd.drivers.sleeper import WALL, Sleeper
 
 
-def diagnose_s300(cfg: PfdConfig, *, count: int = 50, plot: str | Path | None = None) -> dict[str, Any]:
-    """Read ``count`` scans from the scanner described by ``cfg.s300``; raises a DeviceError on failure."""
+def diagnose_s300(
+    cfg: PfdConfig,
+    *,
+    count: int = 50,
+    plot: str | Path | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    sleeper: Sleeper = WALL,
+) -> dict[str, Any]:
+    """Read ``count`` scans from the scanner described by ``cfg.s300``; raises a DeviceError on failure.
+
+    The scan rate is that of their arrivals on ``clock`` (an emulated scanner's virtual clock).
+    """
     s = cfg.s300
     report: dict[str, Any] = {"ok": False, "port": s.port, "baud": s.baud}
-    with S300Laser(s) as laser:
-        first = laser.read(s.timeout_s)
-        started = time.monotonic()
-        scans = [first] + [laser.read(s.timeout_s) for _ in range(count - 1)]
-        elapsed = time.monotonic() - started
+    with S300Laser(s, clock=clock, sleeper=sleeper) as laser:
+        scans = [laser.read(s.timeout_s) for _ in range(count)]
+        elapsed = scans[-1].received - scans[0].received
         health = laser.health()
     last = scans[-1]
     valid = np.concatenate([sc.ranges_m[np.isfinite(sc.ranges_m)] for sc in scans])

@@ -750,6 +750,10 @@ class InProcessS300Emulator(_S300Line):
         self._schedule_run = self._schedule(clock())
         self._wake = next(self._schedule_run)
 
+    def start(self) -> None:
+        """Nothing runs in the background (the line is run when the host touches it); for the same calls as
+        :class:`PtyS300Emulator`."""
+
     def stop(self) -> None:
         """Remove the port (final)."""
         self._link.close()
