@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pfd import __version__
 from pfd.allocator import keep_arrays_in_heap
@@ -464,11 +465,14 @@ def _diag_config(args: argparse.Namespace) -> PfdConfig:
 
 
 def _emulator(args: argparse.Namespace, cfg: PfdConfig):
-    """The device's emulator, not yet started, with the port it serves."""
+    """The device's emulator, not yet started, with the port it serves: the serial devices behind an
+    in-process port on a virtual clock (a diagnostic then runs at once and the same every time)."""
     if args.device == "biclops":
-        from pfd.evaluation.emulated_world import biclops_emulator
+        from pfd.evaluation.emulated_world import biclops_core
+        from pfd.sim_drivers.biclops_emulator import InProcessBiclopsEmulator
+        from pfd.sim_drivers.virtual_clock import VirtualClock
 
-        return biclops_emulator(cfg)
+        return InProcessBiclopsEmulator(biclops_core(cfg), clock=VirtualClock())
     if args.device == "kinect":
         from pfd.sim_drivers.camera_emulator import world_camera_emulator
 
@@ -478,9 +482,10 @@ def _emulator(args: argparse.Namespace, cfg: PfdConfig):
         from pfd.sim_drivers.robulab_emulator import PureEmulatorCore, UdpPureEmulator
 
         return UdpPureEmulator(PureEmulatorCore(props=drive_properties(cfg)))
-    from pfd.sim_drivers.s300_emulator import PtyS300Emulator, room_scene
+    from pfd.sim_drivers.s300_emulator import InProcessS300Emulator, room_scene
+    from pfd.sim_drivers.virtual_clock import VirtualClock
 
-    return PtyS300Emulator(room_scene(6.0, 4.0, x=-1.0, y=0.5), baud=cfg.s300.baud)
+    return InProcessS300Emulator(room_scene(6.0, 4.0, x=-1.0, y=0.5), clock=VirtualClock(), baud=cfg.s300.baud)
 
 
 def _print_report(report: dict, as_json: bool) -> None:
@@ -502,6 +507,23 @@ def _start_emulator(args: argparse.Namespace, cfg: PfdConfig, emulator=None):
     elif args.device != "kinect":
         cfg = with_overrides(cfg, **{args.device: {"port": emulator.port}})
     return emulator, cfg
+
+
+def _port_timing(port: str) -> dict[str, Any]:
+    """The clock and sleeper keywords for a driver on ``port``: an in-process emulator's virtual clock, or none."""
+    from pfd.sim_drivers.inproc_link import clock_for
+
+    clock = clock_for(port)
+    return {} if clock is None else {"clock": clock, "sleeper": clock}
+
+
+def _paced(diagnose: Callable[..., dict[str, Any]], port: str) -> dict[str, Any]:
+    """Run a diagnostic whose driver reads in a thread of its own: on an emulator's virtual clock, in a
+    thread of its own too while this one lets the clock run (so the reader moves it only this far)."""
+    timing = _port_timing(port)
+    if not timing:
+        return diagnose()
+    return asyncio.run(timing["clock"].pace(asyncio.to_thread(diagnose, **timing), last=True))
 
 
 def _bringup_emulator(step: str, cfg: PfdConfig):
@@ -555,7 +577,7 @@ def cmd_bringup(args: argparse.Namespace) -> int:
     try:
         if args.emulate:
             emulator, cfg = _start_emulator(dargs, cfg, _bringup_emulator(args.step, cfg))
-        report = run_step(args.step, cfg)
+        report = run_step(args.step, cfg, **_port_timing(cfg.biclops.port if device == "biclops" else ""))
     finally:
         if emulator is not None:
             emulator.stop()
@@ -590,11 +612,12 @@ def cmd_diag(args: argparse.Namespace) -> int:
         elif args.device == "biclops":
             from pfd.diag.biclops import diagnose_biclops
 
-            report = diagnose_biclops(cfg, home=args.home, sweep=args.sweep)
+            report = diagnose_biclops(cfg, home=args.home, sweep=args.sweep, **_port_timing(section.port))
         else:
             from pfd.diag.s300 import diagnose_s300
 
-            report = diagnose_s300(cfg, count=int(in_range(args.count, "--count", 1, 100_000)), plot=_plot_file(args.plot, "--plot"))
+            count, plot = int(in_range(args.count, "--count", 1, 100_000)), _plot_file(args.plot, "--plot")
+            report = _paced(functools.partial(diagnose_s300, cfg, count=count, plot=plot), section.port)
     except PfdError as exc:
         if not args.json:
             raise

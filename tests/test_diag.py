@@ -1,4 +1,7 @@
-"""`pfd diag s300 | biclops`: the report against the emulators, and one clear line when the device is not there."""
+"""`pfd diag s300 | biclops`: the report against the emulators, and one clear line when the device is not there.
+
+With ``--emulate`` the serial devices' emulators are behind in-process ports on a virtual clock (as is an
+``emu://`` port given with ``--port``); the S300 tests with ``--port`` use a pty."""
 
 import importlib.util
 import json
@@ -19,7 +22,7 @@ def test_s300_against_its_emulator_reports_scans_and_ranges(capsys, tmp_path):
     report = _json(capsys)
     assert report["ok"] is True and report["baud"] == 500000 and "(emulated)" in report["port"]
     assert report["scans"] == 10 and report["crc_errors"] == 0 and report["protocol"] == "1.03-fields"
-    assert 20 < report["scan_rate_hz"] < 30
+    assert report["scan_rate_hz"] == 25.0  # arrivals on the emulated scanner's virtual clock
     ranges = report["ranges_m"]
     assert 0.5 < ranges["min"] <= ranges["median"] <= ranges["max"] < 10
     assert plot.stat().st_size > 1000
@@ -70,6 +73,7 @@ def test_biclops_against_its_emulator_homes_and_sweeps(capsys, tmp_path):
     assert report["homed"] == {"pan": True, "tilt": True} and report["sweep_max_error_deg"] < 0.1
     assert abs(report["pan_deg"]) < 0.1 and report["cycles_per_s"] > 20
     assert report["link"]["retries"] == 0
+    assert 0 < report["homing_s"] < 30  # virtual seconds: the emulated unit's own pace
 
 
 def test_biclops_unhomed_reads_only_and_refuses_to_sweep(capsys):
@@ -84,10 +88,12 @@ def test_biclops_at_another_baud_needs_the_baud_scan(capsys):
     from pfd.sim_drivers.biclops_emulator import (
         BiclopsEmulatorCore,
         BiclopsEmulatorOptions,
-        PtyBiclopsEmulator,
+        InProcessBiclopsEmulator,
     )
+    from pfd.sim_drivers.virtual_clock import VirtualClock
 
-    with PtyBiclopsEmulator(BiclopsEmulatorCore(BiclopsEmulatorOptions(power_on_baud=57600))) as emu:
+    core = BiclopsEmulatorCore(BiclopsEmulatorOptions(power_on_baud=57600))
+    with InProcessBiclopsEmulator(core, clock=VirtualClock()) as emu:
         base = ["diag", "biclops", "--port", emu.port, "--counts-per-rev", "12000", "--json"]
         assert main(base) == 1
         failed = _json(capsys)
