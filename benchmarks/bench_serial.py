@@ -21,11 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from pfd.config import PfdConfig, with_overrides
-from pfd.drivers.biclops import Biclops, write_home_file
+from pfd.drivers.biclops import Biclops
+from pfd.drivers.biclops_axes import write_home_file
 from pfd.drivers.biclops_pan_unit import FAULT_CHECK_PERIOD_S
-from pfd.drivers.pmd_codec import decode_reply, encode_command
-from pfd.drivers.pmd_tables import WORDS, Op
-from pfd.drivers.s300_telegram import S300Parser, crc16_ccitt_false
+from pfd.drivers.pmd.codec import decode_reply, encode_command
+from pfd.drivers.pmd.tables import WORDS, Op
+from pfd.drivers.s300.telegram import S300Parser, crc16_ccitt_false
 from pfd.evaluation.emulated_world import biclops_emulator
 from pfd.sim_drivers.s300_emulator import S300Faults, S300StreamGenerator, room_scene
 

@@ -18,10 +18,11 @@ import pytest
 from structlog.testing import capture_logs
 
 from pfd.config import PfdConfig, with_overrides
-from pfd.drivers.biclops import AxisUnits, Biclops, read_home_file, write_home_file
+from pfd.drivers.biclops import Biclops
+from pfd.drivers.biclops_axes import AxisUnits, read_home_file, write_home_file
 from pfd.drivers.biclops_pan_unit import BiclopsPanUnit
-from pfd.drivers.pmd_codec import encode_command
-from pfd.drivers.pmd_tables import Op
+from pfd.drivers.pmd.codec import encode_command
+from pfd.drivers.pmd.tables import Op
 from pfd.errors import (
     ChecksumError,
     ConfigError,

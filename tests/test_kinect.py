@@ -34,7 +34,7 @@ from pfd.drivers.kinect import (
     KinectPipelineError,
     SequenceTracker,
 )
-from pfd.drivers.kinect_sources import binding_error, pipeline_order
+from pfd.drivers.freenect2.sources import binding_error, pipeline_order
 from pfd.formats.depth_files import depth_to_metres
 from pfd.errors import (
     ConfigError,

@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pfd.drivers import pmd_codec as codec
-from pfd.drivers.pmd_tables import WORDS, Op
+from pfd.drivers.pmd import codec as codec
+from pfd.drivers.pmd.tables import WORDS, Op
 from pfd.errors import ChecksumError
 
 H = bytes.fromhex

@@ -11,7 +11,7 @@ import pytest
 from s300_rig import S300Rig
 
 from pfd.config import S300Config
-from pfd.drivers.s300_telegram import S300Parser, S300Telegram
+from pfd.drivers.s300.telegram import S300Parser, S300Telegram
 from pfd.drivers.sick_s300 import S300Laser, S300Scan
 from pfd.errors import DeviceConnectionError, DeviceTimeoutError
 from pfd.sim_drivers.s300_emulator import (

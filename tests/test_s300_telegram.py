@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pfd.drivers.s300_telegram import S300Parser, S300Telegram, crc16_ccitt_false
+from pfd.drivers.s300.telegram import S300Parser, S300Telegram, crc16_ccitt_false
 
 # -- an independent encoder (the spec's bitwise CRC, a table built from it, struct for the layout) ------
 

@@ -1,4 +1,4 @@
-"""TRACLabs Biclops pan-tilt unit: the device API over :mod:`pfd.drivers.pmd_link`.
+"""TRACLabs Biclops pan-tilt unit: the device API over :mod:`pfd.drivers.pmd.link`.
 
 :class:`Biclops` connects (baud search and switch), configures, homes, runs pseudo-velocity and
 point-to-point moves and reads the axes back. Radians at the API; every unit conversion sits in
@@ -10,16 +10,30 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, NamedTuple, TypeVar
+from typing import Any, TypeVar
 
 from pfd.config import BiclopsConfig, PanConfig
-from pfd.drivers.pmd_codec import (
+from pfd.drivers.biclops_axes import (
+    AXIS_NAMES,
+    HALT_SPEED_WORD,
+    PAN,
+    TILT,
+    Axis,
+    AxisStatus,
+    PanTiltSample,
+    UserIO,
+    check_config,
+    clamp,
+    configured_axes,
+    read_home_file,
+    write_home_file,
+)
+from pfd.drivers.pmd.codec import (
     Version,
     decode_serial_mode,
     decode_version,
@@ -27,10 +41,9 @@ from pfd.drivers.pmd_codec import (
     join_s32,
     split32,
 )
-from pfd.drivers.pmd_link import RESYNC_TRIES, BiclopsTransport, TraceFn
+from pfd.drivers.pmd.link import RESYNC_TRIES, BiclopsTransport, TraceFn
 from pfd.drivers.sleeper import WALL, Sleeper
-from pfd.drivers.pmd_tables import (
-    BAUD_CODES,
+from pfd.drivers.pmd.tables import (
     MOVE_DONE_EVENTS,
     NAVIGATOR_FAMILY,
     USER_IO_ADDRESS,
@@ -60,9 +73,6 @@ from pfd.log import get_logger
 
 log = get_logger("biclops")
 
-TAU = 2.0 * math.pi
-PAN, TILT = 0, 1
-AXIS_NAMES = ("pan", "tilt")
 BOTH_AXES = 0x0003
 """MultiUpdate mask of pan and tilt."""
 
@@ -70,11 +80,7 @@ BAUD_SWITCH_SETTLE_S = 0.01
 """Wait after SetSerialPortMode before the host changes its own rate."""
 POLL_S = 0.01
 """Polling period of the event status while waiting for a move."""
-HALT_SPEED_WORD = 1
-"""Rate 0 in pseudo-velocity is a move to where the axis is at the smallest speed the Navigator accepts."""
 STOP_MODE_SMOOTH = 2
-MIN_ACCEL_WORD = 2
-"""The Navigator refuses accelerations below 2 (16.16 counts/cycle^2)."""
 CAPTURE_INDEX, CAPTURE_HOME = 0, 1
 """Capture sources; on a unit without buffer memory, source 1 doubles as the "homed" flag."""
 HOME_PASSES = 3
@@ -83,222 +89,6 @@ KOUT_FULL = 0xFFFF
 RECENT_READ_S = 0.05
 """A pan-rate move aims from the position read this recently instead of reading it again (one cycle of
 the streaming worker at 20 Hz or more)."""
-
-
-# --- units and axis set-up -------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class AxisUnits:
-    """The one place where pfd units (rad, rad/s, rad/s^2, pfd sign) meet an axis' chip units.
-
-    Positions are encoder counts; speeds and accelerations are 16.16 fixed point per chip cycle T (read
-    from the unit with GetSampleTime), as the PMD profile registers hold them.
-    """
-
-    counts_per_rev: int
-    sample_time_s: float
-    sign: int = 1
-
-    def _counts_f(self, angle: float) -> float:
-        return abs(angle) / TAU * self.counts_per_rev
-
-    def counts(self, angle: float) -> int:
-        """Encoder counts of an angle in the pfd frame, truncated toward zero (as the vendor library does)."""
-        return self.direction(angle) * int(round(self._counts_f(angle), 6))
-
-    def direction(self, value: float) -> int:
-        """+1 or -1: the way encoder counts go for a positive or negative pfd-frame angle or rate."""
-        return self.sign if value > 0 else -self.sign
-
-    def angle(self, counts: int) -> float:
-        """The pfd-frame angle (rad) of an encoder reading."""
-        return self.sign * counts * TAU / self.counts_per_rev
-
-    def velocity_word(self, speed: float) -> int:
-        """A trapezoidal speed |speed| (rad/s); never below 1, which the Navigator requires."""
-        return max(HALT_SPEED_WORD, int(self._counts_f(speed) * self.sample_time_s * 65536))
-
-    def acceleration_word(self, accel: float) -> int:
-        """An acceleration |accel| (rad/s^2); never below 2, which the Navigator requires."""
-        return max(MIN_ACCEL_WORD, int(self._counts_f(accel) * self.sample_time_s**2 * 65536))
-
-
-@dataclass(frozen=True)
-class _Axis:
-    """One axis' settings in chip units, derived from the config once T is known."""
-
-    name: str
-    index: int
-    units: AxisUnits
-    soft_limit: int
-    travel: int
-    home_active_low: bool
-    home_width: int
-    home_offset: int
-    home_speed: float
-    home_accel: float
-    run_speed: float
-    run_accel: float
-    home_filter: tuple[int, ...]
-    run_filter: tuple[int, ...]
-    home_error_limit: int
-    run_error_limit: int
-
-
-def _counts_per_rev(cfg: BiclopsConfig) -> tuple[int, int]:
-    if cfg.pan_counts_per_rev == 0:
-        raise ConfigError(
-            "biclops",
-            "pan_counts_per_rev",
-            "not set: give this unit's encoder resolution (12000 or 20000 counts/rev on known units; "
-            "see the unit's BiclopsDefault.cfg, counts/encodercycle x encodercycles/axiscycle)",
-        )
-    return cfg.pan_counts_per_rev, cfg.tilt_counts_per_rev or cfg.pan_counts_per_rev
-
-
-def _check_config(cfg: BiclopsConfig) -> None:
-    """Refuse, with the key to fix, what the unit could not take."""
-    _counts_per_rev(cfg)
-    for key in ("power_on_baud", "target_baud"):
-        if getattr(cfg, key) not in BAUD_CODES:
-            raise ConfigError("biclops", key, f"{getattr(cfg, key)} is not a Navigator rate ({sorted(BAUD_CODES)})")
-    for rate in cfg.baud_search:
-        if rate not in BAUD_CODES:
-            raise ConfigError("biclops", "baud_search", f"{rate} is not a Navigator rate ({sorted(BAUD_CODES)})")
-    for key in ("pan_home_filter", "pan_run_filter", "tilt_home_filter", "tilt_run_filter"):
-        kp, kd, ki, il, ol = getattr(cfg, key)
-        if not all(0 <= g <= 0xFFFF for g in (kp, kd, ki, ol)) or not 0 <= il <= 0xFFFF_FFFF:
-            raise ConfigError("biclops", key, "gains and motor limit are 0..65535, the integration limit 0..2^32-1")
-
-
-def _soft_limit_deg(hard_deg: float, pad_deg: float) -> float:
-    """Soft limits sit ``pad`` inside the hard stops; a zero pad means 2 % of the half range."""
-    return hard_deg - (pad_deg if pad_deg > 0 else 0.02 * hard_deg)
-
-
-def _axis(
-    cfg: BiclopsConfig, index: int, units: AxisUnits, soft_deg: float, run_speed: float, run_accel: float
-) -> _Axis:
-    name = AXIS_NAMES[index]
-
-    def key(suffix: str) -> Any:
-        return getattr(cfg, f"{name}_{suffix}")
-
-    def counts(deg: float) -> int:
-        return abs(units.counts(math.radians(deg)))
-
-    return _Axis(
-        name=name,
-        index=index,
-        units=units,
-        soft_limit=counts(soft_deg),
-        travel=counts(2 * key("hard_limit_deg")),
-        home_active_low=key("home_active_low"),
-        home_width=key("home_width_counts"),
-        home_offset=key("home_offset_counts"),
-        home_speed=math.radians(key("home_speed_deg")),
-        home_accel=math.radians(key("home_accel_deg")),
-        run_speed=run_speed,
-        run_accel=run_accel,
-        home_filter=tuple(key("home_filter")),
-        run_filter=tuple(key("run_filter")),
-        home_error_limit=counts(cfg.home_error_limit_deg),
-        run_error_limit=counts(cfg.run_error_limit_deg),
-    )
-
-
-def _axes(cfg: BiclopsConfig, pan: PanConfig, sample_time_s: float) -> tuple[_Axis, _Axis]:
-    """Both axes' settings; pan runs at the pan section's rate and acceleration limits and range."""
-    pan_cpr, tilt_cpr = _counts_per_rev(cfg)
-    pan_soft = min(_soft_limit_deg(cfg.pan_hard_limit_deg, cfg.soft_limit_pad_deg), pan.limit_deg)
-    tilt_soft = _soft_limit_deg(cfg.tilt_hard_limit_deg, cfg.soft_limit_pad_deg)
-    return (
-        _axis(cfg, PAN, AxisUnits(pan_cpr, sample_time_s, cfg.pan_sign), pan_soft, pan.max_rate, pan.max_accel),
-        _axis(
-            cfg,
-            TILT,
-            AxisUnits(tilt_cpr, sample_time_s),
-            tilt_soft,
-            math.radians(cfg.tilt_run_speed_deg),
-            math.radians(cfg.tilt_run_accel_deg),
-        ),
-    )
-
-
-def _clamp(value: float, limit: float) -> float:
-    return max(-limit, min(limit, value))
-
-
-# --- readings ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class PanTiltSample:
-    """Both axes' measured positions; ``t`` is the midpoint of the read-back on the driver's clock."""
-
-    pan: float
-    tilt: float
-    pan_counts: int
-    tilt_counts: int
-    t: float
-
-
-@dataclass(frozen=True)
-class AxisStatus:
-    """What one axis reports about itself."""
-
-    events: Event
-    motion_error: bool
-    at_limit: bool
-    motion_complete: bool
-    motor_on: bool
-    amp_enabled: bool
-    homed: bool
-
-
-class UserIO(NamedTuple):
-    """The TRACLabs user-I/O register; the E-stop bit reads 0 while the E-stop is engaged."""
-
-    raw: int
-    estop: bool
-
-
-# --- home state file ---------------------------------------------------------------------------------------
-
-
-def write_home_file(path: Path, positions: dict[str, tuple[int, int]]) -> None:
-    """Store each axis' position (counts) and counts/rev, atomically."""
-    lines = ["# pfd Biclops home state: axis, position (counts), counts per revolution"]
-    lines += [f"{name} {counts} {cpr}" for name, (counts, cpr) in positions.items()]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
-
-
-def read_home_file(path: Path) -> dict[str, tuple[int, int]]:
-    """The positions stored by :func:`write_home_file`; ConfigError if missing or malformed."""
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(
-            "biclops", "home_file", f"cannot read {path} ({exc.strerror}); home on the sensors once"
-        ) from None
-    out: dict[str, tuple[int, int]] = {}
-    for line in text.splitlines():
-        fields = line.split("#", 1)[0].split()
-        if not fields:
-            continue
-        if len(fields) != 3 or fields[0] not in AXIS_NAMES:
-            raise ConfigError("biclops", "home_file", f"{path}: malformed line {line!r}")
-        try:
-            out[fields[0]] = (int(fields[1]), int(fields[2]))
-        except ValueError:
-            raise ConfigError("biclops", "home_file", f"{path}: malformed line {line!r}") from None
-    if set(out) != set(AXIS_NAMES):
-        raise ConfigError("biclops", "home_file", f"{path} does not hold both axes")
-    return out
 
 
 # --- the device ----------------------------------------------------------------------------------------------
@@ -345,7 +135,7 @@ class Biclops:
         self.sample_time_s: float | None = None
         self.call_times: dict[str, float] = {}
         self._lock = threading.RLock()
-        self._axes: tuple[_Axis, _Axis] | None = None
+        self._axes: tuple[Axis, Axis] | None = None
         self._homed = [False, False]
         self._sent: dict[tuple[int, int], tuple[int, ...]] = {}
         self._read: dict[int, tuple[int, float]] = {}  # each axis' last actual position read, and when
@@ -372,7 +162,7 @@ class Biclops:
     def open(self) -> None:
         """Connect: sync, baud search and switch, version check, sample time, homed flags."""
         cfg = self.cfg
-        _check_config(cfg)
+        check_config(cfg)
         self.link.open(cfg.power_on_baud)
         try:
             self._connect()
@@ -389,7 +179,7 @@ class Biclops:
                 raise DeviceInitError(f"the Biclops on {self.link.port} reports a sample time of 0")
             self.sample_time_s = cycle_us / 1e6
             (host_io_error,) = self._tx(0, Op.GET_HOST_IO_ERROR)
-            self._axes = _axes(cfg, self._pan_cfg, self.sample_time_s)
+            self._axes = configured_axes(cfg, self._pan_cfg, self.sample_time_s)
             self._sent.clear()
             self._homed = [self._tx(i, Op.GET_CAPTURE_SOURCE)[0] == CAPTURE_HOME for i in (PAN, TILT)]
         except BaseException:
@@ -456,7 +246,7 @@ class Biclops:
 
     # Transactions.
 
-    def _require_axes(self) -> tuple[_Axis, _Axis]:
+    def _require_axes(self) -> tuple[Axis, Axis]:
         if self._axes is None or not self.link.is_open:
             raise DeviceConnectionError(f"the Biclops on {self.link.port} is not connected; open() it first")
         return self._axes
@@ -535,7 +325,7 @@ class Biclops:
         sense = sense | Signal.AXIS_OUT if on else sense & ~Signal.AXIS_OUT
         self._tx(axis, Op.SET_SIGNAL_SENSE, (sense,))
 
-    def _load_filter(self, ax: _Axis, gains: tuple[int, ...], error_limit: int) -> None:
+    def _load_filter(self, ax: Axis, gains: tuple[int, ...], error_limit: int) -> None:
         """Servo gains (kp, kd, ki, integration limit, motor limit) and the error limit, active at the next Update."""
         kp, kd, ki, il, ol = gains
         i = ax.index
@@ -553,7 +343,7 @@ class Biclops:
         ):
             self._set(i, op, words)
 
-    def _set_profile(self, ax: _Axis, target: int, speed: float, accel: float) -> None:
+    def _set_profile(self, ax: Axis, target: int, speed: float, accel: float) -> None:
         i = ax.index
         self._set(i, Op.SET_VELOCITY, split32(ax.units.velocity_word(speed)))
         self._set(i, Op.SET_ACCELERATION, split32(ax.units.acceleration_word(accel)))
@@ -564,7 +354,7 @@ class Biclops:
             f"the Biclops on {self.link.port} reports its E-stop engaged; release it, then enable the unit"
         )
 
-    def _pre_move(self, ax: _Axis, reenable: bool) -> None:
+    def _pre_move(self, ax: Axis, reenable: bool) -> None:
         """Clear latched events before a move; after an auto-stop re-enable only if the caller allows it."""
         i = ax.index
         events = self._events(i)
@@ -585,7 +375,7 @@ class Biclops:
         else:
             self._tx(i, Op.RESET_EVENT_STATUS, (0,))
 
-    def _wait_move(self, ax: _Axis, deadline: float, what: str) -> Event:
+    def _wait_move(self, ax: Axis, deadline: float, what: str) -> Event:
         """Poll the event status until the move ends (complete, motion error or limit)."""
         while True:
             events = self._events(ax.index)
@@ -595,7 +385,7 @@ class Biclops:
                 raise DeviceTimeoutError(f"Biclops {ax.name} {what} did not finish in time; is the axis free to move?")
             self._sleeper.sleep(POLL_S)
 
-    def _move_and_wait(self, ax: _Axis, target: int, speed: float, accel: float, deadline: float, what: str) -> Event:
+    def _move_and_wait(self, ax: Axis, target: int, speed: float, accel: float, deadline: float, what: str) -> Event:
         self._pre_move(ax, reenable=True)
         self._set_profile(ax, target, speed, accel)
         self._tx(ax.index, Op.UPDATE)
@@ -618,7 +408,7 @@ class Biclops:
                 raise
         self._save_home()
 
-    def _abandon_homing(self, ax: _Axis) -> None:
+    def _abandon_homing(self, ax: Axis) -> None:
         """After a failed homing: the axis is not homed (capture source 0) and comes to rest."""
         self._homed[ax.index] = False
         try:
@@ -627,7 +417,7 @@ class Biclops:
         except DeviceError:
             pass
 
-    def _home_axis(self, ax: _Axis, deadline: float) -> None:
+    def _home_axis(self, ax: Axis, deadline: float) -> None:
         i = ax.index
         self._homed[i] = False
         self._tx(i, Op.SET_CAPTURE_SOURCE, (CAPTURE_INDEX,))
@@ -654,7 +444,7 @@ class Biclops:
             )
         log.info("biclops_homed", axis=ax.name, centre_counts=centre)
 
-    def _find_home_centre(self, ax: _Axis, deadline: float) -> int:
+    def _find_home_centre(self, ax: Axis, deadline: float) -> int:
         """Capture both edges of the home sensor (the first search goes negative) and return their mean."""
         self._tx(ax.index, Op.SET_CAPTURE_SOURCE, (CAPTURE_HOME,))
         start = self._actual(ax.index)
@@ -675,7 +465,7 @@ class Biclops:
             f"(biclops.{ax.name}_home_width_counts = {ax.home_width}); check that value and the sensor"
         )
 
-    def _find_edge(self, ax: _Axis, direction: int, window: tuple[int, int], deadline: float) -> tuple[int, int]:
+    def _find_edge(self, ax: Axis, direction: int, window: tuple[int, int], deadline: float) -> tuple[int, int]:
         """The captured position of one sensor edge, searching ``direction`` first, then the other way."""
         for d in (direction, -direction):
             edge = self._capture_toward(ax, d, window, deadline)
@@ -686,7 +476,7 @@ class Biclops:
             f"{window[1]} counts; check the sensor and its cable, and biclops.{ax.name}_home_active_low"
         )
 
-    def _capture_toward(self, ax: _Axis, d: int, window: tuple[int, int], deadline: float) -> int | None:
+    def _capture_toward(self, ax: Axis, d: int, window: tuple[int, int], deadline: float) -> int | None:
         """Move toward one end of the window, stopping smoothly where the home sensor becomes active."""
         i = ax.index
         end, other_end = (window[0], window[1]) if d < 0 else (window[1], window[0])
@@ -707,7 +497,7 @@ class Biclops:
             return join_s32(*self._tx(i, Op.GET_CAPTURE_VALUE))
         return None
 
-    def _move_off_sensor(self, ax: _Axis, end: int, deadline: float) -> None:
+    def _move_off_sensor(self, ax: Axis, end: int, deadline: float) -> None:
         """Leave the active sensor toward ``end``, and settle half a sensor width clear of its edge."""
         i = ax.index
         step = (ax.home_width // 2 + 1) * (1 if end > self._actual(i) else -1)
@@ -820,7 +610,7 @@ class Biclops:
             self._set_amp(i, on=False)
             self._forget_motion(i)
 
-    def _require_homed(self) -> tuple[_Axis, _Axis]:
+    def _require_homed(self) -> tuple[Axis, Axis]:
         axes = self._require_axes()
         for ax in axes:
             if not self._homed[ax.index]:
@@ -843,7 +633,7 @@ class Biclops:
         if self._tx(PAN, Op.GET_CAPTURE_SOURCE)[0] != CAPTURE_HOME:
             raise self._lost_zero()
 
-    def _clamp_counts(self, ax: _Axis, counts: int) -> int:
+    def _clamp_counts(self, ax: Axis, counts: int) -> int:
         return max(-ax.soft_limit, min(ax.soft_limit, counts))
 
     @_device_call
@@ -858,10 +648,10 @@ class Biclops:
         """
         axes = self._require_homed()
         horizon = self.cfg.command_horizon_s
-        commands: list[tuple[_Axis, tuple[int, int], tuple[int, int]]] = []
+        commands: list[tuple[Axis, tuple[int, int], tuple[int, int]]] = []
         for ax, rate in zip(axes, (pan_rate, tilt_rate), strict=True):
             i = ax.index
-            rate = _clamp(rate, ax.run_speed) if math.isfinite(rate) else 0.0
+            rate = clamp(rate, ax.run_speed) if math.isfinite(rate) else 0.0
             speed = ax.units.velocity_word(rate)
             if rate == 0.0 or speed == HALT_SPEED_WORD:
                 if self._sent.get((i, int(Op.SET_VELOCITY))) == split32(HALT_SPEED_WORD):
@@ -905,7 +695,7 @@ class Biclops:
                 if self._wait_move(ax, deadline, "move") & Event.MOTION_ERROR:
                     raise MotionError(f"Biclops {ax.name} axis stopped on a position error during a move", ax.name)
 
-    def _smooth_stop(self, axes: Sequence[_Axis]) -> None:
+    def _smooth_stop(self, axes: Sequence[Axis]) -> None:
         """Decelerate to rest at the run deceleration; needs no read-back, so it works while reads fail."""
         mask = 0
         for ax in axes:

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pfd.config import PfdConfig
-from pfd.drivers.biclops import PAN, Biclops
+from pfd.drivers.biclops import Biclops
+from pfd.drivers.biclops_axes import PAN
 from pfd.drivers.interfaces import PanState, PanUnit
 from pfd.drivers.sleeper import WALL, Sleeper
 from pfd.errors import (

@@ -1,6 +1,6 @@
 """The Kinect v2 depth camera: libfreenect2 through pylibfreenect2 (``kinect2``), or recorded frames (``replay``).
 
-Both backends are a frame source (:mod:`pfd.drivers.kinect_sources`) under one worker thread. The thread
+Both backends are a frame source (:mod:`pfd.drivers.freenect2.sources`) under one worker thread. The thread
 blocks in the source's wait (the libfreenect2 listener, or the replay schedule) with a timeout, stamps each
 frame, and keeps the newest frames. Frames are stamped with
 the time of their exposure: the device's own timestamps (0.125 ms ticks) mapped to the host's monotonic
@@ -28,7 +28,7 @@ from pfd.config import PfdConfig
 from pfd.drivers.device_clock import DeviceClock
 from pfd.core.readings import CameraIntrinsics, DepthFrame
 from pfd.drivers.interfaces import DepthCamera
-from pfd.drivers.kinect_sources import (
+from pfd.drivers.freenect2.sources import (
     EndOfReplay,
     FrameSource,
     Kinect2Source,

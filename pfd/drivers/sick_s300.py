@@ -1,6 +1,6 @@
 """SICK S300 driver: a listen-only reader of the scanner's continuous data output over RS-422.
 
-A reader thread drains the port into :class:`~pfd.drivers.s300_telegram.S300Parser` all the time (so the
+A reader thread drains the port into :class:`~pfd.drivers.s300.telegram.S300Parser` all the time (so the
 OS buffer never overflows) and turns each distance telegram into an :class:`S300Scan` in metres and
 REP-103 radians. Callers take scans in order (:meth:`S300Laser.read`), the newest one
 (:meth:`S300Laser.read_latest`), or by callback. The driver never writes to the scanner: continuous output
@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from pfd.config import PfdConfig, S300Config
 from pfd.drivers.device_clock import DeviceClock
 from pfd.drivers.interfaces import LaserScan, LaserScanner
-from pfd.drivers.s300_telegram import SCAN_NUMBER_MODULO, S300Parser, S300Telegram
+from pfd.drivers.s300.telegram import SCAN_NUMBER_MODULO, S300Parser, S300Telegram
 from pfd.drivers.serial_port import open_serial
 from pfd.drivers.sleeper import WALL, Sleeper
 from pfd.errors import DeviceConnectionError, DeviceTimeoutError

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Generic, NamedTuple, TypeVar
 
-from pfd.drivers.pmd_tables import (
+from pfd.drivers.pmd.tables import (
     BAUD_BY_CODE,
     BAUD_CODES,
     CHIP_AXIS_OPCODES,

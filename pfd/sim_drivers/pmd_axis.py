@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from functools import partial
 
-from pfd.drivers.pmd_tables import (
+from pfd.drivers.pmd.tables import (
     Activity,
     BreakpointAction,
     BreakpointTrigger,

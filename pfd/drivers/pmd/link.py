@@ -3,7 +3,7 @@
 Flush input, write, read the 2-byte head, then the data of an OK reply. A lost or corrupt reply is
 retried after a resynchronisation (zero bytes complete whatever partial command the chip holds), but a
 command with side effects is never replayed once the unit may have executed it. The packets themselves
-are built and checked by the sans-IO :mod:`pfd.drivers.pmd_codec`.
+are built and checked by the sans-IO :mod:`pfd.drivers.pmd.codec`.
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ from dataclasses import dataclass
 
 import serial
 
-from pfd.drivers.pmd_codec import (
+from pfd.drivers.pmd.codec import (
     Reply,
     decode_reply,
     encode_command,
     reply_length,
 )
-from pfd.drivers.pmd_tables import (
+from pfd.drivers.pmd.tables import (
     RESYNC_STATUSES,
     TWO_STOP_BIT_BAUDS,
     WORDS,

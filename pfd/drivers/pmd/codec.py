@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from pfd.drivers.pmd_tables import BAUD_BY_CODE, BAUD_CODES, WORDS, Op
+from pfd.drivers.pmd.tables import BAUD_BY_CODE, BAUD_CODES, WORDS, Op
 from pfd.errors import ChecksumError
 
 HEADER_BYTES = 4

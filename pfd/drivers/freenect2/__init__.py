@@ -1,0 +1,1 @@
+"""Where Kinect frames come from: libfreenect2 through pylibfreenect2, or recorded frames replayed."""
