@@ -236,3 +236,15 @@ def test_the_seeds_are_valid_files(tmp_path: Path, map_files: tuple[bytes, bytes
     assert read_depth_png(DATA / "real" / "alberto1_depth.png", _calibration(640, 480)).depth_m.shape == (480, 640)
     (tmp_path / "run.mcap").write_bytes(_recording())
     assert read_recording(tmp_path / "run.mcap").tick_count == 45
+
+
+def test_a_png_chunk_longer_than_the_file_is_refused_before_pillow_reads_it(tmp_path: Path) -> None:
+    """Found by test_depth_pngs: one byte of the real capture's IDAT length set to 0x41 made Pillow read
+    (and allocate) a gigabyte for a 120 kB file."""
+    data = bytearray((DATA / "real" / "alberto1_depth.png").read_bytes())
+    assert data[37:41] == b"IDAT"
+    data[33] = 0x41
+    path = tmp_path / "frame.png"
+    path.write_bytes(bytes(data))
+    with memory_cap(), pytest.raises(PfdError, match=r"frame\.png: cannot read it as a PNG image \(its b'IDAT' chunk claims 1090\d+ bytes"):
+        read_depth_png(path, _calibration(640, 480))

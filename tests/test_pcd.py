@@ -256,7 +256,7 @@ def test_not_a_pcd_file(tmp_path: Path) -> None:
     path.write_bytes(bytes(range(256)) * 20)
     with pytest.raises(DataFormatError, match="bad header"):
         read_pcd(path)
-    with pytest.raises(DataFormatError, match="cannot read"):
+    with pytest.raises(DataFormatError, match="missing.pcd: no such file"):
         read_pcd(tmp_path / "missing.pcd")
 
 

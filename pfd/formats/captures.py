@@ -19,6 +19,7 @@ Pure file reading: nothing here knows about the detector.
 
 from __future__ import annotations
 
+import io
 import math
 import struct
 import zlib
@@ -40,6 +41,7 @@ from pfd.formats.depth_files import (
     replay_files,
 )
 from pfd.errors import ConfigError, DataFormatError
+from pfd.formats.files import png_chunk_problem, read_file_bytes
 from pfd.formats.pcd import depth_frame_from_pcd, read_pcd
 from pfd.log import get_logger
 
@@ -53,6 +55,9 @@ FRAME_SUFFIXES = (".pcd", ".png", ".npy")
 
 MAX_TILT_DEG = 90.0
 """A camera tilted this far (or further) looks straight down or upside down: it has no forward view of the floor."""
+
+MAX_PNG_BYTES = 64 << 20
+"""The largest depth PNG read: a 16-bit 1920 x 1080 image stored raw is 4 MiB."""
 
 PNG_DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I")
 """Pillow's modes for a 16-bit greyscale PNG (older Pillows decode it as 32-bit "I")."""
@@ -168,8 +173,12 @@ def read_depth_png(path: str | Path, calibration: Calibration) -> DepthFrame:
     """
     p = Path(path)
     intr = calibration.intrinsics
+    data = read_file_bytes(p, MAX_PNG_BYTES, "a depth PNG")
+    problem = png_chunk_problem(data)
+    if problem:
+        raise DataFormatError(f"{p}: cannot read it as a PNG image ({problem})")
     try:
-        with Image.open(p) as image:
+        with Image.open(io.BytesIO(data)) as image:
             kind, mode, size = image.format, image.mode, image.size
             if kind != "PNG":
                 raise DataFormatError(f"{p}: a {kind} image, not a PNG")
@@ -177,8 +186,6 @@ def read_depth_png(path: str | Path, calibration: Calibration) -> DepthFrame:
             if size != (intr.width, intr.height):
                 raise DataFormatError(f"{p}: the image is {size[0]}x{size[1]} but its intrinsics are for {intr.width}x{intr.height}")
             raw = np.asarray(image) if mode in PNG_DEPTH_MODES else None
-    except FileNotFoundError:
-        raise DataFormatError(f"{p}: no such file") from None
     except (OSError, UnidentifiedImageError, ValueError, EOFError, zlib.error, struct.error, Image.DecompressionBombError, SyntaxError) as exc:
         # Pillow reports a broken PNG chunk as a SyntaxError, and a too-large one as a DecompressionBombError.
         raise DataFormatError(f"{p}: cannot read it as a PNG image ({exc})") from None

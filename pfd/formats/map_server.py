@@ -11,6 +11,7 @@ with a map file is one :class:`~pfd.errors.DataFormatError` line naming the file
 
 from __future__ import annotations
 
+import io
 import math
 import re
 from pathlib import Path
@@ -23,6 +24,7 @@ from PIL import Image
 
 from pfd.config import read_text_file
 from pfd.errors import DataFormatError
+from pfd.formats.files import png_chunk_problem, read_file_bytes
 from pfd.navigation.occupancy_map import FREE, OCCUPIED, UNKNOWN, YAW_TOLERANCE, OccupancyMap
 
 OCCUPIED_THRESH = 0.65
@@ -30,6 +32,8 @@ FREE_THRESH = 0.196
 """The thresholds map_server's map_saver writes; with them the trinary shades 0 / 254 / 205 load back exactly."""
 _SHADE = {OCCUPIED: 0, FREE: 254, UNKNOWN: 205}
 """Trinary image shades written for occupied, free and unknown cells."""
+MAX_IMAGE_BYTES = 256 << 20
+"""The largest map image read: a 16-bit PGM of the largest map pfd renders is 32 MiB."""
 _MODES = ("trinary", "scale", "raw")
 _IMAGE_FORMATS = ("pgm", "png")
 
@@ -100,14 +104,17 @@ def _negate(path: Path, value: Any) -> bool:
 
 def _read_image(path: Path, image: Path) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
     """The image's gray level and alpha (None when opaque by format) as fractions of full scale, top row first."""
-    if image.exists() and not image.is_file():
-        raise _error(path, "image", f"{image}: not a regular file")  # a device or a pipe would be read for ever
+    try:
+        data = read_file_bytes(image, MAX_IMAGE_BYTES, "a map image")
+    except DataFormatError as exc:
+        raise _error(path, "image", str(exc)) from None
+    problem = png_chunk_problem(data)
+    if problem:
+        raise _error(path, "image", f"{image}: cannot decode: {problem}")
     im: Image.Image
     try:
-        with Image.open(image) as im:
+        with Image.open(io.BytesIO(data)) as im:
             im.load()
-    except FileNotFoundError:
-        raise _error(path, "image", f"{image}: no such file") from None
     except (OSError, ValueError, SyntaxError, EOFError, Image.DecompressionBombError) as exc:
         raise _error(path, "image", f"{image}: cannot decode: {exc}") from None
     if im.mode in ("I", "I;16", "I;16B", "I;16L"):  # 16-bit gray (PGM maxval > 255, 16-bit PNG)

@@ -8,8 +8,6 @@ naming the file and what is wrong with it.
 
 from __future__ import annotations
 
-import os
-import stat
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +19,7 @@ from numpy.typing import NDArray
 from pfd.core.readings import KINECT_V1_REGISTERED, CameraIntrinsics, DepthFrame
 from pfd.errors import DataFormatError
 from pfd.extras import require
+from pfd.formats.files import read_file_bytes
 
 _TYPES: dict[tuple[str, int], str] = {
     ("F", 4): "<f4",
@@ -85,18 +84,7 @@ class _Header:
 def read_pcd(path: str | Path) -> PointCloud:
     """Read a PCD file (ascii, binary or binary_compressed)."""
     p = Path(path)
-    try:
-        st = os.stat(p)  # looked at before it is opened: opening a pipe waits for a writer
-        if not stat.S_ISREG(st.st_mode):
-            raise DataFormatError(f"{p}: not a regular file (a PCD capture is a file)")
-        if st.st_size > MAX_PCD_BYTES:
-            raise DataFormatError(f"{p}: {st.st_size} bytes, more than the {MAX_PCD_BYTES >> 20} MiB a PCD capture may be")
-        with open(p, "rb") as f:
-            data = f.read(MAX_PCD_BYTES + 1)  # and no more, should it have grown since
-    except OSError as exc:
-        raise DataFormatError(f"{p}: cannot read: {exc.strerror or exc}") from None
-    if len(data) > MAX_PCD_BYTES:
-        raise DataFormatError(f"{p}: more than the {MAX_PCD_BYTES >> 20} MiB a PCD capture may be")
+    data = read_file_bytes(p, MAX_PCD_BYTES, "a PCD capture")
     return parse_pcd(data, str(p))
 
 
