@@ -1,15 +1,21 @@
-"""Kinect v2 driver against the fake pylibfreenect2, the replay backend, the fake itself, and `pfd diag kinect`."""
+"""Kinect v2 driver against the fake pylibfreenect2, the replay backend, the fake itself, and `pfd diag kinect`.
+
+Tests of the camera's worker thread run it on a held virtual clock, with the fake binding's frames paced
+on the same clock (:class:`Rig`): the worker is the only thread that moves time, as far as the test lets
+it, so frame times and counts are exact. One test measures on the wall clock (``realtime``).
+"""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import json
 import math
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,10 +32,12 @@ from pfd.diag.kinect import diagnose_kinect, list_usb_kinects
 from pfd.core.readings import KINECT_V1_REGISTERED, KINECT_V2_DEPTH
 from pfd.drivers.interfaces import DepthCamera
 from pfd.drivers.kinect import (
+    REOPEN_BACKOFF_S,
     TIMESTAMP_UNIT_S,
     KinectCamera,
     KinectDependencyError,
     KinectDisconnectedError,
+    KinectFrame,
     KinectNotFoundError,
     KinectPipelineError,
     SequenceTracker,
@@ -42,6 +50,7 @@ from pfd.errors import (
     DeviceConnectionError,
     DeviceError,
     DeviceInitError,
+    DeviceTimeoutError,
 )
 from pfd.perception.close_range import nearest_blob
 from pfd.perception.detector import detect_people
@@ -57,6 +66,7 @@ from pfd.sim_drivers.fake_pylibfreenect2 import (
     apply_v2_rules,
     installed,
 )
+from pfd.sim_drivers.virtual_clock import STALL_S, VirtualClock
 
 PERSON_PCD = Path(__file__).parent / "data" / "person.pcd"
 SHAPE = (424, 512)
@@ -73,14 +83,6 @@ def numbered_source(sequence: int, t: float) -> np.ndarray:
     return mm
 
 
-def wait_until(condition: Callable[[], bool], timeout: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time")
-        time.sleep(0.005)
-
-
 @pytest.fixture(autouse=True)
 def _headless(monkeypatch: pytest.MonkeyPatch) -> None:
     for name in ("DISPLAY", "WAYLAND_DISPLAY", "LIBFREENECT2_PIPELINE"):
@@ -93,25 +95,63 @@ def fake() -> Iterator[FakeFreenect2]:
         yield f
 
 
-@pytest.fixture
-def camera(fake: FakeFreenect2) -> Iterator[KinectCamera]:
-    cam = KinectCamera(kinect_cfg())
-    cam.open()
-    yield cam
-    cam.close()
+START_S = 100.0
+"""Where the virtual clocks of these tests start."""
+PERIOD_S = 1 / 30
+"""The fake sensor's frame period in a lit scene."""
+STEP_S = 0.01
+"""Virtual time :meth:`Rig.read` lets run between looks for a frame (less than a frame period)."""
 
 
-class ManualClock:
-    """A clock that only moves when the fake sleeps on it."""
+class Rig:
+    """A camera and the fake binding on one held virtual clock; a context manager (installs the fake and
+    opens the camera, then closes both).
 
-    def __init__(self) -> None:
-        self.now = 100.0
+    The fake's frame waits and the worker's own waits are on the clock, and the worker is the only thread
+    moving it, as far as :meth:`run` lets it; the test then takes what has arrived (reads that never wait),
+    so every time and count is exact and no wall time is waited for.
+    """
 
-    def __call__(self) -> float:
-        return self.now
+    def __init__(self, cfg: PfdConfig | None = None, **fake: Any) -> None:
+        self.clock = VirtualClock(START_S)
+        self.clock.hold()
+        self.fake = FakeFreenect2(clock=self.clock, sleep=self.clock.sleep, **{"source": numbered_source, **fake})
+        self.camera = KinectCamera(cfg or kinect_cfg(), clock=self.clock, sleeper=self.clock)
+        self._binding = contextlib.ExitStack()
 
-    def sleep(self, seconds: float) -> None:
-        self.now += max(0.0, seconds)
+    def __enter__(self) -> Rig:
+        self._binding.enter_context(installed(self.fake))
+        self.camera.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.clock.release()  # the worker, held in a wait, goes on and sees that it is stopping
+        self.camera.close()
+        self._binding.close()
+
+    def run(self, seconds: float) -> None:
+        """Let the worker run on for ``seconds`` of virtual time."""
+        self.clock.advance(seconds)
+
+    def arrived(self) -> list[KinectFrame]:
+        """The frames the camera holds and no read has taken yet, in order."""
+        out = []
+        while True:
+            try:
+                out.append(self.camera.read(0.0))
+            except DeviceTimeoutError:
+                return out
+
+    def read(self, timeout: float = 1.0) -> KinectFrame:
+        """The next frame, letting virtual time run up to ``timeout``; the camera's errors as :meth:`KinectCamera.read`."""
+        deadline = self.clock() + timeout
+        while True:
+            try:
+                return self.camera.read(0.0)
+            except DeviceTimeoutError:
+                if self.clock() >= deadline:
+                    raise
+            self.run(STEP_S)
 
 
 def started(fake: FakeFreenect2, types: int = FrameType.Depth) -> tuple[Any, Any]:
@@ -168,10 +208,10 @@ def test_pipelines_can_be_absent_or_failing() -> None:
 
 
 def test_real_time_pacing_late_readers_and_dark_scenes() -> None:
-    clock = ManualClock()
+    clock = VirtualClock(START_S)  # free-running: the fake's waits move it
     fake = FakeFreenect2(clock=clock, sleep=clock.sleep, source=numbered_source)
     _, listener = started(fake)
-    t0 = clock.now
+    t0 = clock()
 
     def take(ms: int) -> tuple[int, int] | None:
         frames = listener.waitForNewFrame(milliseconds=ms)
@@ -182,15 +222,15 @@ def test_real_time_pacing_late_readers_and_dark_scenes() -> None:
         listener.release(frames)
         return out
 
-    assert take(100) == (0, TICKS_30HZ) and clock.now == pytest.approx(t0 + 1 / 30)
-    assert take(10) is None and clock.now == pytest.approx(t0 + 1 / 30 + 0.01)  # a timeout lasts its timeout
-    assert take(100) == (1, 2 * TICKS_30HZ) and clock.now == pytest.approx(t0 + 2 / 30)
-    clock.now += 0.11  # the reader is late: only the newest frame is there, two are lost
+    assert take(100) == (0, TICKS_30HZ) and clock() == pytest.approx(t0 + 1 / 30)
+    assert take(10) is None and clock() == pytest.approx(t0 + 1 / 30 + 0.01)  # a timeout lasts its timeout
+    assert take(100) == (1, 2 * TICKS_30HZ) and clock() == pytest.approx(t0 + 2 / 30)
+    clock.sleep(0.11)  # the reader is late: only the newest frame is there, two are lost
     assert take(100) == (4, 5 * TICKS_30HZ)
     fake.set_dark()
     assert take(200) == (5, 5 * TICKS_30HZ + TICKS_15HZ)
-    before = clock.now
-    assert take(200) == (6, 5 * TICKS_30HZ + 2 * TICKS_15HZ) and clock.now - before == pytest.approx(1 / 15)
+    before = clock()
+    assert take(200) == (6, 5 * TICKS_30HZ + 2 * TICKS_15HZ) and clock() - before == pytest.approx(1 / 15)
 
 
 def test_fault_hooks_of_the_fake() -> None:
@@ -286,15 +326,14 @@ def test_pipeline_order(choice: str, display: bool, env: str, order: tuple[str, 
 # --- kinect2 against the fake ------------------------------------------------------------------------------
 
 
-def test_streams_100_frames_in_order_copied_before_release() -> None:
+def test_streams_100_frames_in_order_at_30_hz_copied_before_release() -> None:
     params = {"fx": 361.5, "fy": 362.0, "cx": 256.1, "cy": 207.9}
-    with installed(FakeFreenect2(step=True, source=numbered_source, ir_params=params)) as fake:
-        cam = KinectCamera(kinect_cfg())
-        assert isinstance(cam, DepthCamera) and cam.latest() is None
-        cam.open()
-        frames = [cam.read(1.0) for _ in range(100)]
-        health = cam.health()
-        cam.close()
+    rig = Rig(ir_params=params)
+    assert isinstance(rig.camera, DepthCamera) and rig.camera.latest() is None
+    with rig:
+        frames = [rig.read() for _ in range(100)]
+        health = rig.camera.health()
+    fake = rig.fake
     (device,) = fake.devices
     assert device.streams == (False, True) and device.closed and device.pipeline == "cl"  # no display: OpenCL
     assert fake.logger_level == fake.module.LoggerLevel.Warning
@@ -302,16 +341,20 @@ def test_streams_100_frames_in_order_copied_before_release() -> None:
     # The device's parameters are for libfreenect2's mirrored image: the principal point comes back mirrored.
     assert (intr.width, intr.height, intr.fx, intr.fy, intr.cy, intr.pixel_offset) == (512, 424, 361.5, 362.0, 207.9, 0.5)
     assert intr.cx == pytest.approx(512 - 256.1)
-    sequences = [f.sequence for f in frames]
-    assert sequences == sorted(set(sequences))
+    assert [f.sequence for f in frames] == list(range(100))
+    first = frames[0]
     for f in frames:  # every frame still shows its own wall: nothing read the buffer after release
         assert f.depth_m.dtype == np.float32 and f.depth_m.shape == SHAPE and not f.depth_m.flags.writeable
         assert f.depth_m[300, 300] == pytest.approx((1000 + f.sequence) / 1000, abs=1e-6)
         assert np.isnan(f.depth_m[:40, :50]).all() and not np.isnan(f.depth_m[40:]).any()
         assert f.device_time_s == pytest.approx((f.sequence + 1) * TICKS_30HZ * TIMESTAMP_UNIT_S)
+        assert f.received == pytest.approx(START_S + (f.sequence + 1) * PERIOD_S)
+        # Stamped on the device's clock from the first frame's arrival less kinect.latency_s.
+        assert f.t == pytest.approx(first.received - 0.02 + (f.device_time_s - first.device_time_s))
         assert f.source == "kinect2"
-    assert all(b.t >= a.t for a, b in itertools.pairwise(frames))
-    assert health.dropped_frames == 0 and health.timeouts == 0 and health.frames >= 100 and health.connected
+    assert all(b.t > a.t for a, b in itertools.pairwise(frames))
+    assert health.frames == 100 and health.dropped_frames == 0 and health.repeated_frames == 0 and health.timeouts == 0
+    assert health.connected and health.skipped_by_reader == 0 and health.fps == pytest.approx(30.0)
     assert health.frame_interval_ms == pytest.approx(TICKS_30HZ * 0.125) and health.serial == device.serial
     listener = device.listeners["depth"]
     assert listener.frame_types == FrameType.Depth and listener.releases == device.frames_delivered
@@ -397,56 +440,147 @@ def test_the_environment_variable_picks_the_pipeline_in_auto(monkeypatch: pytest
     assert fake.devices[0].pipeline == "cpu"
 
 
-def test_timeouts_drops_repeats_and_bursts_show_in_health(camera: KinectCamera, fake: FakeFreenect2) -> None:
-    camera.read(1.0)
-    fake.time_out(1)
-    fake.drop_frames(3)
-    wait_until(lambda: camera.health().timeouts == 1 and camera.health().dropped_frames == 3)
-    fake.repeat_frames(2)
-    wait_until(lambda: camera.health().repeated_frames == 2)
-    fake.invalid_burst(60, fraction=1.0, value=0.0)
-    frames = [camera.read(1.0) for _ in range(120)]
-    blank = [f for f in frames if np.isnan(f.depth_m).all()]
-    assert blank and all(not (f.depth_m == 0).any() for f in frames)  # zeros arrive as NaN
-    health = camera.health()
-    assert health.connected and health.disconnects == 0 and health.last_error.startswith("no depth frame")
-    sequences = [f.sequence for f in frames]
-    assert len(set(sequences)) == len(sequences)  # a repeated frame is passed on once
+def test_drops_repeats_timeouts_and_bursts_show_in_health() -> None:
+    """Drops and bursts start with the frame the worker waits for, timeouts and repeats with its next wait;
+    frame n is due n + 1 periods after the start."""
+    timeout = 0.25  # 7.5 frame periods: a timeout never ends on a frame's time
+    with Rig(kinect_cfg(timeout_s=timeout)) as rig:
+        camera, fake = rig.camera, rig.fake
+
+        def take(seconds: float) -> list[int]:
+            rig.run(seconds)
+            return [f.sequence for f in rig.arrived()]
+
+        assert take(0.25) == list(range(7))
+        fake.drop_frames(3)
+        assert take(0.24) == [10, 11, 12, 13] and camera.health().dropped_frames == 3
+        fake.repeat_frames(2)
+        assert take(0.10) == [14, 15, 16]  # 14 came three times, passed on once
+        assert camera.health().repeated_frames == 2
+        fake.time_out(1)
+        rig.run(0.5)
+        late = rig.arrived()
+        # 17, then a wait that lasts its whole timeout; the sensor ran on, and the listener has its newest frame.
+        assert [f.sequence for f in late] == [17, *range(24, 32)]
+        assert late[1].received - late[0].received == pytest.approx(timeout)
+        health = camera.health()
+        assert health.timeouts == 1 and health.dropped_frames == 3 + 6 and health.last_error.startswith("no depth frame")
+        fake.invalid_burst(60, fraction=1.0, value=0.0)
+        frames = [rig.read() for _ in range(120)]
+        health = camera.health()
+    assert [f.sequence for f in frames] == list(range(32, 152))  # no repeat or loss in between
+    assert [bool(np.isnan(f.depth_m).all()) for f in frames] == [True] * 60 + [False] * 60
+    assert not any((f.depth_m == 0).any() for f in frames)  # zeros arrive as NaN
+    assert health.connected and health.disconnects == 0 and health.timeouts == 1
+    assert health.dropped_frames == 9 and health.repeated_frames == 2
+    assert health.valid_fraction == pytest.approx(1 - 40 * 50 / (SHAPE[0] * SHAPE[1]))
 
 
-def test_dark_scene_halves_the_frame_rate(camera: KinectCamera, fake: FakeFreenect2) -> None:
-    fake.set_dark()
-    wait_until(lambda: camera.health().frame_interval_ms == pytest.approx(TICKS_15HZ * 0.125))
+def test_dark_scene_halves_the_frame_rate() -> None:
+    with Rig() as rig:
+        rig.run(0.51)
+        lit = rig.arrived()
+        assert len(lit) == 15 and rig.camera.health().frame_interval_ms == pytest.approx(TICKS_30HZ * 0.125)
+        rig.fake.set_dark()
+        dark = [rig.read() for _ in range(40)]  # the frame the worker waits for is the first at 15 Hz
+        health = rig.camera.health()
+    assert [f.sequence for f in lit + dark] == list(range(55))
+    assert dark[0].received == pytest.approx(START_S + 16 * PERIOD_S)
+    assert np.diff([f.received for f in dark]) == pytest.approx([1 / 15] * 39)
+    assert np.diff([f.device_time_s for f in lit[-1:] + dark]) == pytest.approx([TICKS_15HZ * TIMESTAMP_UNIT_S] * 40)
+    assert health.frame_interval_ms == pytest.approx(TICKS_15HZ * 0.125)
+    assert health.fps == pytest.approx(15.0) and health.dropped_frames == 0
 
 
-def test_disconnect_is_logged_once_and_recovered(camera: KinectCamera, fake: FakeFreenect2) -> None:
-    camera.read(1.0)
-    with capture_logs() as logs:
+def test_disconnect_is_logged_once_and_recovered() -> None:
+    with Rig() as rig, capture_logs() as logs:
+        camera, fake = rig.camera, rig.fake
+        rig.run(0.51)
+        assert len(rig.arrived()) == 15
         fake.unplug()
-        wait_until(lambda: camera.health().disconnects == 1)
-        assert not camera.health().connected
+        # The frame in flight arrives; then three timeouts of kinect.timeout_s (0.5 s) in a row are a loss.
+        lost = START_S + 16 * PERIOD_S + 3 * 0.5
+        rig.clock.run_until(lost - 0.01)
+        health = camera.health()
+        assert health.connected and health.timeouts == 2 and health.disconnects == 0
+        rig.clock.run_until(lost + 0.01)
+        health = camera.health()
+        assert not health.connected and health.timeouts == 3 and health.disconnects == 1
+        assert camera.read(0.0).sequence == 15  # the frames queued before the loss come first
         with pytest.raises(KinectDisconnectedError, match="stopped sending frames"):
-            while True:  # the frames queued before the loss come first
-                camera.read(1.0)
-        time.sleep(0.5)  # several attempts to reopen, all finding no device
+            camera.read(0.0)
+        # Attempts to reopen with a doubling backoff (0.1, 0.2, 0.4 s), all finding no device on the bus.
+        first = REOPEN_BACKOFF_S[0]
+        rig.clock.run_until(lost + 10 * first)
+        assert fake.enumerated_at == pytest.approx([START_S, lost + first, lost + 3 * first, lost + 7 * first])
+        assert camera.health().reconnects == 0 and len(fake.devices) == 1
         fake.replug()
-        wait_until(lambda: camera.health().reconnects == 1)
-        frame = camera.read(1.0)
-    assert frame.sequence < 50 and len(fake.devices) == 2 and fake.devices[0].closed
-    faults = [e for e in logs if e["event"] == "kinect_fault"]
-    kinds = [e["kind"] for e in faults]
-    assert kinds.count("KinectNotFoundError") == 1 and kinds.count("KinectDisconnectedError") == 1
+        back_at = lost + 15 * first  # the next attempt, 8 * first later, opens it
+        rig.clock.run_until(back_at + 0.01)
+        health = camera.health()
+        assert health.reconnects == 1 and health.connected and fake.enumerated_at[4:] == pytest.approx([back_at])
+        frame = rig.read()
+    assert frame.sequence == 0 and frame.received == pytest.approx(back_at + PERIOD_S)  # a new device counts anew
+    assert len(fake.devices) == 2 and fake.devices[0].closed
+    kinds = [e["kind"] for e in logs if e["event"] == "kinect_fault"]
+    assert kinds == ["DeviceTimeoutError", "KinectDisconnectedError", "KinectNotFoundError"]  # each once
     (back,) = [e for e in logs if e["event"] == "kinect_recovered"]  # once frames flow again
-    assert back["disconnects"] == 1 and back["timeouts"] >= 3
-    assert camera.health().connected and camera.health().last_error
+    assert back["disconnects"] == 1 and back["timeouts"] == 3 and back["reconnects"] == 1
+    assert health.last_error  # what went wrong stays readable after the recovery
 
 
-def test_latest_never_blocks() -> None:
-    clock_fake = FakeFreenect2(source=numbered_source)  # real time: the worker sits in 0.5 s waits
-    with installed(clock_fake) as fake, KinectCamera(kinect_cfg()) as cam:
+def test_a_reader_in_another_thread_waits_on_the_cameras_clock() -> None:
+    """read() moves no clock: the worker wakes it, with a frame or with a timeout past the reader's deadline."""
+    timeout = 5.0
+    rig = Rig()
+    deadline_read = threading.Event()
+
+    def clock() -> float:
+        if threading.current_thread().name == "reader":
+            deadline_read.set()
+        return rig.clock()
+
+    rig.camera = KinectCamera(kinect_cfg(timeout_s=timeout), clock=clock, sleeper=rig.clock)
+    with rig:
+
+        def read(wait: float) -> tuple[int | None, int]:
+            """The frame's sequence (None after a timeout) and the camera's timeouts so far, when read() returns."""
+            try:
+                sequence: int | None = rig.camera.read(wait).sequence
+            except DeviceTimeoutError:
+                sequence = None
+            return sequence, rig.camera.health().timeouts
+
+        first = asyncio.run(rig.clock.pace(asyncio.to_thread(read, 60.0), tick=STEP_S))
+        assert first == (0, 0)  # when the first frame came, 1/30 s in
+        rig.fake.time_out(3)  # the waits after the one the worker is in last the whole timeout: no frame comes
+        rig.run(0.04)
+        last = rig.arrived()[-1].received  # the frame the worker was waiting for
+        results: list[tuple[int | None, int]] = []
+        reader = threading.Thread(target=lambda: results.append(read(1.5 * timeout)), name="reader")
+        reader.start()
+        assert deadline_read.wait(STALL_S)  # before time moves on
+        rig.clock.run_until(last + timeout + 0.01)
+        assert reader.is_alive() and rig.camera.health().timeouts == 1  # woken, and waiting on
+        rig.clock.run_until(last + 2 * timeout + 0.01)
+        reader.join(STALL_S)
+    assert results == [(None, 2)]
+
+
+@pytest.mark.realtime
+def test_latest_never_blocks_on_an_idle_machine() -> None:
+    """On the wall clock: while the worker sits in the library's wait, latest() answers at once."""
+    waiting = threading.Event()
+
+    def sleep(seconds: float) -> None:
+        waiting.set()
+        time.sleep(seconds)
+
+    with installed(FakeFreenect2(source=numbered_source, sleep=sleep)) as fake, KinectCamera(kinect_cfg()) as cam:
         first = cam.read(1.0)
-        fake.time_out(100)
-        time.sleep(0.05)
+        fake.time_out(100)  # from the next wait on, each lasts kinect.timeout_s (0.5 s)
+        waiting.clear()
+        assert waiting.wait(1.0)  # the worker is in a wait
         worst = 0.0
         for _ in range(2000):
             t = time.perf_counter()
@@ -456,19 +590,24 @@ def test_latest_never_blocks() -> None:
         assert worst < 0.005
 
 
-def test_start_and_stop_are_idempotent(fake: FakeFreenect2) -> None:
-    cam = KinectCamera(kinect_cfg())
+def test_start_and_stop_are_idempotent() -> None:
+    clock = VirtualClock(START_S)
+    fake = FakeFreenect2(source=numbered_source, clock=clock, sleep=clock.sleep)
+    cam = KinectCamera(kinect_cfg(), clock=clock, sleeper=clock)
 
-    async def run() -> None:
-        await cam.start()
-        await cam.start()
-        await asyncio.to_thread(cam.read, 1.0)
+    async def run() -> KinectFrame:
+        await clock.pace(cam.start())
+        await clock.pace(cam.start())
+        frame = await clock.pace(asyncio.to_thread(cam.read, 1.0))
+        await clock.pace(cam.stop(), last=True)
         await cam.stop()
-        await cam.stop()
+        return frame
 
     before = threading.active_count()
-    asyncio.run(run())
-    assert len(fake.devices) == 1 and fake.devices[0].closed
+    with installed(fake):
+        frame = asyncio.run(run())
+    assert frame.sequence == 0 and frame.received == pytest.approx(START_S + PERIOD_S)
+    assert len(fake.devices) == 1 and fake.devices[0].closed and cam.latest() is not None
     assert threading.active_count() <= before
 
 
@@ -477,21 +616,21 @@ def test_start_and_stop_are_idempotent(fake: FakeFreenect2) -> None:
 
 def test_replay_of_person_pcd_at_the_configured_rate() -> None:
     expected = depth_frame_from_pcd(read_pcd(PERSON_PCD)).depth_m
-    with KinectCamera(kinect_cfg(backend="replay", replay_path=str(PERSON_PCD), replay_rate_hz=20.0)) as cam:
-        frames = [cam.read(1.0) for _ in range(8)]
-        health = cam.health()
-    intervals = np.diff([f.t for f in frames])
-    assert np.mean(intervals) == pytest.approx(0.05, rel=0.15)
+    with Rig(kinect_cfg(backend="replay", replay_path=str(PERSON_PCD), replay_rate_hz=20.0)) as rig:
+        frames = [rig.read() for _ in range(8)]
+        health = rig.camera.health()
+    assert [f.received for f in frames] == pytest.approx([START_S + 0.05 * i for i in range(8)])  # the first at once
+    assert [f.t for f in frames] == pytest.approx([f.received - 0.02 for f in frames])  # arrival less kinect.latency_s
     assert [f.sequence for f in frames] == list(range(1, 9))  # one file, looped
     for f in frames:
         assert f.intrinsics == KINECT_V1_REGISTERED and f.source == "replay" and f.device_time_s is None
         np.testing.assert_array_equal(f.depth_m, expected)
-    assert health.connected and health.fps == pytest.approx(20.0, rel=0.15)
+    assert health.connected and health.fps == pytest.approx(20.0) and health.frames == 8 and health.timeouts == 0
 
 
 def test_the_detector_finds_the_person_in_the_replayed_capture() -> None:
-    with KinectCamera(kinect_cfg(backend="replay", replay_path=str(PERSON_PCD))) as cam:
-        frame = cam.read(1.0)
+    with Rig(kinect_cfg(backend="replay", replay_path=str(PERSON_PCD))) as rig:
+        frame = rig.read()
     blob = nearest_blob(frame, DetectorConfig(stride=2))
     assert blob is not None
     assert blob.centroid[2] == pytest.approx(0.754, abs=0.02)
@@ -510,22 +649,24 @@ def _write_npy_frames(folder: Path, n: int = 3, shape: tuple[int, int] = SHAPE) 
 
 def test_replay_of_a_folder_of_npy_frames_loops(tmp_path: Path) -> None:
     _write_npy_frames(tmp_path)
-    with KinectCamera(kinect_cfg(backend="replay", replay_path=str(tmp_path), replay_rate_hz=50.0)) as cam:
-        frames = [cam.read(1.0) for _ in range(7)]
+    with Rig(kinect_cfg(backend="replay", replay_path=str(tmp_path), replay_rate_hz=50.0)) as rig:
+        frames = [rig.read() for _ in range(7)]
     assert [float(f.depth_m[10, 10]) for f in frames] == [1.0, 2.0, 3.0, 1.0, 2.0, 3.0, 1.0]
     assert all(f.intrinsics == KINECT_V2_DEPTH and np.isnan(f.depth_m[0, :3]).all() for f in frames)
-    assert np.mean(np.diff([f.t for f in frames])) == pytest.approx(0.02, rel=0.25)
+    assert np.diff([f.t for f in frames]) == pytest.approx([0.02] * 6)  # the loop keeps the pace
 
 
 def test_replay_uses_intrinsics_json_and_can_end(tmp_path: Path) -> None:
     _write_npy_frames(tmp_path, shape=(48, 64))
     (tmp_path / "intrinsics.json").write_text(json.dumps({"width": 64, "height": 48, "fx": 50, "fy": 50, "cx": 32, "cy": 24}))
     cfg = kinect_cfg(backend="replay", replay_path=str(tmp_path), replay_rate_hz=100.0, replay_loop=False)
-    with KinectCamera(cfg) as cam:
-        frames = [cam.read(1.0) for _ in range(3)]
+    with Rig(cfg) as rig:
+        frames = [rig.read() for _ in range(3)]
+        rig.clock.release()  # the worker ends: let it run to its end on its own
         with pytest.raises(DeviceConnectionError, match="ended after 3 frames"):
-            cam.read(1.0)
-        assert cam.health().ended
+            rig.camera.read(1.0)
+        assert rig.camera.health().ended
+        assert rig.clock() == pytest.approx(START_S + 0.03)  # when the fourth frame would have been due
     assert frames[0].intrinsics.fx == 50 and frames[0].intrinsics.pixel_offset == 0.0
 
 

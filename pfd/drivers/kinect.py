@@ -11,11 +11,16 @@ with :meth:`KinectCamera.read`.
 
 A stream that goes silent after frames were flowing (repeated timeouts) counts as a disconnect: it is
 logged once, the device is closed, and the worker reopens it with a growing backoff until it is back.
+
+Time comes from ``clock`` and the worker's own waits (reopen backoff, a replay's schedule) go through
+``sleeper`` (:mod:`pfd.drivers.sleeper`), so that a test can run the worker on a virtual clock with the
+fake binding's frame waits on the same clock (:mod:`pfd.sim_drivers.virtual_clock`).
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import threading
 import time
 from collections import deque
@@ -28,6 +33,7 @@ from pfd.config import PfdConfig
 from pfd.drivers.device_clock import DeviceClock
 from pfd.core.readings import CameraIntrinsics, DepthFrame
 from pfd.drivers.interfaces import DepthCamera
+from pfd.drivers.sleeper import WALL, Sleeper
 from pfd.drivers.freenect2.sources import (
     EndOfReplay,
     FrameSource,
@@ -155,10 +161,11 @@ class SequenceTracker:
 class KinectCamera(DepthCamera):
     """The configured depth camera behind pfd's :class:`~pfd.drivers.interfaces.DepthCamera` interface."""
 
-    def __init__(self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, cfg: PfdConfig, *, clock: Callable[[], float] = time.monotonic, sleeper: Sleeper = WALL) -> None:
         self.cfg = cfg.kinect
         self.backend = cfg.kinect.backend
         self._clock = clock
+        self._sleeper = sleeper
         self._source: FrameSource | None = None
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -235,10 +242,12 @@ class KinectCamera(DepthCamera):
         """The next frame in order (each once), waiting at most ``timeout`` (default kinect.timeout_s).
 
         Raises DeviceTimeoutError when none comes in time, and DeviceConnectionError while the camera is
-        lost, closed, or a replay has ended.
+        lost, closed, or a replay has ended. The timeout is on the camera's clock. The reader never moves
+        that clock: the worker wakes it at each frame and timeout, so on a virtual clock it returns when
+        the worker gets there, and the wall-clock bound covers a worker blocked in the library.
         """
         wait = self.cfg.timeout_s if timeout is None else timeout
-        deadline = time.monotonic() + wait
+        deadline = self._clock() + wait
         with self._cond:
             while self._produced <= self._cursor:
                 if self._thread is None:
@@ -249,7 +258,7 @@ class KinectCamera(DepthCamera):
                     )
                 if not self._connected:
                     raise KinectDisconnectedError(self._error or f"the {self.backend} camera is lost; it is being reopened")
-                left = deadline - time.monotonic()
+                left = deadline - self._clock()
                 if left <= 0:
                     raise DeviceTimeoutError(self._timeout_message(wait))
                 self._cond.wait(left)
@@ -295,7 +304,7 @@ class KinectCamera(DepthCamera):
 
     def _new_source(self) -> FrameSource:
         if self.backend == "replay":
-            return ReplaySource(self.cfg, self._clock, self._stopping.wait)
+            return ReplaySource(self.cfg, self._clock, functools.partial(self._sleeper.wait, self._stopping))
         return Kinect2Source(self.cfg)
 
     def _new_clock(self) -> DeviceClock:
@@ -315,7 +324,7 @@ class KinectCamera(DepthCamera):
         while not self._stopping.is_set():
             source = self._source
             if source is None:
-                if self._stopping.wait(backoff):
+                if self._sleeper.wait(self._stopping, backoff):
                     break
                 if not self._reopen():
                     backoff = min(2 * backoff, REOPEN_BACKOFF_S[1])
@@ -395,7 +404,9 @@ class KinectCamera(DepthCamera):
             self._cond.notify_all()
 
     def _timed_out(self) -> None:
-        self._timeouts += 1
+        with self._cond:
+            self._timeouts += 1
+            self._cond.notify_all()  # a reader whose deadline has passed on the camera's clock gives up now
         self._consecutive += 1
         if self._consecutive == 1:
             self._note(DeviceTimeoutError(self._timeout_message(self.cfg.timeout_s)))

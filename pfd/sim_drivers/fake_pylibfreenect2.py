@@ -425,6 +425,7 @@ class _Freenect2:
     _fake: FakeFreenect2
 
     def enumerateDevices(self) -> int:
+        self._fake.enumerated_at.append(self._fake.clock())
         return len(self._fake.visible_serials())
 
     def getDeviceSerialNumber(self, idx: int) -> bytes:
@@ -465,7 +466,8 @@ class FakeFreenect2:
     ``source(sequence, t)`` renders each frame in millimetres (``t`` is the frame's time on ``clock``), the
     right way round: the fake mirrors it, as libfreenect2 does, unless ``mirror=False``. The default is
     person.pcd as a Kinect v2 sees it. ``step=True`` makes every wait return the next frame at
-    once (tests); otherwise frames come in real time on ``clock`` at 30 Hz (15 Hz after :meth:`set_dark`).
+    once; otherwise frames come at 30 Hz (15 Hz after :meth:`set_dark`) on ``clock``, waited for with
+    ``sleep``: the wall clock's, or a virtual clock's in tests of a driver's thread.
     Fault hooks may be called from any thread.
     """
 
@@ -496,6 +498,8 @@ class FakeFreenect2:
         self.mirror = mirror
         self.dark = False
         self.devices: list[Freenect2Device] = []
+        self.enumerated_at: list[float] = []
+        """When (on ``clock``) the bus was listed: every attempt of a driver to open a device starts so."""
         self.logger_level: LoggerLevel | None = LoggerLevel.Info
         self._lock = threading.Lock()
         self._unplugged: set[str] = set()
