@@ -242,9 +242,10 @@ class KinectCamera(DepthCamera):
         """The next frame in order (each once), waiting at most ``timeout`` (default kinect.timeout_s).
 
         Raises DeviceTimeoutError when none comes in time, and DeviceConnectionError while the camera is
-        lost, closed, or a replay has ended. The timeout is on the camera's clock. The reader never moves
-        that clock: the worker wakes it at each frame and timeout, so on a virtual clock it returns when
-        the worker gets there, and the wall-clock bound covers a worker blocked in the library.
+        lost, closed, or a replay has ended. The timeout is on the camera's clock, which the reader never
+        moves: the worker wakes it at every frame and timeout (on a virtual clock, whenever time has passed),
+        and it looks at the clock again once what is left of the timeout has passed on the wall (while the
+        worker sits in the library's wait).
         """
         wait = self.cfg.timeout_s if timeout is None else timeout
         deadline = self._clock() + wait
