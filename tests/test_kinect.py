@@ -112,10 +112,11 @@ class Rig:
     so every time and count is exact and no wall time is waited for.
     """
 
-    def __init__(self, cfg: PfdConfig | None = None, **fake: Any) -> None:
+    def __init__(self, cfg: PfdConfig | None = None, **fake_options: Any) -> None:
         self.clock = VirtualClock(START_S)
         self.clock.hold()
-        self.fake = FakeFreenect2(clock=self.clock, sleep=self.clock.sleep, **{"source": numbered_source, **fake})
+        options = {"source": numbered_source, **fake_options}
+        self.fake = FakeFreenect2(clock=self.clock, sleep=self.clock.sleep, **options)
         self.camera = KinectCamera(cfg or kinect_cfg(), clock=self.clock, sleeper=self.clock)
         self._binding = contextlib.ExitStack()
 
@@ -130,7 +131,8 @@ class Rig:
         self._binding.close()
 
     def run(self, seconds: float) -> None:
-        """Let the worker run on for ``seconds`` of virtual time."""
+        """Let the worker run on for ``seconds`` of virtual time (a worker that has ended, as a replay
+        without looping does, waits no more: release the clock instead)."""
         self.clock.advance(seconds)
 
     def arrived(self) -> list[KinectFrame]:
