@@ -242,7 +242,7 @@ class SimConfig(Section):
     seed: int = Field(0, description="seed of the first run", ge=0)
     odom_noise_v: float = _float(0.02, "odometry speed noise, fraction of v", ge=0, le=1)
     odom_noise_omega: float = _float(0.02, "odometry turn-rate noise, fraction of omega", ge=0, le=1)
-    laser_noise_m: float = _float(0.01, "laser range noise, standard deviation (m)", ge=0, le=1)
+    laser_noise_m: float = _float(0.01, "laser range noise, standard deviation (m); ranges are then reported in whole centimetres, as the S300 does", ge=0, le=1)
     depth_noise_m: float = _float(0.0015, "depth noise at 1 m; grows with range squared (m)", ge=0, le=0.5)
     depth_dropout: float = _float(0.02, "fraction of depth pixels missing", ge=0, le=0.9)
     render_stride: int = Field(2, description="render every stride-th pixel of the 512x424 image (equal to detector.stride: the pixels the detector reads)", ge=1, le=8)
