@@ -25,6 +25,7 @@ from pfd.evaluation.trials import build_bench
 from pfd.perception.tracker import TrackState
 from pfd.pipeline import FollowPipeline, TickOutputs
 from pfd.sim_drivers.course import course_from_dict
+from virtual_loop import InlineExecutor, LoopClock, run_virtual
 
 # --- States ---------------------------------------------------------------------------------------
 
@@ -202,9 +203,12 @@ def _service_run(cfg, course, seconds, *, devices=None, bench=None, **kwargs):
         ticks.append(out)
         return out.t < seconds
 
-    control = asyncio.run(
-        run_service(devices, FollowPipeline(cfg), cfg, ScaledClock(4.0), lambda t: bench.advance(t - bench.t), until, handle_signals=False, **kwargs)
-    )
+    control = run_virtual(
+        run_service(
+            devices, FollowPipeline(cfg), cfg, LoopClock(), lambda t: bench.advance(t - bench.t), until, handle_signals=False,
+            step_executor=InlineExecutor(), **kwargs,
+        )
+    )  # fmt: skip
     return control, ticks, bench
 
 
@@ -237,7 +241,8 @@ def test_a_configuration_error_at_start_is_not_retried(cfg, short_course):
     assert bad.tries == 1
 
 
-def test_the_status_socket_follows_the_daemon(cfg, short_course, tmp_path):
+@pytest.mark.realtime
+def test_the_status_socket_follows_the_daemon_ticking_on_an_idle_machine(cfg, short_course, tmp_path):
     path = tmp_path / "status.sock"
     seen = {}
 
@@ -261,6 +266,7 @@ def test_the_status_socket_follows_the_daemon(cfg, short_course, tmp_path):
     assert seen["algorithm"] == "path-following" and seen["dry_run"] is False
 
 
+@pytest.mark.realtime
 def test_pfd_follow_and_release_reach_the_daemon_through_its_socket(cfg, tmp_path):
     """A person waits 3 m in front, too far to engage by standing: nothing moves until `follow`."""
     course = course_from_dict(

@@ -12,8 +12,9 @@ fixture's setup unless pytest-asyncio is installed as well.)
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import selectors
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -72,3 +73,27 @@ def run_virtual(coro: Coroutine[Any, Any, T]) -> T:
             loop.run_until_complete(loop.shutdown_asyncgens())
         finally:
             loop.close()
+
+
+class InlineExecutor(concurrent.futures.Executor):
+    """Runs what is submitted at once, in the calling thread: the control loop's step on a virtual-time
+    loop, where a worker thread would let virtual time jump past a step that is still running."""
+
+    def submit(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> concurrent.futures.Future[T]:
+        future: concurrent.futures.Future[T] = concurrent.futures.Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as exc:  # handed to whoever awaits the step, as a worker thread would
+            future.set_exception(exc)
+        return future
+
+
+class LoopClock:
+    """The control loop's clock (pfd.daemon.loop.Clock) read off the running event loop: virtual time on a
+    VirtualTimeLoop."""
+
+    def now(self) -> float:
+        return asyncio.get_running_loop().time()
+
+    async def sleep_until(self, t: float) -> None:
+        await asyncio.sleep(max(0.0, t - self.now()))

@@ -23,7 +23,7 @@ import signal
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
@@ -192,8 +192,12 @@ class ControlLoop:
         *,
         overrun_stop_s: float = math.inf,
         motion: bool = True,
+        step_executor: Executor | None = None,
     ) -> None:
         self.devices = devices
+        self.step_executor = step_executor
+        """Where the pipeline's step runs: a thread of the loop's own when None (tests on a virtual-time
+        event loop hand an executor that runs it at once, so nothing outside the loop makes time pass)."""
         self.pipeline = pipeline
         self.period = 1.0 / rate_hz
         self.clock: Clock = clock if clock is not None else MonotonicClock()
@@ -234,7 +238,7 @@ class ControlLoop:
         self.last, self.last_inputs, self.fresh = out, inputs, True
         return out
 
-    async def _threaded_tick(self, t: float, late_s: float, worker: ThreadPoolExecutor) -> TickOutputs:
+    async def _threaded_tick(self, t: float, late_s: float, worker: Executor) -> TickOutputs:
         """A tick whose step runs in ``worker``: its own step's commands if that finishes within STEP_WAIT of
         the period, else the newest completed step's again (zero once they are older than overrun_stop_s)."""
         if self._step is None:
@@ -275,7 +279,7 @@ class ControlLoop:
         end of that tick rather than bursting through the missed ticks.
         """
         deadline = self.clock.now()
-        worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pfd-step")
+        worker = self.step_executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="pfd-step")
         try:
             while not stop.is_set():
                 await self.clock.sleep_until(deadline)
@@ -299,9 +303,10 @@ class ControlLoop:
             if self._step is not None:  # let the running step end before the devices stop
                 await asyncio.wait((self._step[1],), timeout=STEP_DRAIN_S)
                 self._step = None
-            worker.shutdown(wait=False)
+            if worker is not self.step_executor:
+                worker.shutdown(wait=False)
 
-    async def _guarded_tick(self, t: float, late_s: float, worker: ThreadPoolExecutor) -> TickOutputs | None:
+    async def _guarded_tick(self, t: float, late_s: float, worker: Executor) -> TickOutputs | None:
         """A tick that cannot take the daemon down: on any error the base is stopped and the loop goes on."""
         try:
             return await self._threaded_tick(t, late_s, worker)

@@ -21,6 +21,7 @@ import os
 import signal
 import time
 from collections.abc import Callable
+from concurrent.futures import Executor
 from typing import TYPE_CHECKING, Any
 
 from pfd.config import PfdConfig
@@ -154,11 +155,13 @@ async def run_service(
     status: StatusServer | None = None,
     motion: bool = True,
     status_every_s: float = 1.0,
+    step_executor: Executor | None = None,
 ) -> ControlLoop:
     """Start the devices (supervised), run the loop until stopped; leave the robot safe.
 
     ``notifier`` speaks to systemd, ``telemetry`` records every tick, ``status`` serves the state to
     `pfd status`; with ``motion`` off (a dry run) the base and pan get zeros only and the pan is not parked.
+    ``step_executor`` is where the loop runs the pipeline's step (see :class:`ControlLoop`).
     """
     notify = notifier if notifier is not None else Notifier.from_environment({})
     stop = asyncio.Event()
@@ -200,7 +203,8 @@ async def run_service(
         return after_tick(out) if after_tick is not None else True
 
     control = ControlLoop(
-        devices, pipeline, cfg.loop.rate_hz, clock, before_tick, finish_tick, overrun_stop_s=cfg.loop.overrun_stop_s, motion=motion
+        devices, pipeline, cfg.loop.rate_hz, clock, before_tick, finish_tick, overrun_stop_s=cfg.loop.overrun_stop_s, motion=motion,
+        step_executor=step_executor,
     )
     control.interrupted_by = received  # the signals that stopped the run, if any
     started: list[Device] = []
