@@ -14,6 +14,7 @@ from pfd.daemon.loop import ControlLoop, ScaledClock
 from pfd.daemon.service import run_service
 from pfd.evaluation.trials import build_bench
 from pfd.pipeline import FollowPipeline
+from virtual_loop import InlineExecutor
 
 
 class SteppedClock:
@@ -48,7 +49,9 @@ def test_loop_runs_at_its_rate_and_counts_overruns(cfg, short_course):
     bench, devices = build_bench(short_course, cfg, 0)
     clock = SteppedClock()
     starts = []
-    loop = ControlLoop(devices, SlowPipeline(cfg, clock), 30.0, clock, before_tick=lambda t: (starts.append(t), bench.advance(t - bench.t)))
+    loop = ControlLoop(
+        devices, SlowPipeline(cfg, clock), 30.0, clock, before_tick=lambda t: (starts.append(t), bench.advance(t - bench.t)), step_executor=InlineExecutor()
+    )  # the step at once: a worker thread's step would be waited for on the wall clock
     stop = asyncio.Event()
     asyncio.run(_run_ticks(loop, stop, 50))
     assert loop.stats.ticks == 50
@@ -120,7 +123,10 @@ def test_a_failing_tick_stops_the_base_and_the_loop_goes_on(cfg, short_course):
     clock = SteppedClock()
     commands = []
     devices.base.command = lambda v, w: commands.append((v, w))
-    loop = ControlLoop(devices, FailingPipeline(cfg), 30.0, clock, before_tick=lambda t: (setattr(clock, "t", clock.t + 0.001), bench.advance(t - bench.t)))
+    loop = ControlLoop(
+        devices, FailingPipeline(cfg), 30.0, clock, before_tick=lambda t: (setattr(clock, "t", clock.t + 0.001), bench.advance(t - bench.t)),
+        step_executor=InlineExecutor(),
+    )
     asyncio.run(_run_ticks(loop, asyncio.Event(), 40))
     assert loop.stats.failures == 10
     assert loop.stats.ticks == 40
